@@ -1,0 +1,1 @@
+"""export: ONNX/TorchScript detector bundles, the detector runtime and threshold calibration."""

@@ -1,0 +1,1 @@
+"""One module per `forcewatch` verb; each defines `register(app: typer.Typer) -> None`."""

@@ -1,0 +1,325 @@
+"""The window dataset format: contiguous sample arrays per split, windows as strided views.
+
+A dataset is a folder::
+
+    info.json               format version, L, stride, rate, channels (names, units, frames),
+                            splits (episodes, samples, windows, label counts), normalisation
+                            statistics (training split only), provenance
+    <split>/inputs.npy      (T, C_in) float32   raw velocity samples [m/s, rad/s], tool frame
+    <split>/targets.npy     (T, D) float32      raw force samples [N], tool frame
+    <split>/labels.npy      (T,) int8           0 normal, 1 abnormal
+    <split>/episodes.npy    (E + 1,) int64      sample offsets of the episodes in the arrays
+    <split>/windows.npy     (W,) int64          start sample of each window
+
+A window never crosses an episode boundary; its label is the label of its last sample (the
+sample a detector scores when it has just received it). Everything is written into a temporary
+sibling folder and renamed into place, so a killed run never leaves a complete-looking dataset.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import as_strided
+from numpy.typing import NDArray
+
+from pipeline.episode import EpisodeLog
+from pipeline.errors import DatasetError
+from pipeline.schema import CHANNELS_BY_NAME, FORCE_NAMES, VELOCITY_NAMES
+
+FORMAT_VERSION = 1
+INFO_FILE = "info.json"
+SPLIT_FILES = ("inputs.npy", "targets.npy", "labels.npy", "episodes.npy", "windows.npy")
+KNOWN_INFO_KEYS = frozenset(
+    {"format_version", "L", "stride", "rate_hz", "inputs", "targets", "splits", "normalization",
+     "provenance", "codebase_version"}
+)
+# Standard deviations below this are replaced by 1 so a constant channel does not blow up.
+MIN_STD = 1e-6
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Per-channel mean and std of inputs (C_in,) and targets (D,), from the training split."""
+
+    input_mean: NDArray[np.float64]
+    input_std: NDArray[np.float64]
+    target_mean: NDArray[np.float64]
+    target_std: NDArray[np.float64]
+
+    def to_json(self) -> dict[str, list[float]]:
+        """Plain lists for JSON."""
+        return {
+            "input_mean": [float(v) for v in self.input_mean],
+            "input_std": [float(v) for v in self.input_std],
+            "target_mean": [float(v) for v in self.target_mean],
+            "target_std": [float(v) for v in self.target_std],
+        }
+
+    @staticmethod
+    def from_json(data: Mapping[str, Sequence[float]]) -> Normalization:
+        """Inverse of `to_json`."""
+        return Normalization(
+            input_mean=np.asarray(data["input_mean"], dtype=np.float64),
+            input_std=np.asarray(data["input_std"], dtype=np.float64),
+            target_mean=np.asarray(data["target_mean"], dtype=np.float64),
+            target_std=np.asarray(data["target_std"], dtype=np.float64),
+        )
+
+
+def _window_view(samples: NDArray[np.float32], starts: NDArray[np.int64],
+                 L: int) -> NDArray[np.float32]:
+    """(W, L, C) read-only view of `samples` (T, C) at `starts` with no copy when regular."""
+    if starts.size == 0:
+        return np.empty((0, L, samples.shape[1]), dtype=samples.dtype)
+    full = as_strided(
+        samples,
+        shape=(samples.shape[0] - L + 1, L, samples.shape[1]),
+        strides=(samples.strides[0], samples.strides[0], samples.strides[1]),
+        writeable=False,
+    )
+    diffs = np.diff(starts)
+    if starts.size > 1 and np.all(diffs == diffs[0]) and diffs[0] > 0:
+        # Regular starts (one episode, or stride-aligned): a pure slice, still a view.
+        return full[int(starts[0]) : int(starts[-1]) + 1 : int(diffs[0])]
+    return full[starts]  # fancy indexing: a copy of W*L*C values, done lazily by the caller
+
+
+@dataclass(frozen=True)
+class WindowSplit:
+    """One split of a window dataset; arrays are memory-mapped, windows are strided views.
+
+    inputs: (T, C_in) float32 raw velocity samples; targets: (T, D) float32 raw forces;
+    labels: (T,) int8; episode_offsets: (E + 1,) int64; window_starts: (W,) int64.
+    """
+
+    name: str
+    L: int
+    inputs: NDArray[np.float32]
+    targets: NDArray[np.float32]
+    labels: NDArray[np.int8]
+    episode_offsets: NDArray[np.int64]
+    window_starts: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.window_starts.shape[0])
+
+    def windows(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """(velocity (W, L, C_in), force (W, L, D)) in raw units.
+
+        A view when the window starts are regular (one episode, or stride-aligned episodes);
+        otherwise numpy gathers a copy. Use `batch` to gather only a mini-batch.
+        """
+        return (_window_view(self.inputs, self.window_starts, self.L),
+                _window_view(self.targets, self.window_starts, self.L))
+
+    def window(self, i: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Window i as (velocity (L, C_in), force (L, D)) views."""
+        s = int(self.window_starts[i])
+        return self.inputs[s : s + self.L], self.targets[s : s + self.L]
+
+    def batch(self, indices: NDArray[np.int64]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Windows `indices` (B,) as (velocity (B, L, C_in), force (B, L, D)) copies."""
+        starts = self.window_starts[indices]
+        return (_window_view(self.inputs, starts, self.L).copy(),
+                _window_view(self.targets, starts, self.L).copy())
+
+    def window_labels(self) -> NDArray[np.int8]:
+        """(W,) label of each window's last sample."""
+        return np.asarray(self.labels[self.window_starts + self.L - 1], dtype=np.int8)
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of episodes in the split."""
+        return int(self.episode_offsets.shape[0] - 1)
+
+
+def window_starts_for(episode_offsets: NDArray[np.int64], L: int, stride: int) -> NDArray[np.int64]:
+    """Start samples (W,) of all windows of length L with the given stride inside each episode."""
+    parts = [np.arange(a, b - L + 1, stride, dtype=np.int64)
+             for a, b in itertools.pairwise(episode_offsets) if b - a >= L]
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def _channel_json(names: Sequence[str]) -> list[dict[str, str]]:
+    out = []
+    for n in names:
+        ch = CHANNELS_BY_NAME.get(n)
+        if ch is None:
+            raise DatasetError(f"channel {n!r} is not a known channel of pipeline.schema")
+        out.append({"name": n, "unit": ch.unit, "frame": ch.frame.value})
+    return out
+
+
+def _save_npy(path: Path, array: NDArray[Any]) -> None:
+    with path.open("wb") as fh:
+        np.save(fh, np.ascontiguousarray(array))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def write_window_dataset(
+    out_dir: Path | str,
+    splits: Mapping[str, Sequence[EpisodeLog]],
+    *,
+    L: int = 20,
+    stride: int = 1,
+    rate_hz: float = 100.0,
+    input_names: Sequence[str] = VELOCITY_NAMES,
+    target_names: Sequence[str] = FORCE_NAMES,
+    provenance: Mapping[str, Any] | None = None,
+    episode_names: Mapping[str, Sequence[str]] | None = None,
+) -> Path:
+    """Write episodes (uniform at `rate_hz`) as a window dataset at `out_dir`; return its path.
+
+    Normalisation statistics come from the "train" split only (a DatasetError if it is missing
+    or holds no samples). An existing dataset at `out_dir` is replaced atomically.
+    """
+    out = Path(out_dir)
+    if L < 1 or stride < 1:
+        raise DatasetError(f"{out}: L and stride must be >= 1 (got L={L}, stride={stride})")
+    if "train" not in splits or not splits["train"]:
+        raise DatasetError(f"{out}: the 'train' split has no episodes; normalisation needs it")
+    inputs_meta = _channel_json(input_names)
+    targets_meta = _channel_json(target_names)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        split_info: dict[str, Any] = {}
+        norm: Normalization | None = None
+        for split_name, episodes in splits.items():
+            split_dir = tmp / split_name
+            split_dir.mkdir()
+            ins = [ep.stack(list(input_names)).astype(np.float32) for ep in episodes]
+            tgs = [ep.stack(list(target_names)).astype(np.float32) for ep in episodes]
+            labs = [ep.labels() for ep in episodes]
+            lengths = np.array([len(ep) for ep in episodes], dtype=np.int64)
+            offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+            x = np.concatenate(ins) if ins else np.zeros((0, len(input_names)), np.float32)
+            y = np.concatenate(tgs) if tgs else np.zeros((0, len(target_names)), np.float32)
+            lab = np.concatenate(labs) if labs else np.zeros(0, np.int8)
+            starts = window_starts_for(offsets, L, stride)
+            if split_name == "train":
+                if x.shape[0] == 0:
+                    raise DatasetError(f"{out}: the 'train' split has no samples")
+                xs, ys = x.astype(np.float64), y.astype(np.float64)
+                in_std, tg_std = xs.std(axis=0), ys.std(axis=0)
+                norm = Normalization(
+                    input_mean=xs.mean(axis=0),
+                    input_std=np.where(in_std < MIN_STD, 1.0, in_std),
+                    target_mean=ys.mean(axis=0),
+                    target_std=np.where(tg_std < MIN_STD, 1.0, tg_std),
+                )
+            split_arrays: tuple[NDArray[Any], ...] = (x, y, lab, offsets, starts)
+            for fname, arr in zip(SPLIT_FILES, split_arrays, strict=True):
+                _save_npy(split_dir / fname, arr)
+            win_labels = lab[starts + L - 1] if starts.size else np.zeros(0, np.int8)
+            names = list(episode_names[split_name]) if episode_names else [
+                str(ep.metadata.get("name", i)) for i, ep in enumerate(episodes)]
+            split_info[split_name] = {
+                "episodes": names,
+                "samples": int(x.shape[0]),
+                "windows": int(starts.size),
+                "label_counts": {"normal": int((win_labels == 0).sum()),
+                                 "abnormal": int((win_labels == 1).sum())},
+            }
+        assert norm is not None
+        info = {
+            "format_version": FORMAT_VERSION,
+            "L": int(L),
+            "stride": int(stride),
+            "rate_hz": float(rate_hz),
+            "inputs": inputs_meta,
+            "targets": targets_meta,
+            "splits": split_info,
+            "normalization": norm.to_json(),
+            "provenance": dict(provenance or {}),
+        }
+        with (tmp / INFO_FILE).open("w") as fh:
+            json.dump(info, fh, indent=2, sort_keys=True)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+class WindowDataset:
+    """A window dataset opened from disk (see the module docstring for the layout)."""
+
+    def __init__(self, root: Path, info: dict[str, Any]) -> None:
+        self.root = root
+        self.info = info
+        self.L = int(info["L"])
+        self.stride = int(info["stride"])
+        self.rate_hz = float(info["rate_hz"])
+        self.input_names: tuple[str, ...] = tuple(c["name"] for c in info["inputs"])
+        self.target_names: tuple[str, ...] = tuple(c["name"] for c in info["targets"])
+        self.normalization = Normalization.from_json(info["normalization"])
+
+    @classmethod
+    def open(cls, path: Path | str) -> WindowDataset:
+        """Open a dataset folder; DatasetError when info.json is missing, unreadable or newer."""
+        root = Path(path)
+        info_path = root / INFO_FILE
+        if not info_path.is_file():
+            raise DatasetError(f"{root}: not a window dataset ({INFO_FILE} missing)")
+        try:
+            info = json.loads(info_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"{info_path}: cannot read dataset manifest ({exc})") from exc
+        version = info.get("format_version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise DatasetError(f"{info_path}: format_version {version!r} is not supported "
+                               f"(this forcewatch reads up to {FORMAT_VERSION})")
+        unknown = sorted(set(info) - KNOWN_INFO_KEYS)
+        if unknown:
+            warnings.warn(f"{info_path}: ignoring unknown keys {unknown}", stacklevel=2)
+        for key in ("L", "stride", "rate_hz", "inputs", "targets", "splits", "normalization"):
+            if key not in info:
+                raise DatasetError(f"{info_path}: required key {key!r} is missing")
+        return cls(root, info)
+
+    @property
+    def split_names(self) -> tuple[str, ...]:
+        """Names of the splits present (e.g. train, val, test)."""
+        return tuple(self.info["splits"])
+
+    def split(self, name: str) -> WindowSplit:
+        """Memory-map split `name`; DatasetError when it is absent or its files disagree."""
+        if name not in self.info["splits"]:
+            raise DatasetError(f"{self.root}: split {name!r} not found "
+                               f"(have: {', '.join(self.split_names)})")
+        d = self.root / name
+        arrays: list[NDArray[Any]] = []
+        for fname in SPLIT_FILES:
+            p = d / fname
+            if not p.is_file():
+                raise DatasetError(f"{p}: missing file of split {name!r}")
+            arrays.append(np.load(p, mmap_mode="r", allow_pickle=False))
+        x, y, lab, offsets, starts = arrays
+        if x.shape[0] != y.shape[0] or x.shape[0] != lab.shape[0] or int(offsets[-1]) != x.shape[0]:
+            raise DatasetError(f"{d}: arrays of split {name!r} disagree in length "
+                               f"(inputs {x.shape[0]}, targets {y.shape[0]}, labels "
+                               f"{lab.shape[0]}, episodes end at {int(offsets[-1])})")
+        if x.shape[1] != len(self.input_names) or y.shape[1] != len(self.target_names):
+            raise DatasetError(f"{d}: channel count of split {name!r} does not match info.json")
+        return WindowSplit(name, self.L, x, y, lab, np.asarray(offsets), np.asarray(starts))

@@ -1,0 +1,39 @@
+"""The detector interface the reference controller consumes (velocity and force in, flag out).
+
+`export.runtime` implements it with an ONNX bundle; the controller with `detector=None` keeps
+high stiffness, which is how training data are collected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detector output.
+
+    score: log p(force window | velocity window) of the latest window (nan before the first).
+    abnormal_score: the integrated shortfall of the score (see export.runtime); 0 when normal.
+    abnormal: True when the controller must go soft (also on NaN input, errors, stale data).
+    """
+
+    score: float
+    abnormal_score: float
+    abnormal: bool
+
+
+class Detector(Protocol):
+    """Fed every controller sample (1 kHz); decimates to its own rate internally."""
+
+    def reset(self) -> None:
+        """Forget the history (start of an episode)."""
+
+    def update(self, t_ns: int, velocity_tool: NDArray[np.float64],
+               force_tool: NDArray[np.float64]) -> Detection:
+        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame."""
+        ...

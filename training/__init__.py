@@ -1,0 +1,1 @@
+"""training: Bi-GRU mixture density force models (Lightning) and incremental mixtures."""
