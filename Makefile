@@ -28,5 +28,11 @@ lint: $(STAMP) ## Run ruff and mypy
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# Each area appends its benchmark script with `BENCH_SCRIPTS += tests/bench/bench_x.py`.
+BENCH_SCRIPTS :=
+
+bench: $(STAMP) ## Run the benchmarks in tests/bench/ and print their figures
+	@set -e; for script in $(BENCH_SCRIPTS); do echo "== $$script"; $(BIN)/python $$script; done
+
 clean: ## Remove build outputs (keeps .venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
