@@ -43,6 +43,7 @@ class Channel:
     required: bool = False
     integer: bool = False
     description: str = ""
+    nan_allowed: bool = False  # NaN means "not available" (e.g. no detector ran)
 
 
 def _vec(prefix: str, unit: str, frame: Frame, required: bool, what: str) -> tuple[Channel, ...]:
@@ -61,7 +62,8 @@ EXTRA = (
     Channel("target_force.z", "N", Frame.TOOL, description="controller's target normal force"),
     Channel("stiffness_scale", "1", Frame.NONE, description="K_c / K_c,max of the controller"),
     Channel("mode", "1", Frame.NONE, integer=True, description="controller Mode code"),
-    Channel("abnormal_score", "1", Frame.NONE, description="detector's integrated score"),
+    Channel("abnormal_score", "1", Frame.NONE, nan_allowed=True,
+            description="detector's integrated score; NaN when no detector ran"),
     Channel("label", "1", Frame.NONE, integer=True, description="0 normal, 1 abnormal"),
 )
 
@@ -131,7 +133,10 @@ def validate_columns(columns: Mapping[str, Any], source: str,
             raise SchemaError(f"{source}: column {name!r} has shape {arr.shape}, expected ({n},)")
         if arr.dtype.kind not in "fiub":
             raise SchemaError(f"{source}: column {name!r} must be numeric, has dtype {arr.dtype}")
-        bad = ~np.isfinite(arr.astype(np.float64))
+        as_float = arr.astype(np.float64)
+        bad = ~np.isfinite(as_float)
+        if CHANNELS_BY_NAME[name].nan_allowed:
+            bad &= ~np.isnan(as_float)
         if bad.any():
             i = int(np.argmax(bad))
             raise SchemaError(f"{source}: column {name!r} has a non-finite value ({arr[i]}) "

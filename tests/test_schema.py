@@ -39,6 +39,12 @@ def test_channel_definitions() -> None:
 
 def test_valid_table_passes() -> None:
     assert validate_columns(_cols(), "ep.parquet") == 5
+    cols = _cols()
+    cols["abnormal_score"] = np.full(5, np.nan)  # no detector ran: NaN is allowed here only
+    assert validate_columns(cols, "ep.parquet") == 5
+    cols["abnormal_score"][0] = np.inf
+    with pytest.raises(SchemaError, match="'abnormal_score' has a non-finite value"):
+        validate_columns(cols, "ep.parquet")
 
 
 @pytest.mark.parametrize(

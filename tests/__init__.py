@@ -1,0 +1,1 @@
+"""forcewatch tests (a package, so tests can import tests.synthetic)."""
