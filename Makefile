@@ -36,3 +36,23 @@ bench: $(STAMP) ## Run the benchmarks in tests/bench/ and print their figures
 
 clean: ## Remove build outputs (keeps .venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
+
+# --- dataset (pipeline): simulated episodes -> window dataset ---------------------------------
+.PHONY: dataset dataset-kuka
+DATASET_SIM := build/datasets/sim/info.json
+
+$(DATASET_SIM): $(STAMP) build/episodes/train/manifest.json datasets/sim.yaml
+	$(FW) dataset datasets/sim.yaml --out build/datasets/sim --jobs $(JOBS)
+
+dataset: $(DATASET_SIM) ## Build the simulated window dataset build/datasets/sim from build/episodes/train
+
+dataset-kuka: $(STAMP) ## Build build/datasets/kuka_iiwa from the real KUKA CSV in ../shared/realdata
+	$(FW) dataset datasets/kuka_iiwa.yaml --out build/datasets/kuka_iiwa --jobs $(JOBS)
+
+BENCH_SCRIPTS += tests/bench/bench_dataset.py
+
+# --- synthetic logs and the simulator MCAP writer (tests/synthetic, sim_collect/mcap_writer) ---
+BENCH_SCRIPTS += tests/bench/bench_mcap_writer.py
+
+# --- via-point movement primitive and wiping pattern (sim_collect/vmp, sim_collect/wiping_pattern) ---
+BENCH_SCRIPTS += tests/bench/bench_vmp.py
