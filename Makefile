@@ -56,3 +56,75 @@ BENCH_SCRIPTS += tests/bench/bench_mcap_writer.py
 
 # --- via-point movement primitive and wiping pattern (sim_collect/vmp, sim_collect/wiping_pattern) ---
 BENCH_SCRIPTS += tests/bench/bench_vmp.py
+
+# --- simulator and reference controller (sim_collect): collect, plot-sim ---------------------
+.PHONY: collect plot-sim
+EPISODES_TRAIN := build/episodes/train/manifest.json
+EPISODES_EVAL := build/episodes/eval/manifest.json
+SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py))
+COLLECT_DURATION ?= 12
+TRAIN_EPISODES ?= 24
+EVAL_EPISODES ?= 24
+
+$(EPISODES_TRAIN): $(STAMP) $(SIM_SOURCES)
+	$(FW) collect --suite train --episodes $(TRAIN_EPISODES) --seed 0 --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/train
+
+$(EPISODES_EVAL): $(STAMP) $(SIM_SOURCES)
+	$(FW) collect --suite eval --episodes $(EVAL_EPISODES) --seed 0 --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/eval
+
+collect: $(EPISODES_TRAIN) $(EPISODES_EVAL) ## Simulate the train and eval suites into build/episodes/ (MCAP + manifest)
+
+build/reports/sim/episodes.png: $(EPISODES_EVAL)
+	$(FW) plot build/episodes/eval/flat_s1000003.mcap build/episodes/eval/collision_s1000004.mcap build/episodes/eval/dragging_s1000006.mcap --out $@
+
+# Closed loop with the model-free force-limit detector: the mode machine at work (no bundle needed).
+build/reports/sim/closed_loop.png: $(STAMP) $(SIM_SOURCES)
+	$(FW) collect --suite events --episodes 4 --seed 7 --duration 10 --detector limit --jobs $(JOBS) --out build/reports/sim/closed_loop
+	$(FW) plot build/reports/sim/closed_loop/collision_s2000010.mcap build/reports/sim/closed_loop/dragging_s2000012.mcap --out $@
+
+plot-sim: build/reports/sim/episodes.png build/reports/sim/closed_loop.png ## Plot normal and disturbed episodes, stiff and closed loop (force vs target, stiffness, mode)
+
+BENCH_SCRIPTS += tests/bench/bench_sim.py
+
+# --- readers (pipeline/readers): messages/s against the bare libraries -----------------------
+BENCH_SCRIPTS += tests/bench/bench_readers.py
+
+# --- export, calibration and closed loop (export/): export, calibrate, demo, all ------------
+.PHONY: export calibrate demo all
+MIXTURE_SIM := build/models/sim/mixture.json
+BUNDLE_SIM := build/bundles/sim/bundle.json
+CALIBRATION_SIM := build/bundles/sim/calibration.json
+DEMO_SIM := build/reports/demo/summary.json
+EXPORT_SOURCES := $(wildcard export/*.py)
+
+$(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
+	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim
+
+$(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_EVAL)
+	$(FW) calibrate build/bundles/sim --normal build/episodes/eval --events build/episodes/eval --reports build/reports/calibration
+
+$(DEMO_SIM): $(CALIBRATION_SIM)
+	$(FW) demo build/bundles/sim --out build/reports/demo
+
+export: $(BUNDLE_SIM) ## Export build/models/sim/mixture.json as a detector bundle build/bundles/sim
+
+calibrate: $(CALIBRATION_SIM) ## Calibrate the bundle's threshold on build/episodes/eval (plots in build/reports/calibration)
+
+demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in build/reports/demo)
+
+all: $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> demo, then print a summary
+	@$(BIN)/python -m export.report build/bundles/sim build/reports/demo
+
+BENCH_SCRIPTS += tests/bench/bench_detector.py
+
+# --- train (training/): Bi-GRU mixture density model on the simulated dataset -----------------
+.PHONY: train
+TRAIN_CONFIG := training/configs/default.yaml
+TRAIN_SOURCES := $(wildcard training/*.py) forcewatch/commands/train.py
+
+build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CONFIG) $(TRAIN_SOURCES)
+	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim --out build/models/sim
+
+train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
+
+BENCH_SCRIPTS += tests/bench/bench_training.py

@@ -1,0 +1,29 @@
+"""File-level checks every reader runs first: the path exists and is not a 0-byte file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline.errors import ReaderError
+
+
+def check_file(path: Path) -> None:
+    """Raise ReaderError when `path` is missing, not a file, or 0 bytes long."""
+    if not path.exists():
+        raise ReaderError(f"file not found: {path}")
+    if not path.is_file():
+        raise ReaderError(f"not a file: {path}")
+    if path.stat().st_size == 0:
+        raise ReaderError(f"empty file (0 bytes): {path}")
+
+
+def truncated(path: Path, exc: BaseException) -> ReaderError:
+    """The error for a file that ends early or whose index is damaged."""
+    reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return ReaderError(f"truncated or damaged file: {path} ({reason})")
+
+
+def topic_not_found(topic: str, file: str, have: list[str]) -> ReaderError:
+    """The error for a topic the log does not hold, listing the topics it has."""
+    listing = ", ".join(sorted(have)) if have else "no topics"
+    return ReaderError(f"topic {topic} not found in {file} (have: {listing})")

@@ -1,0 +1,311 @@
+"""MCAP reader: ros2msg (mcap_ros2), ros1msg (mcap_ros1) and JSON channels, streamed in file order.
+
+Messages are read chunk by chunk with mcap's own record classes (one chunk in memory at a time),
+since mcap 1.6.0's SeekingReader in file order decompresses the whole file first. Files without
+a summary, or whose summary lacks schema/channel records (where the SeekingReader raises
+KeyError, DESIGN.md pitfalls), are read with mcap's streaming StreamReader.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.decoder import DecoderFactory
+from mcap.exceptions import InvalidMagic, McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, ChunkIndex, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+from zstandard import ZstdError
+
+from pipeline.errors import ReaderError
+from pipeline.readers.base import DEFAULT_CHUNK_SIZE, FieldChunk, TopicInfo
+from pipeline.readers.fields import (
+    FieldAccess,
+    Where,
+    check_request,
+    compile_access,
+    fill_chunks,
+)
+from pipeline.readers.guards import check_file, topic_not_found, truncated
+
+_READ_ERRORS = (
+    McapError,
+    EOFError,
+    OSError,
+    ValueError,
+    AssertionError,
+    struct.error,
+    ZstdError,
+    RuntimeError,  # lz4.frame's error for damaged data
+)
+
+
+class _JsonDecoderFactory(DecoderFactory):
+    """Decodes channels with message encoding "json" with the standard library."""
+
+    def decoder_for(
+        self, message_encoding: str, schema: Schema | None
+    ) -> Callable[[bytes], Any] | None:
+        return json.loads if message_encoding == "json" else None
+
+
+def _decoder_factories() -> list[DecoderFactory]:
+    return [Ros2DecoderFactory(), Ros1DecoderFactory(), _JsonDecoderFactory()]
+
+
+@dataclass
+class _Index:
+    """Schemas, channels, message counts per channel and metadata of one MCAP file."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    counts: dict[int, int] | None = None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    """Chunk indexes in file order; empty when the file is read as a stream."""
+
+
+class McapLogReader:
+    """Reads one MCAP file; see `pipeline.readers.base.LogReader`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        check_file(path)
+        self._index = self._read_index()
+        self._factories = _decoder_factories()
+
+    def _read_index(self) -> _Index:
+        with self.path.open("rb") as stream:
+            try:
+                reader = SeekingReader(stream)
+            except InvalidMagic:
+                raise ReaderError(f"not an MCAP file: {self.path} (bad magic)") from None
+            except _READ_ERRORS as exc:
+                raise truncated(self.path, exc) from None
+            try:
+                summary = reader.get_summary()
+            except (*_READ_ERRORS, KeyError, StopIteration):
+                summary = None
+            if summary is not None and _summary_complete(summary):
+                index = _Index(
+                    schemas=dict(summary.schemas),
+                    channels=dict(summary.channels),
+                    counts=(
+                        dict(summary.statistics.channel_message_counts)
+                        if summary.statistics is not None
+                        else None
+                    ),
+                    chunk_indexes=sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset),
+                )
+                try:
+                    index.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+                except (*_READ_ERRORS, KeyError, StopIteration) as exc:
+                    raise truncated(self.path, exc) from None
+                return index
+        return self._scan_index()
+
+    def _scan_index(self) -> _Index:
+        """Read every record once with the streaming reader (no summary, or an incomplete one)."""
+        index = _Index(counts={})
+        counts: dict[int, int] = {}
+        with self.path.open("rb") as stream:
+            try:
+                for record in StreamReader(stream).records:
+                    if isinstance(record, McapMessage):
+                        counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
+                    elif isinstance(record, Channel):
+                        index.channels[record.id] = record
+                    elif isinstance(record, Schema):
+                        index.schemas[record.id] = record
+                    elif isinstance(record, Metadata):
+                        index.metadata[record.name] = dict(record.metadata)
+            except InvalidMagic:
+                raise ReaderError(f"not an MCAP file: {self.path} (bad magic)") from None
+            except _READ_ERRORS as exc:
+                raise truncated(self.path, exc) from None
+        index.counts = counts
+        return index
+
+    def _msgtype(self, channel: Channel) -> str:
+        schema = self._index.schemas.get(channel.schema_id)
+        return schema.name if schema is not None else ""
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """Topics by name, with schema name, message count (None without statistics), encoding."""
+        found: dict[str, TopicInfo] = {}
+        counts = self._index.counts
+        for channel in self._index.channels.values():
+            count = None if counts is None else counts.get(channel.id, 0)
+            old = found.get(channel.topic)
+            if old is not None:
+                count = None if old.count is None or count is None else old.count + count
+            found[channel.topic] = TopicInfo(
+                name=channel.topic,
+                msgtype=self._msgtype(channel),
+                count=count,
+                encoding=channel.message_encoding,
+            )
+        return found
+
+    def _channels_of(self, topic: str) -> list[Channel]:
+        channels = [c for c in self._index.channels.values() if c.topic == topic]
+        if not channels:
+            have = sorted({c.topic for c in self._index.channels.values()})
+            raise topic_not_found(topic, self.path.name, have)
+        return channels
+
+    def _where(self, topic: str) -> Callable[[Hashable], Where]:
+        names: dict[Hashable, str] = {
+            c.id: self._msgtype(c) or c.message_encoding for c in self._channels_of(topic)
+        }
+        return lambda key: Where(self.path.name, topic, names.get(key, "message"))
+
+    def _decoded(self, topic: str) -> Iterator[tuple[int, Any, int]]:
+        """(log time ns, decoded message, channel id) of `topic` in file order."""
+        channels = self._channels_of(topic)
+        ids = {c.id for c in channels}
+        decoders: dict[int, Callable[[bytes], Any]] = {}
+        done = 0
+        try:
+            for message in self._messages(ids):
+                decode = decoders.get(message.channel_id)
+                if decode is None:
+                    decode = decoders[message.channel_id] = self._decoder(message.channel_id)
+                try:
+                    decoded = decode(message.data)
+                except (*_READ_ERRORS, IndexError, KeyError, UnicodeDecodeError) as exc:
+                    raise ReaderError(
+                        f"cannot decode message {done} on topic {topic} in {self.path.name} "
+                        f"({type(exc).__name__}: {exc})"
+                    ) from None
+                done += 1
+                yield message.log_time, decoded, message.channel_id
+        except InvalidMagic:
+            raise ReaderError(f"not an MCAP file: {self.path} (bad magic)") from None
+        except _READ_ERRORS as exc:
+            raise truncated(self.path, exc) from None
+        self._check_count(topic, channels, done)
+
+    def _messages(self, ids: set[int]) -> Iterator[McapMessage]:
+        """Message records of the channels `ids` in file order, one chunk in memory at a time.
+
+        mcap 1.6.0's SeekingReader in file order (log_time_order=False) decompresses every
+        chunk before it yields the first message, so memory grows with the file; here the
+        library's chunk records are read and broken up one by one instead.
+        """
+        with self.path.open("rb") as stream:
+            if not self._index.chunk_indexes:
+                for record in StreamReader(stream).records:
+                    if isinstance(record, McapMessage) and record.channel_id in ids:
+                        yield record
+                return
+            for chunk_index in self._index.chunk_indexes:
+                offsets = chunk_index.message_index_offsets
+                if offsets and ids.isdisjoint(offsets):
+                    continue
+                stream.seek(chunk_index.chunk_start_offset + 1 + 8)  # opcode and length
+                chunk = Chunk.read(ReadDataStream(stream))
+                for record in breakup_chunk(chunk):
+                    if isinstance(record, McapMessage) and record.channel_id in ids:
+                        yield record
+
+    def _decoder(self, channel_id: int) -> Callable[[bytes], Any]:
+        """The decoder of a channel from the ros2msg, ros1msg and JSON decoder factories."""
+        channel = self._index.channels[channel_id]
+        schema = self._index.schemas.get(channel.schema_id)
+        for factory in self._factories:
+            try:
+                decoder = factory.decoder_for(channel.message_encoding, schema)
+            except (McapError, ValueError, KeyError, IndexError) as exc:
+                raise ReaderError(
+                    f"cannot decode topic {channel.topic} in {self.path.name}: bad schema "
+                    f"{schema.name if schema else ''} ({exc})"
+                ) from None
+            if decoder is not None:
+                return decoder
+        schema_encoding = schema.encoding if schema is not None else "none"
+        raise ReaderError(
+            f"no decoder for topic {channel.topic} in {self.path.name} (message encoding "
+            f"{channel.message_encoding}, schema encoding {schema_encoding})"
+        )
+
+    def _check_count(self, topic: str, channels: list[Channel], read: int) -> None:
+        counts = self._index.counts
+        if counts is None:
+            return
+        declared = sum(counts.get(c.id, 0) for c in channels)
+        if read != declared:
+            raise ReaderError(
+                f"read {read} of {declared} messages declared for topic {topic} in "
+                f"{self.path.name} (file damaged?)"
+            )
+
+    def read_fields(
+        self,
+        topic: str,
+        fields: Sequence[str],
+        *,
+        stamp: str = "header",
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> Iterator[FieldChunk]:
+        """Chunks of the numeric `fields` of `topic` in file order; see LogReader.
+
+        A missing topic, an empty field list or a bad chunk size raise here; a missing field on
+        the first message read.
+        """
+        where = self._where(topic)
+        fields = list(fields)
+        check_request(fields, chunk_size, topic, self.path.name)
+
+        def access_for(key: Hashable, sample: object) -> FieldAccess:
+            return compile_access(sample, fields, stamp, where(key))
+
+        return fill_chunks(self._decoded(topic), access_for, fields, where, chunk_size)
+
+    def read_json(self, topic: str) -> Iterator[tuple[int, dict[str, object]]]:
+        """(log time ns, object) for each message of a JSON channel; checks the topic here."""
+        for channel in self._channels_of(topic):
+            if channel.message_encoding != "json":
+                raise ReaderError(
+                    f"topic {topic} in {self.path.name} is not JSON "
+                    f"(encoding {channel.message_encoding})"
+                )
+        return self._json_objects(topic)
+
+    def _json_objects(self, topic: str) -> Iterator[tuple[int, dict[str, object]]]:
+        for log_time, decoded, _ in self._decoded(topic):
+            if not isinstance(decoded, dict):
+                raise ReaderError(
+                    f"topic {topic} in {self.path.name} holds JSON {type(decoded).__name__}, "
+                    "expected an object"
+                )
+            yield log_time, decoded
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """MCAP metadata records by name."""
+        return {name: dict(values) for name, values in self._index.metadata.items()}
+
+
+def _summary_complete(summary: Any) -> bool:
+    """True when every channel the chunk indexes and statistics name is in the summary."""
+    channels = summary.channels
+    for chunk_index in summary.chunk_indexes:
+        if any(cid not in channels for cid in chunk_index.message_index_offsets):
+            return False
+    stats = summary.statistics
+    if stats is not None and any(
+        cid not in channels for cid, n in stats.channel_message_counts.items() if n
+    ):
+        return False
+    if not channels and (summary.chunk_indexes or (stats is not None and stats.message_count)):
+        return False
+    return all(c.schema_id == 0 or c.schema_id in summary.schemas for c in channels.values())

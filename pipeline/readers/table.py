@@ -1,0 +1,226 @@
+"""CSV (pandas, in chunks) and Parquet (pyarrow, by record batch) tables as one-topic logs.
+
+A table's only topic is "". Fields are column names. The stamp is a column (int nanoseconds or
+float seconds), "secs+nsecs:<secs col>,<nsecs col>" for stamps split in two integer columns, or
+"header": the first pair of columns named like `[prefix]header.stamp.secs/nsecs` (or
+`sec/nanosec`), which is how ROS tools flatten a message's header when they export CSV.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pandas as pd
+import pyarrow.parquet as pq  # type: ignore[import-untyped]
+
+from pipeline.errors import ReaderError
+from pipeline.readers.base import DEFAULT_CHUNK_SIZE, FieldChunk, TopicInfo
+from pipeline.readers.guards import check_file, truncated
+
+_SPLIT_PREFIX = "secs+nsecs:"
+_NS = 1_000_000_000
+_PAIRS = (("secs", "nsecs"), ("sec", "nanosec"))
+_MAX_SECONDS = 1e11  # float stamps beyond year 5138 are not seconds
+
+
+class TableLogReader:
+    """Reads a CSV or Parquet table; see `pipeline.readers.base.LogReader`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        check_file(path)
+        self._parquet = path.suffix.lower() in (".parquet", ".pq")
+        self._columns, self._rows, self._metadata = self._read_header()
+
+    def _read_header(self) -> tuple[list[str], int | None, dict[str, dict[str, str]]]:
+        if self._parquet:
+            try:
+                meta = pq.ParquetFile(self.path).metadata
+                schema = meta.schema.to_arrow_schema()
+            except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+                raise truncated(self.path, exc) from None
+            raw = schema.metadata or {}
+            values = {
+                k.decode(errors="replace"): v.decode(errors="replace")
+                for k, v in raw.items()
+                if k != b"ARROW:schema"
+            }
+            return list(schema.names), int(meta.num_rows), ({"parquet": values} if values else {})
+        try:
+            header = pd.read_csv(self.path, nrows=0)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            raise ReaderError(f"cannot read CSV header of {self.path} ({exc})") from None
+        columns = [str(c) for c in header.columns]
+        self._check_last_line(len(columns))
+        return columns, None, {}
+
+    def _check_last_line(self, n_columns: int) -> None:
+        """A CSV cut off mid-row ends in a row with fewer fields than the header: refuse it."""
+        size = self.path.stat().st_size
+        with self.path.open("rb") as stream:
+            stream.seek(max(0, size - 65536))
+            tail = stream.read().decode("utf-8", errors="replace")
+        lines = [line for line in tail.splitlines() if line.strip()]
+        if len(lines) < 2 and size > 65536:
+            return  # one very long row: nothing cheap to compare
+        last = next(csv.reader([lines[-1]])) if lines else []
+        if len(last) < n_columns:
+            raise ReaderError(
+                f"truncated or damaged file: {self.path} (last row has {len(last)} of "
+                f"{n_columns} fields)"
+            )
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """One topic named "" (the table); count is the row count (None for CSV until read)."""
+        kind = "parquet" if self._parquet else "csv"
+        return {"": TopicInfo(name="", msgtype="table", count=self._rows, encoding=kind)}
+
+    def _stamp_columns(self, stamp: str) -> tuple[str, ...]:
+        """The one or two columns that hold the stamp; ReaderError when they are absent."""
+        if stamp == "log":
+            raise ReaderError(
+                f"table {self.path.name} has no log time; give a stamp column or "
+                f"'{_SPLIT_PREFIX}<secs col>,<nsecs col>'"
+            )
+        if stamp == "header":
+            have = set(self._columns)
+            for column in self._columns:
+                for sec, nsec in _PAIRS:
+                    if column.endswith(f"header.stamp.{sec}"):
+                        other = column[: -len(sec)] + nsec
+                        if other in have:
+                            return (column, other)
+            raise ReaderError(
+                f"table {self.path.name} has no header.stamp.secs/nsecs columns; give stamp "
+                f"as a column or '{_SPLIT_PREFIX}<secs col>,<nsecs col>'"
+            )
+        if stamp.startswith(_SPLIT_PREFIX):
+            parts = tuple(p.strip() for p in stamp[len(_SPLIT_PREFIX) :].split(","))
+            if len(parts) != 2 or not all(parts):
+                raise ReaderError(
+                    f"malformed stamp {stamp!r} for {self.path.name} "
+                    f"(expected '{_SPLIT_PREFIX}<secs col>,<nsecs col>')"
+                )
+            return parts
+        return (stamp,)
+
+    def _check_columns(self, names: Sequence[str]) -> None:
+        for name in names:
+            if name not in self._columns:
+                raise ReaderError(
+                    f"column {name} not found in {self.path.name} "
+                    f"(have: {', '.join(self._columns)})"
+                )
+
+    def _frames(self, columns: list[str], chunk_size: int) -> Iterator[pd.DataFrame]:
+        if self._parquet:
+            try:
+                for batch in pq.ParquetFile(self.path).iter_batches(
+                    batch_size=chunk_size, columns=columns
+                ):
+                    yield batch.to_pandas()
+            except (OSError, ValueError) as exc:
+                raise truncated(self.path, exc) from None
+            return
+        try:
+            with pd.read_csv(self.path, usecols=columns, chunksize=chunk_size) as frames:
+                yield from frames
+        except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+            raise ReaderError(f"cannot parse CSV {self.path}: {exc}".splitlines()[0]) from None
+
+    def _numeric(self, frame: pd.DataFrame, name: str, row0: int) -> npt.NDArray[np.float64]:
+        column = frame[name]
+        if not pd.api.types.is_numeric_dtype(column.dtype):
+            bad = next((v for v in column if not _is_number_text(v)), column.iloc[0])
+            raise ReaderError(
+                f"column {name} of {self.path.name} is not numeric "
+                f"(rows {row0}..{row0 + len(column) - 1} hold e.g. {bad!r})"
+            )
+        return column.to_numpy(dtype=np.float64, na_value=np.nan)
+
+    def _stamps(
+        self, frame: pd.DataFrame, columns: tuple[str, ...], row0: int
+    ) -> npt.NDArray[np.int64]:
+        if len(columns) == 2:
+            secs = self._integral(frame, columns[0], row0)
+            nsecs = self._integral(frame, columns[1], row0)
+            return secs * _NS + nsecs
+        name = columns[0]
+        column = frame[name]
+        if pd.api.types.is_integer_dtype(column.dtype):
+            return column.to_numpy(dtype=np.int64)
+        seconds = self._numeric(frame, name, row0)
+        if not np.all(np.isfinite(seconds)):
+            raise ReaderError(f"stamp column {name} of {self.path.name} has empty or NaN values")
+        if np.any(np.abs(seconds) > _MAX_SECONDS):
+            raise ReaderError(
+                f"stamp column {name} of {self.path.name} holds floats like {seconds.max():.4g}: "
+                "not seconds (store nanoseconds as integers)"
+            )
+        return np.round(seconds * _NS).astype(np.int64)
+
+    def _integral(self, frame: pd.DataFrame, name: str, row0: int) -> npt.NDArray[np.int64]:
+        column = frame[name]
+        if pd.api.types.is_integer_dtype(column.dtype):
+            return column.to_numpy(dtype=np.int64)
+        values = self._numeric(frame, name, row0)
+        if not np.all(np.isfinite(values)) or not np.all(values == np.round(values)):
+            raise ReaderError(
+                f"stamp column {name} of {self.path.name} holds empty or non-integer values"
+            )
+        return values.astype(np.int64)
+
+    def read_fields(
+        self,
+        topic: str,
+        fields: Sequence[str],
+        *,
+        stamp: str = "header",
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> Iterator[FieldChunk]:
+        """Chunks of the numeric columns `fields`, stamped by `stamp`, in row order.
+
+        Topic, columns and stamp are checked here; values as each chunk is read.
+        """
+        if topic != "":
+            raise ReaderError(f'{self.path.name} is a table: its topic is "" (asked for {topic})')
+        if not fields:
+            raise ReaderError(f"no fields asked for in {self.path.name}")
+        if chunk_size < 1:
+            raise ReaderError(f"chunk_size must be >= 1 (got {chunk_size})")
+        fields = list(fields)
+        stamp_columns = self._stamp_columns(stamp)
+        self._check_columns([*fields, *stamp_columns])
+        return self._chunks(fields, stamp_columns, chunk_size)
+
+    def _chunks(
+        self, fields: list[str], stamp_columns: tuple[str, ...], chunk_size: int
+    ) -> Iterator[FieldChunk]:
+        wanted = list(dict.fromkeys([*fields, *stamp_columns]))
+        row0 = 0
+        for frame in self._frames(wanted, chunk_size):
+            if len(frame) == 0:
+                continue
+            values = np.stack([self._numeric(frame, f, row0) for f in fields], axis=1)
+            yield FieldChunk(t_ns=self._stamps(frame, stamp_columns, row0), values=values)
+            row0 += len(frame)
+
+    def read_json(self, topic: str) -> Iterator[tuple[int, dict[str, object]]]:
+        """Tables hold no JSON topics."""
+        raise ReaderError(f"{self.path.name} is a table and has no JSON topic {topic}")
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Parquet schema metadata under "parquet" (empty for CSV)."""
+        return {name: dict(values) for name, values in self._metadata.items()}
+
+
+def _is_number_text(value: object) -> bool:
+    try:
+        float(str(value))
+    except ValueError:
+        return False
+    return True
