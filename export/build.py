@@ -1,0 +1,207 @@
+"""Build a detector bundle from mixture.json: ONNX + TorchScript + parity + bundle.json.
+
+The bundle is assembled in a temporary sibling folder and renamed into place, so an interrupted
+export never leaves a bundle that looks complete; an existing bundle (and its calibration, which
+no longer fits the new graph) is replaced.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+from numpy.typing import NDArray
+
+import forcewatch
+from export.bundle import (
+    BUNDLE_FILE,
+    FORMAT_VERSION,
+    ONNX_FILE,
+    SCORE_ONNX_FILE,
+    SCORE_OUTPUT_NAMES,
+    TORCHSCRIPT_FILE,
+    atomic_write_json,
+    sha256_file,
+)
+from export.errors import ExportError
+from export.onnx_export import export_onnx, extract_score_graph
+from export.parity import check_parity
+from export.scorer import ScorerSpec, load_scorer
+from export.torchscript_export import export_torchscript
+from pipeline.errors import DatasetError
+from pipeline.window_dataset import WindowDataset
+
+MAX_PARITY_WINDOWS = 50_000  # the whole val split of `make all` (a few thousand windows)
+VALIDATION_SPLITS = ("val", "test", "train")
+
+
+def validation_windows(
+    data_dir: Path, limit: int = MAX_PARITY_WINDOWS
+) -> tuple[NDArray[np.float32], NDArray[np.float32], str]:
+    """Up to `limit` windows (evenly spaced) of the dataset's val split (else test, train)."""
+    ds = WindowDataset.open(data_dir)
+    for name in VALIDATION_SPLITS:
+        if name in ds.split_names:
+            split = ds.split(name)
+            if len(split) >= 8:
+                idx = np.unique(
+                    np.linspace(0, len(split) - 1, min(limit, len(split))).astype(np.int64)
+                )
+                v, f = split.batch(idx)
+                whole = "all" if idx.size == len(split) else f"{idx.size} evenly spaced of"
+                return v, f, f"{data_dir}:{name} ({whole} {len(split)} windows)"
+    raise DatasetError(f"{data_dir}: no split with at least 8 windows for the parity check")
+
+
+def _dataset_of(spec: ScorerSpec, data_dir: Path | None) -> Path | None:
+    if data_dir is not None:
+        return data_dir
+    path = spec.members[0]["data"].get("path")
+    return Path(str(path)) if path and (Path(str(path)) / "info.json").is_file() else None
+
+
+def bundle_manifest(
+    spec: ScorerSpec,
+    mixture_path: Path,
+    facts: dict[str, Any],
+    parity: dict[str, Any],
+    files: dict[str, str],
+) -> dict[str, Any]:
+    """The bundle.json object (DESIGN.md contract 5)."""
+    L, C, D, M = spec.L, len(spec.input_names), len(spec.target_names), len(spec.members)
+    return {
+        "format": "forcewatch-detector-bundle",
+        "format_version": FORMAT_VERSION,
+        "L": L,
+        "rate_hz": spec.rate_hz,
+        "inputs": {
+            "velocity": {
+                "shape": ["B", L, C],
+                "dtype": "float32",
+                "frame": "tool",
+                "channels": spec.channels(spec.input_names),
+            },
+            "force": {
+                "shape": ["B", L, D],
+                "dtype": "float32",
+                "frame": "tool",
+                "channels": spec.channels(spec.target_names),
+            },
+        },
+        "outputs": {
+            "score": {
+                "shape": ["B"],
+                "unit": "nat",
+                "description": "log p(force window | velocity window), raw units, "
+                "sum rule over members",
+            },
+            "member_scores": {
+                "shape": ["B", M],
+                "unit": "nat",
+                "description": "log p_m of the force window per member",
+            },
+            "mean": {"shape": ["B", L, D], "unit": "N", "description": "predicted force mean"},
+            "std": {"shape": ["B", L, D], "unit": "N", "description": "predicted force std"},
+        },
+        "members": list(spec.members),
+        "mixture": {"path": str(mixture_path), "sha256": sha256_file(mixture_path)},
+        "export": facts,
+        "parity": parity,
+        "versions": {
+            "forcewatch": forcewatch.__version__,
+            "torch": torch.__version__,
+            "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__,
+            "python": platform.python_version(),
+        },
+        "runtime_graph": SCORE_ONNX_FILE,
+        "files": files,
+    }
+
+
+def export_bundle(
+    mixture_path: Path | str, out_dir: Path | str, *, data_dir: Path | str | None = None
+) -> dict[str, Any]:
+    """Export mixture.json to a bundle folder at `out_dir`; return bundle.json's content.
+
+    Parity runs on the validation windows of `data_dir` (default: the first member's training
+    dataset when it is on disk); without a dataset it runs on windows drawn from the first
+    member's normalisation statistics and says so in bundle.json.
+    """
+    mix_path = Path(mixture_path)
+    out = Path(out_dir)
+    scorer, spec, mixture = load_scorer(mix_path)
+    L, C, D = spec.L, len(spec.input_names), len(spec.target_names)
+    ds_path = _dataset_of(spec, Path(data_dir) if data_dir is not None else None)
+    if ds_path is not None:
+        val_v, val_f, source = validation_windows(ds_path)
+    else:
+        norm = mixture.cards[0]["normalization"]
+        rng = np.random.default_rng(0)
+        val_v = (
+            np.asarray(norm["input_mean"])
+            + np.asarray(norm["input_std"]) * rng.standard_normal((256, L, C))
+        ).astype(np.float32)
+        val_f = (
+            np.asarray(norm["target_mean"])
+            + np.asarray(norm["target_std"]) * rng.standard_normal((256, L, D))
+        ).astype(np.float32)
+        source = "synthetic windows from the first member's normalisation (no dataset found)"
+    metadata = {
+        "forcewatch.version": forcewatch.__version__,
+        "forcewatch.L": str(L),
+        "forcewatch.rate_hz": repr(spec.rate_hz),
+        "forcewatch.input_channels": json.dumps(spec.channels(spec.input_names)),
+        "forcewatch.target_channels": json.dumps(spec.channels(spec.target_names)),
+        "forcewatch.units": json.dumps(
+            {"velocity": "m/s, rad/s", "force": "N", "score": "nat", "mean": "N", "std": "N"}
+        ),
+        "forcewatch.members": json.dumps(
+            [
+                {"path": m["path"], "weight": m["weight"], "weights_sha256": m["weights_sha256"]}
+                for m in spec.members
+            ]
+        ),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        facts = export_onnx(
+            scorer, tmp / ONNX_FILE, L=L, n_inputs=C, n_targets=D, metadata=metadata
+        )
+        score_facts = extract_score_graph(
+            tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE, SCORE_OUTPUT_NAMES
+        )
+        facts["score_graph"] = {"file": SCORE_ONNX_FILE, **score_facts}
+        export_torchscript(scorer, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D)
+        parity = check_parity(
+            scorer, [tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE], tmp / TORCHSCRIPT_FILE, val_v, val_f
+        )
+        parity["validation_source"] = source
+        files = {
+            name: sha256_file(tmp / name) for name in (ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE)
+        }
+        manifest = bundle_manifest(spec, mix_path, facts, parity, files)
+        atomic_write_json(tmp / BUNDLE_FILE, manifest)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not (out / BUNDLE_FILE).is_file():
+        raise ExportError(f"{out}: bundle.json missing after export")
+    return manifest

@@ -1,0 +1,299 @@
+"""Threshold calibration: run the runtime over held-out episodes, choose reference and threshold.
+
+1. Every episode is fed sample by sample (at its recorded rate) to an uncalibrated
+   `DetectorRuntime`, giving the score at each model tick (dataset rate).
+2. score_reference = the `reference_quantile` quantile of all normal-episode tick scores.
+3. A is integrated per episode (export.threshold); m_i = max A over normal episode i.
+4. Threshold (split-conformal over episodes): with n normal episodes and the per-episode
+   false-alarm probability alpha = target_far_per_hour * mean episode length [h], take
+   q = the ceil((n + 1)(1 - alpha))-th smallest m_i, so a new exchangeable normal episode
+   exceeds q with probability <= alpha. When n is too small for that alpha, q = max m_i, which
+   only guarantees alpha = 1 / (n + 1) (reported as `alpha_guaranteed`). The threshold is
+   max(q * (1 + margin), floor) with floor = floor_ticks ticks at one "spread" of shortfall
+   (spread = median normal score - reference), so a zero q never gives a hair trigger.
+5. Figures: per event the latency from onset to the first flagged tick (a miss when none comes
+   before the event's end + grace), false alarms (rising edges of the flag outside events) per
+   hour on normal episodes and on event episodes outside their events.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from export.bundle import CALIBRATION_FILE, load_bundle, register_file
+from export.errors import CalibrationError
+from export.runtime import DetectorRuntime
+from export.threshold import Calibration, IntegrationRule, integrate
+from pipeline.episode import EpisodeLog
+from pipeline.schema import is_abnormal_event
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """Knobs of the threshold choice (module docstring); far in false alarms per hour."""
+
+    target_far_per_hour: float = 1.0
+    reference_quantile: float = 0.01
+    margin: float = 0.25
+    floor_ticks: float = 3.0
+    cap_factor: float = 2.0
+    grace_s: float = 0.5
+    stale_periods: int = 5
+
+
+@dataclass
+class ScoredEpisode:
+    """Tick-rate output of the runtime on one episode.
+
+    tick_s: (K,) tick times [s] from the episode's first sample; score: (K,) [nat], nan where
+    the runtime faulted; fault: (K,) bool; events: abnormal events with times in s from start.
+    """
+
+    name: str
+    tick_s: NDArray[np.float64]
+    score: NDArray[np.float64]
+    fault: NDArray[np.bool_]
+    duration_s: float
+    events: list[tuple[str, float, float]] = field(default_factory=list)
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:
+    """Feed every sample of `episode` to `runtime` and record each model tick's score."""
+    vel = episode.stack(list(runtime.bundle.input_names))
+    force = episode.stack(list(runtime.bundle.target_names))
+    t_ns = np.asarray(episode.t_ns, dtype=np.int64)
+    runtime.reset()
+    ticks: list[int] = []
+    scores: list[float] = []
+    faults: list[bool] = []
+    last_ticks = 0
+    for i in range(t_ns.shape[0]):
+        det = runtime.update(int(t_ns[i]), vel[i], force[i])
+        if runtime.ticks != last_ticks:  # a window was scored (or its scoring faulted)
+            last_ticks = runtime.ticks
+            ticks.append(int(runtime.last_tick_ns or t_ns[i]))
+            scores.append(det.score)
+            faults.append(not math.isfinite(det.score))
+    t0 = int(t_ns[0])
+    events = [
+        (ev.kind, (ev.start_ns - t0) / 1e9, (ev.end_ns - t0) / 1e9)
+        for ev in episode.events
+        if is_abnormal_event(ev.kind)
+    ]
+    return ScoredEpisode(
+        name=name,
+        tick_s=(np.asarray(ticks, dtype=np.int64) - t0) / 1e9,
+        score=np.asarray(scores, dtype=np.float64),
+        fault=np.asarray(faults, dtype=bool),
+        duration_s=float(t_ns[-1] - t0) / 1e9,
+        events=events,
+        metadata=dict(episode.metadata),
+    )
+
+
+def conformal_quantile(values: NDArray[np.float64], alpha: float) -> tuple[float, float]:
+    """(q, guaranteed alpha): the ceil((n+1)(1-alpha))-th smallest value, else the maximum."""
+    n = int(values.shape[0])
+    if n == 0:
+        raise CalibrationError("no normal episodes to calibrate on")
+    k = math.ceil((n + 1) * (1.0 - alpha))
+    ordered = np.sort(values)
+    if k <= n:
+        return float(ordered[k - 1]), alpha
+    return float(ordered[-1]), 1.0 / (n + 1)
+
+
+def flags_of(
+    episode: ScoredEpisode, rule: IntegrationRule, threshold: float
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """(A (K,), abnormal flag (K,)) of an episode under a rule and threshold (faults flag too)."""
+    a = integrate(episode.score, rule)
+    return a, (a >= threshold) | episode.fault
+
+
+def rising_edges(flag: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Indices (E,) where the flag turns on (including at index 0)."""
+    f = flag.astype(np.int8)
+    return np.flatnonzero(np.diff(np.concatenate([[0], f])) == 1).astype(np.int64)
+
+
+def event_figures(
+    episode: ScoredEpisode, flag: NDArray[np.bool_], grace_s: float
+) -> tuple[list[dict[str, Any]], int, float]:
+    """(per-event results, false alarms outside events, hours outside events) of an episode."""
+    results = []
+    inside = np.zeros(flag.shape[0], dtype=bool)
+    for kind, start, end in episode.events:
+        window = (episode.tick_s >= start) & (episode.tick_s < end + grace_s)
+        inside |= window
+        hits = np.flatnonzero(window & flag)
+        latency = float(episode.tick_s[hits[0]] - start) if hits.size else None
+        already = bool(np.any(flag[(episode.tick_s < start) & (episode.tick_s >= start - 0.05)]))
+        results.append(
+            {
+                "episode": episode.name,
+                "kind": kind,
+                "onset_s": start,
+                "end_s": end,
+                "detected": latency is not None,
+                "latency_ms": None if latency is None else 1000.0 * latency,
+                "flagged_before_onset": already,
+            }
+        )
+    edges = rising_edges(flag)
+    false_alarms = int(np.sum(~inside[edges])) if edges.size else 0
+    outside_s = episode.duration_s - sum(
+        min(e + grace_s, episode.duration_s) - s for _, s, e in episode.events
+    )
+    return results, false_alarms, max(outside_s, 0.0) / 3600.0
+
+
+def choose_calibration(
+    normal: Sequence[ScoredEpisode], rate_hz: float, settings: CalibrationSettings
+) -> Calibration:
+    """Reference and threshold from normal episodes (module docstring, steps 2-4)."""
+    pooled = np.concatenate([e.score[np.isfinite(e.score)] for e in normal]) if normal else None
+    if pooled is None or pooled.size == 0:
+        raise CalibrationError(
+            "the normal episodes gave no finite scores (too short for one "
+            "window, or every tick faulted)"
+        )
+    dt = 1.0 / rate_hz
+    ref = float(np.quantile(pooled, settings.reference_quantile))
+    spread = max(float(np.median(pooled)) - ref, 1e-6)
+    provisional = IntegrationRule(ref, dt, math.inf)
+    maxima = np.array([float(integrate(e.score, provisional).max(initial=0.0)) for e in normal])
+    hours = np.array([e.duration_s / 3600.0 for e in normal])
+    alpha = min(1.0, settings.target_far_per_hour * float(hours.mean()))
+    q, alpha_guaranteed = conformal_quantile(maxima, alpha)
+    floor = settings.floor_ticks * spread * dt
+    threshold = max(q * (1.0 + settings.margin), floor)
+    rule = IntegrationRule(ref, dt, settings.cap_factor * threshold)
+    return Calibration(
+        rule=rule,
+        threshold=threshold,
+        stale_periods=settings.stale_periods,
+        method={
+            "name": "split-conformal quantile of per-episode max A over normal episodes",
+            "target_far_per_hour": settings.target_far_per_hour,
+            "reference_quantile": settings.reference_quantile,
+            "margin": settings.margin,
+            "floor_ticks": settings.floor_ticks,
+            "floor": floor,
+            "cap_factor": settings.cap_factor,
+            "n_normal_episodes": len(normal),
+            "mean_episode_s": float(hours.mean() * 3600.0),
+            "alpha_episode_target": alpha,
+            "alpha_guaranteed": alpha_guaranteed,
+            "far_bound_per_hour": alpha_guaranteed / float(hours.mean()),
+            "conformal_q": q,
+            "normal_max_A": [float(m) for m in maxima],
+            "score_median": float(np.median(pooled)),
+            "score_spread": spread,
+            "recovery_s_from_cap": (rule.cap - threshold) / spread + dt,
+        },
+    )
+
+
+def evaluate(
+    calibration: Calibration,
+    normal: Sequence[ScoredEpisode],
+    events: Sequence[ScoredEpisode],
+    grace_s: float,
+) -> dict[str, Any]:
+    """Detection latency per event, misses and false alarms per hour under a calibration."""
+    rule, thr = calibration.rule, calibration.threshold
+    fa_normal, normal_h = 0, 0.0
+    for ep in normal:
+        _, flag = flags_of(ep, rule, thr)
+        fa_normal += int(rising_edges(flag).size)
+        normal_h += ep.duration_s / 3600.0
+    per_event: list[dict[str, Any]] = []
+    fa_events, outside_h = 0, 0.0
+    for ep in events:
+        _, flag = flags_of(ep, rule, thr)
+        res, fa, hrs = event_figures(ep, flag, grace_s)
+        per_event += res
+        fa_events += fa
+        outside_h += hrs
+    lat = [r["latency_ms"] for r in per_event if r["latency_ms"] is not None]
+    return {
+        "normal_episodes": len(normal),
+        "normal_hours": normal_h,
+        "false_alarms_normal": fa_normal,
+        "false_alarms_per_hour_normal": fa_normal / normal_h if normal_h > 0 else None,
+        "event_episodes": len(events),
+        "events": per_event,
+        "n_events": len(per_event),
+        "misses": sum(1 for r in per_event if not r["detected"]),
+        "detection_latency_ms": {
+            "median": float(np.median(lat)) if lat else None,
+            "max": float(np.max(lat)) if lat else None,
+            "mean": float(np.mean(lat)) if lat else None,
+        },
+        "false_alarms_outside_events": fa_events,
+        "hours_outside_events": outside_h,
+        "grace_s": grace_s,
+    }
+
+
+def gain_law_of(episodes: Sequence[ScoredEpisode]) -> tuple[float, float, float]:
+    """(alpha, beta, k_max) of the controller: from the episodes' metadata, else GainLaw's."""
+    from sim_collect.gains import GainLaw
+
+    law = GainLaw()
+    for ep in episodes:
+        gains = ep.metadata.get("gains")
+        if isinstance(gains, dict):
+            rates = gains.get("gain_law", gains)
+            if isinstance(rates, dict) and "alpha" in rates and "beta" in rates:
+                # Rates are fractions of k_max per second; k_max is the scale 1 (full gains).
+                return float(rates["alpha"]), float(rates["beta"]), 1.0
+    return law.alpha, law.beta, 1.0
+
+
+def calibrate_scored(
+    bundle_dir: Path,
+    rate_hz: float,
+    normal: Sequence[ScoredEpisode],
+    events: Sequence[ScoredEpisode],
+    settings: CalibrationSettings,
+) -> Calibration:
+    """Choose the calibration, evaluate it, write calibration.json into the bundle."""
+    if not events:
+        raise CalibrationError("no event episodes to measure detection on")
+    if not any(ep.events for ep in events):
+        raise CalibrationError("the event episodes hold no abnormal events")
+    chosen = choose_calibration(normal, rate_hz, settings)
+    alpha, beta, k_max = gain_law_of(list(events) + list(normal))
+    figures = evaluate(chosen, normal, events, settings.grace_s)
+    cal = Calibration(
+        rule=chosen.rule,
+        threshold=chosen.threshold,
+        stale_periods=chosen.stale_periods,
+        alpha=alpha,
+        beta=beta,
+        k_max=k_max,
+        method={
+            **chosen.method,
+            "normal": [e.name for e in normal],
+            "events": [e.name for e in events],
+        },
+        figures=figures,
+    )
+    cal.save(bundle_dir / CALIBRATION_FILE)
+    register_file(bundle_dir, CALIBRATION_FILE)
+    # bundle.json was just rewritten; make calibration.json the newer file again so make's
+    # file target (calibration.json after bundle.json) does not redo the calibration.
+    os.utime(bundle_dir / CALIBRATION_FILE)
+    load_bundle(bundle_dir)  # re-verify the whole bundle with the new file
+    return cal

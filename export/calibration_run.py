@@ -1,0 +1,170 @@
+"""Calibration from files: episodes in, calibration.json (in the bundle) and plots out.
+
+`calibrate_bundle` reads held-out episodes (MCAP through a dataset recipe at their recorded rate,
+or canonical Parquet), scores them with the bundle's runtime, chooses and evaluates the
+calibration with `export.calibrate`, writes it into the bundle and draws Fig. 6/7-style plots.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from export.bundle import load_bundle
+from export.calibrate import (
+    CalibrationSettings,
+    ScoredEpisode,
+    calibrate_scored,
+    flags_of,
+    score_episode,
+)
+from export.errors import CalibrationError
+from export.runtime import DetectorRuntime
+from export.threshold import Calibration
+from pipeline.episode import EpisodeLog
+
+EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3")
+
+
+def resolve_episodes(spec: str | Path) -> list[Path]:
+    """Episode files of a folder (its *.mcap / *.parquet), a glob, or a single file."""
+    path = Path(spec)
+    if path.is_dir():
+        found = sorted(p for p in path.iterdir() if p.suffix in EPISODE_SUFFIXES)
+    elif path.is_file():
+        found = [path]
+    else:
+        found = sorted(p for p in Path().glob(str(spec)) if p.suffix in EPISODE_SUFFIXES)
+    if not found:
+        raise CalibrationError(f"{spec}: no episode files (*.mcap, *.parquet) found")
+    return found
+
+
+def read_for_runtime(path: Path, recipe: str | Path, rate_hz: float | None) -> EpisodeLog:
+    """An episode at the rate the runtime is fed (its recorded 1 kHz by default)."""
+    from pipeline.ingest import read_episode
+
+    return read_episode(path, recipe, rate_hz=None if path.suffix == ".parquet" else rate_hz)
+
+
+def episode_windows(
+    runtime: DetectorRuntime, episode: EpisodeLog
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(tick times [s] (K,), period-averaged force (K, D), decimated windows' outputs) for plots.
+
+    Windows are those the runtime scores: the last L period averages at every tick.
+    """
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    from export.runtime import decimate
+
+    t0 = int(episode.t_ns[0])
+    stamps, v = decimate(
+        episode.t_ns, episode.stack(list(runtime.bundle.input_names)), runtime.period_ns
+    )
+    _, f = decimate(
+        episode.t_ns, episode.stack(list(runtime.bundle.target_names)), runtime.period_ns
+    )
+    L = runtime.L
+    if stamps.shape[0] < L:
+        empty = np.zeros((0, f.shape[1]))
+        return np.zeros(0), empty, np.zeros((0, 2, f.shape[1]))
+    vw = np.moveaxis(sliding_window_view(v, L, axis=0), -1, 1)
+    fw = np.moveaxis(sliding_window_view(f, L, axis=0), -1, 1)
+    out = runtime.score_windows(vw, fw)
+    pred = np.stack([out["mean"][:, -1, :], out["std"][:, -1, :]], axis=1).astype(np.float64)
+    return (stamps[L - 1 :] - t0) / 1e9, f[L - 1 :], pred
+
+
+def write_plots(
+    runtime: DetectorRuntime,
+    calibration: Calibration,
+    episodes: Sequence[tuple[EpisodeLog, ScoredEpisode]],
+    reports_dir: Path,
+) -> list[Path]:
+    """Fig. 6 (force band) and Fig. 7 (score, A, threshold) for each episode given."""
+    from export.plots import plot_force_band, plot_scores
+
+    paths: list[Path] = []
+    for log, scored in episodes:
+        t_s, force, pred = episode_windows(runtime, log)
+        if t_s.size == 0:
+            continue
+        paths.append(
+            plot_force_band(
+                reports_dir / f"{scored.name}_force.png",
+                t_s,
+                force,
+                pred[:, 0],
+                pred[:, 1],
+                runtime.bundle.target_names,
+                scored.events,
+                f"{scored.name}: force with predicted mean ± 3σ",
+            )
+        )
+        a, _ = flags_of(scored, calibration.rule, calibration.threshold)
+        paths.append(
+            plot_scores(
+                reports_dir / f"{scored.name}_score.png",
+                scored.tick_s,
+                scored.score,
+                a,
+                calibration.rule.score_reference,
+                calibration.threshold,
+                scored.events,
+                f"{scored.name}: score and abnormal score",
+            )
+        )
+    return paths
+
+
+def calibrate_bundle(
+    bundle_dir: Path | str,
+    normal: str | Path,
+    events: str | Path,
+    *,
+    recipe: str | Path,
+    settings: CalibrationSettings | None = None,
+    reports_dir: Path | None = None,
+    rate_hz: float | None = 1000.0,
+    max_plots: int = 5,
+) -> tuple[Calibration, list[Path]]:
+    """Calibrate a bundle on episode files; return the calibration and the plots written.
+
+    Episodes of `normal` without abnormal events are the normal set; episodes of `events` with
+    at least one abnormal event are the event set (the two may name the same folder).
+    """
+    root = Path(bundle_dir)
+    settings = settings or CalibrationSettings()
+    info = load_bundle(root)
+    runtime = DetectorRuntime(
+        root, calibration=Calibration.uncalibrated(info.rate_hz, settings.stale_periods)
+    )
+    normal_paths, event_paths = resolve_episodes(normal), resolve_episodes(events)
+    logs: dict[Path, EpisodeLog] = {}
+    scored: dict[Path, ScoredEpisode] = {}
+    for path in dict.fromkeys([*normal_paths, *event_paths]):
+        logs[path] = read_for_runtime(path, recipe, rate_hz)
+        scored[path] = score_episode(runtime, logs[path], path.stem)
+    normal_set = [scored[p] for p in normal_paths if not scored[p].events]
+    event_set = [scored[p] for p in event_paths if scored[p].events]
+    if not normal_set:
+        raise CalibrationError(
+            f"{normal}: none of the {len(normal_paths)} episodes is free of abnormal events"
+        )
+    cal = calibrate_scored(root, info.rate_hz, normal_set, event_set, settings)
+    plots: list[Path] = []
+    if reports_dir is not None:
+        # One normal episode, then one episode per event kind, then more events.
+        chosen = [p for p in normal_paths if not scored[p].events][:1]
+        with_events = [p for p in event_paths if scored[p].events]
+        kinds: dict[str, Path] = {}
+        for p in with_events:
+            kinds.setdefault(scored[p].events[0][0], p)
+        rest = [p for p in with_events if p not in kinds.values()]
+        chosen += [*kinds.values(), *rest][: max(max_plots - 1, 0)]
+        plots = write_plots(runtime, cal, [(logs[p], scored[p]) for p in chosen], reports_dir)
+    return cal, plots

@@ -1,0 +1,138 @@
+"""Parity of the exported files against PyTorch: scores on batches 1, 2, 8 and decisions.
+
+ONNX Runtime and TorchScript must give the PyTorch score within `atol` (nats) on batches 1, 2
+and 8, and the same above/below-threshold decision on every window of a validation set (at the
+1 % and 50 % quantiles of PyTorch's scores, which put many windows near the threshold) except
+numerical ties: windows whose PyTorch score is within `atol` of the threshold are counted and
+reported, as float rounding alone may put them on either side.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from export.errors import ExportError
+from export.runtime import open_session
+from export.torchscript_export import load_torchscript
+
+BATCHES = (1, 2, 8)
+ATOL = 1e-3
+DECISION_QUANTILES = (0.01, 0.5)
+
+
+def _torch_scores(
+    module: nn.Module | torch.jit.ScriptModule,
+    velocity: NDArray[np.float32],
+    force: NDArray[np.float32],
+    batch: int = 512,
+) -> NDArray[np.float64]:
+    out = []
+    with torch.no_grad():
+        for i in range(0, velocity.shape[0], batch):
+            res = module(
+                torch.from_numpy(np.ascontiguousarray(velocity[i : i + batch])),
+                torch.from_numpy(np.ascontiguousarray(force[i : i + batch])),
+            )
+            out.append(res[0].double().numpy())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _ort_scores(
+    session: Any, velocity: NDArray[np.float32], force: NDArray[np.float32], batch: int = 512
+) -> NDArray[np.float64]:
+    out = []
+    for i in range(0, velocity.shape[0], batch):
+        res = session.run(
+            ["score"],
+            {
+                "velocity": np.ascontiguousarray(velocity[i : i + batch]),
+                "force": np.ascontiguousarray(force[i : i + batch]),
+            },
+        )
+        out.append(np.asarray(res[0], dtype=np.float64))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+Scorer = Callable[[NDArray[np.float32], NDArray[np.float32]], NDArray[np.float64]]
+
+
+def scorers_of(onnx_paths: Sequence[Path], torchscript_path: Path) -> dict[str, Scorer]:
+    """Score functions (W, L, C), (W, L, D) -> (W,) of each exported file, keyed by file name."""
+    out: dict[str, Scorer] = {}
+    for path in onnx_paths:
+        out[path.name] = functools.partial(_ort_scores, open_session(path))
+    script = load_torchscript(torchscript_path)
+    out[torchscript_path.name] = functools.partial(_torch_scores, script)
+    return out
+
+
+def check_parity(
+    scorer: nn.Module,
+    onnx_paths: Sequence[Path],
+    torchscript_path: Path,
+    velocity: NDArray[np.float32],
+    force: NDArray[np.float32],
+    *,
+    atol: float = ATOL,
+) -> dict[str, Any]:
+    """Compare each exported file with `scorer` on windows velocity (W, L, C), force (W, L, D).
+
+    Needs W >= 8. Returns the figures for bundle.json; raises ExportError on any violation.
+    """
+    velocity = np.ascontiguousarray(velocity, dtype=np.float32)
+    force = np.ascontiguousarray(force, dtype=np.float32)
+    if velocity.shape[0] < max(BATCHES):
+        raise ExportError(f"parity needs at least {max(BATCHES)} windows, got {velocity.shape[0]}")
+    scorer.eval()
+    ref_all = _torch_scores(scorer, velocity, force)
+    report: dict[str, Any] = {
+        "atol": atol,
+        "validation_windows": int(ref_all.shape[0]),
+        "files": {},
+    }
+    for name, fn in scorers_of(onnx_paths, torchscript_path).items():
+        entry: dict[str, Any] = {"batches": {}}
+        for b in BATCHES:
+            got = fn(velocity[:b], force[:b])
+            if got.shape != (b,):
+                raise ExportError(f"{name}: batch {b} gave a score of shape {got.shape}")
+            diff = float(np.abs(got - ref_all[:b]).max())
+            entry["batches"][str(b)] = {"max_abs_diff": diff}
+            if not diff <= atol:
+                raise ExportError(
+                    f"{name}: score parity failed on batch {b} ({diff:.3g} nats > atol {atol})"
+                )
+        got_all = fn(velocity, force)
+        entry["validation_max_abs_diff"] = float(np.abs(got_all - ref_all).max())
+        entry["decisions"] = []
+        for q in DECISION_QUANTILES:
+            thr = float(np.quantile(ref_all, q))
+            # Windows within atol of the threshold are numerical ties: their decision may
+            # flip with float rounding, so they are counted, not required to agree.
+            clear = np.abs(ref_all - thr) > atol
+            flips = (got_all < thr) != (ref_all < thr)
+            mismatches = int(np.sum(flips & clear))
+            entry["decisions"].append(
+                {
+                    "quantile": q,
+                    "threshold": thr,
+                    "mismatches": mismatches,
+                    "ties_within_atol": int(np.sum(~clear)),
+                    "tie_flips": int(np.sum(flips & ~clear)),
+                }
+            )
+            if mismatches:
+                raise ExportError(
+                    f"{name}: decisions at threshold {thr:.3f} differ from "
+                    f"PyTorch on {mismatches} of {ref_all.shape[0]} windows"
+                )
+        report["files"][name] = entry
+    return report

@@ -1,0 +1,162 @@
+"""Calibration and demo figures (matplotlib, Agg backend, PNG files written atomically).
+
+- `plot_force_band`: force channels with the predicted mean and a 3-sigma band (paper Fig. 6).
+- `plot_scores`: score with its reference, abnormal score A with the threshold (paper Fig. 7).
+- `plot_closed_loop`: force, score, A, controller mode and stiffness scale of a demo episode.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from export.bundle import atomic_write_bytes
+
+Spans = Sequence[tuple[str, float, float]]
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _shade(ax: Any, events: Spans) -> None:
+    for i, (kind, start, end) in enumerate(events):
+        ax.axvspan(start, end, color="tab:red", alpha=0.15, label=kind if i == 0 else None)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    _pyplot().close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def plot_force_band(
+    path: Path,
+    t_s: NDArray[np.float64],
+    force: NDArray[Any],
+    mean: NDArray[Any],
+    std: NDArray[Any],
+    names: Sequence[str],
+    events: Spans,
+    title: str,
+) -> Path:
+    """Force (K, D) [N] with predicted mean (K, D) and mean +- 3 std at tick times t_s (K,)."""
+    plt = _pyplot()
+    d = force.shape[1]
+    fig, axes = plt.subplots(d, 1, figsize=(10, 2.2 * d), sharex=True, squeeze=False)
+    for j in range(d):
+        ax = axes[j, 0]
+        ax.fill_between(
+            t_s,
+            mean[:, j] - 3 * std[:, j],
+            mean[:, j] + 3 * std[:, j],
+            color="tab:blue",
+            alpha=0.25,
+            label="predicted mean ± 3σ",
+        )
+        ax.plot(t_s, mean[:, j], color="tab:blue", lw=1.0, label="predicted mean")
+        ax.plot(t_s, force[:, j], color="black", lw=0.8, label="measured")
+        _shade(ax, events)
+        ax.set_ylabel(f"{names[j]} [N]")
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    axes[0, 0].set_title(title)
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_scores(
+    path: Path,
+    t_s: NDArray[np.float64],
+    score: NDArray[np.float64],
+    abnormal: NDArray[np.float64],
+    reference: float,
+    threshold: float,
+    events: Spans,
+    title: str,
+) -> Path:
+    """Score (K,) with the reference, abnormal score A (K,) with the threshold."""
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    finite = score[np.isfinite(score)]
+    ax1.plot(t_s, score, color="black", lw=0.8, label="score log p [nat] (clipped below)")
+    ax1.axhline(reference, color="tab:orange", ls="--", label="score reference")
+    if finite.size:
+        # Events drop the score by orders of magnitude; keep the normal range readable.
+        top = float(np.max(finite))
+        spread = max(top - reference, 1.0)
+        low = min(reference, max(float(np.min(finite)), reference - 3.0 * spread))
+        ax1.set_ylim(low - 0.05 * spread - 1.0, top + 0.05 * spread + 1.0)
+    ax1.set_ylabel("score [nat]")
+    _shade(ax1, events)
+    ax1.legend(loc="lower left", fontsize=7)
+    ax1.set_title(title)
+    ax2.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="abnormal score A [nat·s]")
+    ax2.axhline(threshold, color="tab:red", ls="--", label="threshold")
+    ax2.set_ylabel("A [nat·s]")
+    ax2.set_xlabel("time [s]")
+    _shade(ax2, events)
+    ax2.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_closed_loop(
+    path: Path,
+    t_s: NDArray[np.float64],
+    force: NDArray[Any],
+    target_z: NDArray[Any],
+    score_t_s: NDArray[np.float64],
+    score: NDArray[np.float64],
+    abnormal: NDArray[Any],
+    threshold: float,
+    mode: NDArray[Any],
+    stiffness: NDArray[Any],
+    events: Spans,
+    title: str,
+) -> Path:
+    """Force (N, 3) and target, score (K,), A (N,), mode (N,) and stiffness scale (N,)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(10, 8), sharex=True)
+    ax = axes[0]
+    for j, name in enumerate(("force.x", "force.y", "force.z")):
+        ax.plot(t_s, force[:, j], lw=0.7, label=name)
+    ax.plot(t_s, target_z, color="black", ls="--", lw=0.8, label="target_force.z")
+    ax.set_ylabel("force [N]")
+    ax.legend(loc="upper right", fontsize=7, ncol=4)
+    ax.set_title(title)
+    ax = axes[1]
+    ax.plot(score_t_s, score, color="black", lw=0.8)
+    ax.set_ylabel("score [nat]")
+    finite = score[np.isfinite(score)]
+    if finite.size:
+        top = float(finite.max())
+        med = float(np.median(finite))
+        ax.set_ylim(max(float(finite.min()), med - 4.0 * max(top - med, 1.0)) - 1.0, top + 1.0)
+    ax = axes[2]
+    ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="A")
+    ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
+    ax.set_ylabel("A [nat·s]")
+    ax.legend(loc="upper right", fontsize=7)
+    ax = axes[3]
+    ax.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
+    ax.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
+    ax.set_ylabel("scale")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="lower left", fontsize=7)
+    for a in axes:
+        _shade(a, events)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -1,0 +1,76 @@
+"""The short summary `make all` ends with: calibration figures, demo outcomes, plot paths.
+
+Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json and
+the demo's summary.json (no torch, no simulation).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _fmt(value: Any, spec: str = ".0f", unit: str = "") -> str:
+    return "n/a" if value is None else f"{value:{spec}}{unit}"
+
+
+def summary_lines(bundle: Path, demo_dir: Path) -> list[str]:
+    """Lines of the end-of-pipeline summary."""
+    manifest = json.loads((bundle / "bundle.json").read_text())
+    cal = json.loads((bundle / "calibration.json").read_text())
+    fig, meth = cal.get("figures") or {}, cal.get("method") or {}
+    if "n_events" not in fig or "n_normal_episodes" not in meth:
+        return [
+            f"bundle {bundle}: calibration.json holds no calibration figures "
+            "(not written by `forcewatch calibrate`)"
+        ]
+    lat = fig["detection_latency_ms"]
+    lines = [
+        f"bundle {bundle}: {len(manifest['members'])} member(s), L={manifest['L']}, "
+        f"{manifest['rate_hz']:g} Hz, exporter {manifest['export']['exporter']} "
+        f"(opset {manifest['export']['opset']})",
+        f"calibration: reference {cal['score_reference']:.2f} nat, threshold "
+        f"{cal['threshold']:.3f} nat*s from {meth['n_normal_episodes']} normal episodes "
+        f"(alpha per episode guaranteed {meth['alpha_guaranteed']:.3f})",
+        f"held-out: {fig['n_events']} events, {fig['misses']} missed, detection latency "
+        f"median {_fmt(lat['median'], unit=' ms')}, max {_fmt(lat['max'], unit=' ms')}; "
+        f"false alarms {fig['false_alarms_normal']} in {fig['normal_hours'] * 60:.1f} min "
+        f"of normal episodes ({_fmt(fig['false_alarms_per_hour_normal'], '.1f')}/h)",
+    ]
+    demo_file = demo_dir / "summary.json"
+    if demo_file.is_file():
+        demo = json.loads(demo_file.read_text())
+        for ep in demo["episodes"]:
+            if "error" in ep:
+                lines.append(f"demo {ep['episode']}: simulation failed ({ep['error']})")
+                continue
+            lines.append(
+                f"demo {ep['episode']}: ADAPTIVE after onset {'yes' if ep['detected'] else 'no'}"
+                f" (latency {_fmt(ep['latency_ms'], unit=' ms')}), false alarms "
+                f"{ep['false_alarms']}, min stiffness {ep['min_stiffness_scale']:.2f}, final "
+                f"mode {ep['final_mode']}"
+            )
+    plots = (
+        sorted(Path("build/reports/calibration").glob("*.png"))
+        if Path("build/reports/calibration").is_dir()
+        else []
+    )
+    plots += sorted(demo_dir.glob("*.png"))
+    lines += [f"plot {p}" for p in plots]
+    return lines
+
+
+def main(argv: list[str]) -> int:
+    """Print the summary of bundle argv[0] and demo folder argv[1]."""
+    if len(argv) != 2:
+        print("usage: python -m export.report BUNDLE DEMO_DIR", file=sys.stderr)
+        return 2
+    for line in summary_lines(Path(argv[0]), Path(argv[1])):
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

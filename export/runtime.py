@@ -1,0 +1,241 @@
+"""The detector runtime: ONNX Runtime and numpy only (never torch), fed 1 kHz controller samples.
+
+`DetectorRuntime(bundle_dir)` implements `sim_collect.detection.Detector`. It verifies every
+bundle file's sha256, opens the bundle's score graph (detector_score.onnx: detector.onnx cut to
+`score` and `member_scores`) with one intra-op and one inter-op thread, sequential execution and
+no spinning, and warms the session up. Samples are averaged over each dataset period centred on
+the grid k * P (a simple anti-alias filter before decimation, aligned with the pipeline's
+zero-phase resampling); when a period is complete (the first sample of the next one arrives) its
+average enters the last-L history, the window is scored once and the abnormal score advances by
+the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+from numpy.typing import NDArray
+
+from export.bundle import BundleInfo, load_bundle
+from export.errors import BundleError
+from export.threshold import AbnormalIntegrator, Calibration
+from sim_collect.detection import Detection
+
+WARMUP_RUNS = 3
+
+
+def session_options() -> ort.SessionOptions:
+    """Low-latency options: 1 intra/inter-op thread, sequential, no spinning, full optimisation."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return opts
+
+
+def open_session(path: Path) -> ort.InferenceSession:
+    """InferenceSession on the CPU provider; BundleError naming the file when it cannot load."""
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=session_options(), providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # ORT raises its own Fail/InvalidGraph/... types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise BundleError(f"{path}: ONNX Runtime cannot load the detector ({first})") from exc
+
+
+def decimate(
+    t_ns: NDArray[np.int64], samples: NDArray[np.float64], period_ns: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Average samples (N, C) over dataset periods; return (grid stamps (K,), means (K, C)).
+
+    The batch twin of the runtime's streaming filter: bin k holds the samples in
+    [k*P - P/2, k*P + P/2) and stands for grid time k*P, like the pipeline's zero-phase
+    resampling onto k * period. Empty bins are skipped, and the last (possibly incomplete) bin
+    is dropped as the runtime only scores a period once the next one has started.
+    """
+    bins = (t_ns + period_ns // 2) // period_ns
+    edges = np.flatnonzero(np.diff(bins)) + 1
+    starts = np.concatenate([[0], edges])
+    sums = np.add.reduceat(samples, starts, axis=0)
+    counts = np.diff(np.concatenate([starts, [bins.shape[0]]]))
+    means = sums / counts[:, None]
+    stamps = bins[starts] * period_ns
+    return stamps[:-1].astype(np.int64), means[:-1]
+
+
+class DetectorRuntime:
+    """Streaming detector over an exported bundle (see the module docstring).
+
+    calibration: overrides the bundle's calibration.json; when None the bundle must be
+    calibrated unless `require_calibration` is False (then A stays 0 and only the score and the
+    fail-safe flags are meaningful, which is what `calibrate` needs).
+    """
+
+    def __init__(
+        self,
+        bundle_dir: Path | str,
+        *,
+        calibration: Calibration | None = None,
+        require_calibration: bool = True,
+    ) -> None:
+        self.bundle: BundleInfo = load_bundle(bundle_dir)
+        if calibration is None:
+            if self.bundle.is_calibrated:
+                calibration = Calibration.load(self.bundle.calibration_path)
+            elif require_calibration:
+                raise BundleError(
+                    f"{self.bundle.root}: bundle is not calibrated "
+                    "(run `forcewatch calibrate` first)"
+                )
+            else:
+                calibration = Calibration.uncalibrated(self.bundle.rate_hz)
+        self.calibration = calibration
+        self.L = self.bundle.L
+        self.n_inputs = len(self.bundle.input_names)
+        self.n_targets = len(self.bundle.target_names)
+        self.period_ns = round(1e9 / self.bundle.rate_hz)
+        self._half_ns = self.period_ns // 2
+        self.session = open_session(self.bundle.runtime_onnx_path)
+        self._full_session: ort.InferenceSession | None = None
+        self._integrator = AbnormalIntegrator(calibration.rule)
+        self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
+        self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
+        self._feed = {"velocity": self._vel, "force": self._force}
+        self._warm_up()
+        self.reset()
+
+    def _warm_up(self) -> None:
+        for _ in range(WARMUP_RUNS):
+            try:
+                self.session.run(["score"], self._feed)
+            except Exception:  # a graph that fails at run time is caught on every tick too
+                break
+
+    def reset(self) -> None:
+        """Forget the history and set A to 0 (start of an episode)."""
+        self._integrator.reset()
+        self._bin: int | None = None
+        self._v_sum = np.zeros(self.n_inputs, dtype=np.float64)
+        self._f_sum = np.zeros(self.n_targets, dtype=np.float64)
+        self._count = 0
+        self._filled = 0
+        self._last_t_ns: int | None = None
+        self._refill_abnormal = False
+        self.ticks = 0
+        self.faults = 0
+        self.last_fault = ""
+        self.last_tick_ns: int | None = None  # stamp of the sample whose arrival scored
+        self.last_window_ns: int | None = None  # grid time of the window's last period
+        self._last = Detection(score=math.nan, abnormal_score=0.0, abnormal=False)
+
+    def _fault(self, reason: str) -> Detection:
+        self.faults += 1
+        self.last_fault = reason
+        return Detection(score=math.nan, abnormal_score=self._integrator.value, abnormal=True)
+
+    def update(
+        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+    ) -> Detection:
+        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame."""
+        v = np.asarray(velocity_tool, dtype=np.float64).reshape(-1)
+        f = np.asarray(force_tool, dtype=np.float64).reshape(-1)
+        if v.shape[0] != self.n_inputs or f.shape[0] != self.n_targets:
+            return self._fault(
+                f"sample shape ({v.shape[0]}, {f.shape[0]}) is not "
+                f"({self.n_inputs}, {self.n_targets})"
+            )
+        if not (np.isfinite(v).all() and np.isfinite(f).all()):
+            return self._fault("non-finite input sample")
+        t = int(t_ns)
+        if self._last_t_ns is not None:
+            if t <= self._last_t_ns:
+                return self._fault(f"non-increasing stamp {t} ns after {self._last_t_ns} ns")
+            if t - self._last_t_ns > self.calibration.stale_periods * self.period_ns:
+                # Stale data: the window would join samples across a gap, so start afresh and
+                # stay abnormal until L new periods have refilled it.
+                self._filled = 0
+                self._bin = None
+                self._count = 0
+                self._v_sum[:] = 0.0
+                self._f_sum[:] = 0.0
+                self._refill_abnormal = True
+                self.faults += 1
+                self.last_fault = f"no sample for {(t - self._last_t_ns) / 1e6:.1f} ms"
+        self._last_t_ns = t
+        b = (t + self._half_ns) // self.period_ns
+        if self._bin is not None and b != self._bin:
+            self._push(
+                self._v_sum / self._count,
+                self._f_sum / self._count,
+                self._bin * self.period_ns,
+                t,
+            )
+            self._count = 0
+            self._v_sum[:] = 0.0
+            self._f_sum[:] = 0.0
+        self._bin = b
+        self._v_sum += v
+        self._f_sum += f
+        self._count += 1
+        if self._refill_abnormal:
+            return Detection(math.nan, self._integrator.value, True)
+        return self._last
+
+    def _push(
+        self, v_mean: NDArray[np.float64], f_mean: NDArray[np.float64], grid_ns: int, now_ns: int
+    ) -> None:
+        """Append one period's averages (grid time grid_ns) and score the window when full."""
+        self._vel[0, :-1] = self._vel[0, 1:]
+        self._force[0, :-1] = self._force[0, 1:]
+        self._vel[0, -1] = v_mean
+        self._force[0, -1] = f_mean
+        self._filled = min(self._filled + 1, self.L)
+        if self._filled < self.L:
+            return
+        self._refill_abnormal = False
+        self.ticks += 1
+        self.last_tick_ns = now_ns
+        self.last_window_ns = grid_ns
+        try:
+            score = float(self.session.run(["score"], self._feed)[0][0])
+        except Exception as exc:  # any runtime failure is abnormal, never a crash
+            self._last = self._fault(f"ONNX Runtime error: {str(exc).strip()[:200]}")
+            return
+        if not math.isfinite(score):
+            self._last = self._fault("non-finite score")
+            return
+        a = self._integrator.step(score)
+        self._last = Detection(
+            score=score, abnormal_score=a, abnormal=a >= self.calibration.threshold
+        )
+
+    def score_windows(
+        self, velocity: NDArray[Any], force: NDArray[Any], batch: int = 512
+    ) -> dict[str, NDArray[np.float32]]:
+        """All outputs for windows velocity (W, L, 6), force (W, L, D) in raw units, batched."""
+        if self._full_session is None:
+            self._full_session = open_session(self.bundle.onnx_path)
+        session = self._full_session
+        names = [o.name for o in session.get_outputs()]
+        outs: dict[str, list[NDArray[np.float32]]] = {n: [] for n in names}
+        if velocity.shape[0] == 0:
+            return {n: np.zeros((0,), np.float32) for n in names}
+        for i in range(0, velocity.shape[0], batch):
+            res = session.run(
+                names,
+                {
+                    "velocity": np.ascontiguousarray(velocity[i : i + batch], dtype=np.float32),
+                    "force": np.ascontiguousarray(force[i : i + batch], dtype=np.float32),
+                },
+            )
+            for n, r in zip(names, res, strict=True):
+                outs[n].append(np.asarray(r))
+        return {n: np.concatenate(v) for n, v in outs.items()}

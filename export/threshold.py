@@ -1,0 +1,172 @@
+"""The abnormal score and its threshold: the integration rule and calibration.json.
+
+Integration rule (one step per model tick, dt = 1 / dataset rate [s]; scores in nats)::
+
+    A_0 = 0
+    A_k = min(A_cap, max(0, A_{k-1} + (score_reference - score_k) * dt))
+    abnormal_k = A_k >= threshold
+
+A grows while the window's log-likelihood is below the reference and climbs back down at the
+rate of the surplus when scores are normal again; the cap bounds how long recovery takes after a
+long event. A is in nat*s. The robot of the paper thresholds an integral of the same kind.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from export.bundle import atomic_write_json, read_json
+from export.errors import CalibrationError
+
+CALIBRATION_FORMAT_VERSION = 1
+RULE_TEXT = (
+    "A_k = min(A_cap, max(0, A_{k-1} + (score_reference - score_k) * dt)); "
+    "abnormal when A_k >= threshold; A_0 = 0; dt = 1 / rate_hz"
+)
+FAILSAFE_TEXT = (
+    "non-finite input, a non-finite score, an ONNX Runtime error, or no sample for "
+    "more than stale_periods dataset periods (then until L fresh periods refill the "
+    "window) count as abnormal"
+)
+
+
+@dataclass(frozen=True)
+class IntegrationRule:
+    """Parameters of the abnormal-score integral: reference [nat], dt [s], cap [nat*s]."""
+
+    score_reference: float
+    dt_s: float
+    cap: float
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form with the formula spelled out."""
+        return {
+            "formula": RULE_TEXT,
+            "score_reference": self.score_reference,
+            "dt_s": self.dt_s,
+            "cap": self.cap,
+            "units": "nat*s",
+            "failsafe": FAILSAFE_TEXT,
+        }
+
+
+class AbnormalIntegrator:
+    """Streaming form of the integration rule: `step(score) -> A`."""
+
+    def __init__(self, rule: IntegrationRule) -> None:
+        self.rule = rule
+        self.value = 0.0
+
+    def reset(self) -> None:
+        """A back to 0 (start of an episode)."""
+        self.value = 0.0
+
+    def step(self, score: float) -> float:
+        """Advance A by one tick with a finite score [nat]; return the new A [nat*s]."""
+        r = self.rule
+        self.value = min(r.cap, max(0.0, self.value + (r.score_reference - score) * r.dt_s))
+        return self.value
+
+
+def integrate(scores: NDArray[np.float64], rule: IntegrationRule) -> NDArray[np.float64]:
+    """A (K,) for a tick-rate score stream (K,); non-finite scores leave A unchanged."""
+    out = np.empty(scores.shape[0], dtype=np.float64)
+    a, ref, dt, cap = 0.0, rule.score_reference, rule.dt_s, rule.cap
+    for k, s in enumerate(scores.tolist()):
+        if math.isfinite(s):
+            a = min(cap, max(0.0, a + (ref - s) * dt))
+        out[k] = a
+    return out
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """calibration.json: the rule, the threshold, controller laws (alpha, beta, k_max), figures."""
+
+    rule: IntegrationRule
+    threshold: float
+    stale_periods: int = 5
+    alpha: float | None = None
+    beta: float | None = None
+    k_max: float | None = None
+    method: dict[str, Any] = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict)
+
+    @staticmethod
+    def uncalibrated(rate_hz: float, stale_periods: int = 5) -> Calibration:
+        """A calibration that never flags on scores (A stays 0); used while calibrating."""
+        return Calibration(
+            IntegrationRule(-math.inf, 1.0 / rate_hz, math.inf), math.inf, stale_periods
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The calibration.json object."""
+        return {
+            "format_version": CALIBRATION_FORMAT_VERSION,
+            "score_reference": self.rule.score_reference,
+            "threshold": self.threshold,
+            "integration_rule": self.rule.to_json(),
+            "stale_periods": self.stale_periods,
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "k_max": self.k_max,
+            "method": self.method,
+            "figures": self.figures,
+        }
+
+    @staticmethod
+    def from_json(data: Mapping[str, Any], source: str) -> Calibration:
+        """Parse calibration.json; CalibrationError naming `source` and the bad field."""
+        try:
+            version = int(data["format_version"])
+            if version > CALIBRATION_FORMAT_VERSION:
+                raise CalibrationError(f"{source}: format_version {version} is not supported")
+            rule = data["integration_rule"]
+            cal = Calibration(
+                rule=IntegrationRule(
+                    float(data["score_reference"]), float(rule["dt_s"]), float(rule["cap"])
+                ),
+                threshold=float(data["threshold"]),
+                stale_periods=int(data.get("stale_periods", 5)),
+                alpha=_opt_float(data.get("alpha")),
+                beta=_opt_float(data.get("beta")),
+                k_max=_opt_float(data.get("k_max")),
+                method=dict(data.get("method", {})),
+                figures=dict(data.get("figures", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(
+                f"{source}: malformed calibration (bad or missing {exc})"
+            ) from exc
+        if not (math.isfinite(cal.threshold) and cal.threshold > 0):
+            raise CalibrationError(
+                f"{source}: threshold must be a positive number, got {cal.threshold}"
+            )
+        if not (cal.rule.dt_s > 0 and cal.rule.cap >= cal.threshold):
+            raise CalibrationError(
+                f"{source}: integration_rule needs dt_s > 0 and cap >= threshold"
+            )
+        return cal
+
+    def save(self, path: Path) -> None:
+        """Write calibration.json atomically."""
+        atomic_write_json(path, self.to_json())
+
+    @staticmethod
+    def load(path: Path) -> Calibration:
+        """Read calibration.json."""
+        return Calibration.from_json(read_json(path, "calibration"), str(path))
+
+
+def _opt_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+__all__ = ["AbnormalIntegrator", "Calibration", "IntegrationRule", "integrate"]

@@ -1,0 +1,94 @@
+"""`forcewatch calibrate`: choose the score reference and threshold of a bundle on held-out data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from forcewatch.commands._common import user_errors
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def calibrate(
+    bundle: Annotated[Path, typer.Argument(help="Bundle folder written by `forcewatch export`.")],
+    normal: Annotated[
+        str,
+        typer.Option(
+            help="Folder or glob of held-out episodes; those without abnormal "
+            "events set the false-alarm rate."
+        ),
+    ],
+    events: Annotated[
+        str, typer.Option(help="Folder or glob of episodes with labelled abnormal events.")
+    ],
+    target_far: Annotated[
+        float, typer.Option(help="Target false alarms per hour of normal work.")
+    ] = 1.0,
+    margin: Annotated[
+        float, typer.Option(help="Relative margin on the conformal quantile.")
+    ] = 0.25,
+    reference_quantile: Annotated[
+        float, typer.Option(help="Quantile of normal scores used as the score reference.")
+    ] = 0.01,
+    recipe: Annotated[
+        Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
+    ] = REPO / "datasets" / "sim.yaml",
+    rate_hz: Annotated[
+        float, typer.Option(help="Rate at which episodes are fed to the runtime [Hz].")
+    ] = 1000.0,
+    reports: Annotated[Path, typer.Option(help="Folder for the calibration plots.")] = Path(
+        "build/reports/calibration"
+    ),
+) -> None:
+    """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
+    with user_errors():
+        from export.calibrate import CalibrationSettings
+        from export.calibration_run import calibrate_bundle
+
+        settings = CalibrationSettings(
+            target_far_per_hour=target_far, margin=margin, reference_quantile=reference_quantile
+        )
+        cal, plots = calibrate_bundle(
+            bundle,
+            normal,
+            events,
+            recipe=recipe,
+            settings=settings,
+            reports_dir=reports,
+            rate_hz=rate_hz,
+        )
+        fig, meth = cal.figures, cal.method
+        lat = fig["detection_latency_ms"]
+        typer.echo(
+            f"score reference {cal.rule.score_reference:.2f} nat, threshold "
+            f"{cal.threshold:.3f} nat*s (cap {cal.rule.cap:.3f}); "
+            f"{meth['n_normal_episodes']} normal episodes, alpha per episode "
+            f"{meth['alpha_episode_target']:.4f} "
+            f"(guaranteed {meth['alpha_guaranteed']:.4f})"
+        )
+        far = fig["false_alarms_per_hour_normal"]
+        typer.echo(
+            f"false alarms: {fig['false_alarms_normal']} in {fig['normal_hours'] * 3600:.0f} "
+            f"s of normal episodes ({far:.1f}/h), {fig['false_alarms_outside_events']} "
+            f"outside events in event episodes"
+        )
+        med = "n/a" if lat["median"] is None else f"{lat['median']:.0f}"
+        mx = "n/a" if lat["max"] is None else f"{lat['max']:.0f}"
+        typer.echo(
+            f"events: {fig['n_events']}, misses {fig['misses']}, detection latency "
+            f"median {med} ms, max {mx} ms"
+        )
+        for ev in fig["events"]:
+            got = "missed" if ev["latency_ms"] is None else f"{ev['latency_ms']:.0f} ms"
+            typer.echo(f"  {ev['episode']}: {ev['kind']} at {ev['onset_s']:.2f} s -> {got}")
+        typer.echo(f"wrote {Path(bundle) / 'calibration.json'}")
+        for p in plots:
+            typer.echo(f"plot {p}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `calibrate` verb."""
+    app.command("calibrate")(calibrate)

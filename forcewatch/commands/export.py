@@ -1,0 +1,48 @@
+"""`forcewatch export`: mixture.json -> detector bundle (ONNX, TorchScript, bundle.json)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from forcewatch.commands._common import user_errors
+
+
+def export(
+    mixture: Annotated[Path, typer.Argument(help="mixture.json written by `forcewatch train`.")],
+    out: Annotated[Path, typer.Option(help="Bundle folder to write (replaced as a whole).")],
+    data: Annotated[
+        Path | None,
+        typer.Option(help="Window dataset for the parity check (default: the first member's)."),
+    ] = None,
+) -> None:
+    """Export the mixture as one ONNX graph plus TorchScript, check parity, write bundle.json."""
+    with user_errors():
+        import torch
+
+        from export.build import export_bundle
+
+        torch.set_num_threads(1)
+        manifest = export_bundle(mixture, out, data_dir=data)
+        facts = manifest["export"]
+        parity = manifest["parity"]
+        typer.echo(
+            f"exporter: {facts['exporter']} (opset {facts['opset']}, "
+            f"{facts['gru_nodes']} GRU nodes with linear_before_reset=1)"
+        )
+        for name, entry in parity["files"].items():
+            worst = max(b["max_abs_diff"] for b in entry["batches"].values())
+            typer.echo(
+                f"parity {name}: max |score diff| {worst:.2e} nat on batches 1/2/8, "
+                f"{entry['validation_max_abs_diff']:.2e} on "
+                f"{parity['validation_windows']} validation windows, "
+                f"decision mismatches {sum(d['mismatches'] for d in entry['decisions'])}"
+            )
+        typer.echo(f"wrote {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `export` verb."""
+    app.command("export")(export)
