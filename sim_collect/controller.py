@@ -1,0 +1,402 @@
+"""The reference adaptive force-impedance controller (DESIGN.md "Control"), run at 1 kHz.
+
+Each step, with sigma the gain scale of `sim_collect.gains`:
+- F/T: sensor wrench minus the tool's weight (gravity compensation), first-order low-pass.
+  `force_tool` is the force the tool exerts on the surface in the tool frame, so pressing along
+  the tool axis gives force_tool[2] > 0 (the sign of `target_force.z`).
+- V_f: PID on the normal force error (target - force_tool[2]) along the tool axis, plus a
+  feed-forward of the target's rate through the nominal contact compliance; integrated into an
+  offset of the reference along the tool axis (bounded).
+- V_r: PID on the angle between the tool axis and the contact normal estimated from the measured
+  force with its friction part removed; the friction coefficient comes from an online recursive
+  least-squares fit of tangential against normal force.
+- V_t (optional, zero gains by default): PID turning the tool to null the contact torque.
+- Impedance: F_m = K_c (x_d - x) + D_c (v_d - v), in world coordinates at the tool point, with
+  x_d = VMP position + force offset, v_d = V_VMP + V_f and R_d integrated from V_r + V_t. The
+  inertia term M_c (a_d - a) of DESIGN.md is left out (M_c = 0): it needs a measured
+  acceleration, and the wiping accelerations are small.
+- tau = J^T F_m + qfrc_bias + (I - J^T (J J^T + lambda I)^-1 J) tau_posture; motor limits clip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_collect.gains import GainLaw
+from sim_collect.scene import N_JOINTS, SPONGE_STIFFNESS, TIMESTEP
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains at k_max (SI units) and filter constants of the reference controller."""
+
+    kc_trans: float = 2500.0  # N/m
+    kc_rot: float = 100.0  # N*m/rad
+    dc_trans: float = 150.0  # N*s/m
+    dc_rot: float = 4.0  # N*m*s/rad
+    force_kp: float = 0.03  # (m/s)/N
+    force_ki: float = 0.08  # (m/s)/(N*s)
+    force_kd: float = 0.0  # (m/s)/(N/s)
+    force_feedforward: bool = True
+    max_force_velocity: float = 0.15  # m/s
+    max_force_offset: float = 0.06  # m
+    rot_kp: float = 1.0  # (rad/s)/rad
+    rot_ki: float = 0.0  # (rad/s)/(rad*s)
+    rot_kd: float = 0.0
+    max_rot_velocity: float = 0.8  # rad/s
+    rot_deadband_deg: float = 3.0  # no V_r below this angle between tool axis and normal
+    max_tilt_deg: float = 25.0  # bound of the orientation reference around the start axis
+    torque_kp: float = 0.0  # (rad/s)/(N*m), optional V_t
+    torque_ki: float = 0.0
+    contact_threshold: float = 2.0  # N: V_r and the friction fit run above this normal force
+    min_slide_speed: float = 0.05  # m/s: the normal estimate updates only while sliding
+    normal_filter_tau: float = 0.15  # s, low-pass of the estimated contact normal
+    force_int_limit: float = 2.0  # N*s, anti-windup of the force integrator
+    force_hold_distance: float = 0.03  # m: no deeper pressing while this far off the path
+    ft_filter_tau: float = 0.008  # s, first-order F/T low-pass (20 Hz)
+    null_kp: float = 8.0  # N*m/rad
+    null_kd: float = 1.0  # N*m*s/rad
+    damping_lambda: float = 1e-3
+    friction_forgetting: float = 0.999
+    friction_init: float = 0.3
+    gain_law: GainLaw = field(default_factory=GainLaw)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain dict (metadata "gains")."""
+        return asdict(self)
+
+
+class ReferenceController:
+    """Computes and applies the joint torques of one control step on (model, data).
+
+    `step()` must be called between `mujoco.mj_step1` and `mujoco.mj_step2`, so that the
+    kinematics match the state the torques act on. After a step, `force_tool` (3,),
+    `torque_tool` (3,) [N, N*m] hold the filtered wrench, `velocity_tool` (6,) the tool twist
+    [m/s, rad/s] in the tool frame, `sample` the step's log row (wrench, twist, tool position
+    and rotation matrix as 24 floats) and `mu` the fitted friction coefficient.
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, data: mujoco.MjData, config: ControllerConfig | None = None
+    ) -> None:
+        self.config = config if config is not None else ControllerConfig()
+        self.m, self.d = model, data
+        cfg = self.config
+        self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tool")
+        ft_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ft")
+        ft_body = int(model.site_bodyid[ft_site])
+        self._x = data.site_xpos[self.site_id]
+        self._xmat = data.site_xmat[self.site_id]
+        self._qpos = data.qpos[:N_JOINTS]
+        self._qvel = data.qvel[:N_JOINTS]
+        self._qvel_all = data.qvel
+        self._bias = data.qfrc_bias[:N_JOINTS]
+        self._ctrl = data.ctrl[:N_JOINTS]
+        self._ft = data.sensordata[0:6]
+        self._jac = np.zeros((6, model.nv))
+        self._jacp = self._jac[:3]
+        self._jacr = self._jac[3:]
+        self._J = self._jac[:, :N_JOINTS]
+        # Tool load below the sensor: its mass and centre of mass along the tool axis.
+        mujoco.mj_forward(model, data)
+        self._tool_mass = float(model.body_subtreemass[ft_body])
+        com = data.subtree_com[ft_body] - data.site_xpos[ft_site]
+        self._tool_com_z = float(data.site_xmat[ft_site].reshape(3, 3)[:, 2] @ com)
+        self._ft_to_tool = float(model.site_pos[self.site_id][2] - model.site_pos[ft_site][2])
+        self._weight_z = float(model.opt.gravity[2]) * self._tool_mass
+        k_series = 1.0 / (1.0 / cfg.kc_trans + 1.0 / SPONGE_STIFFNESS)
+        self._ff_gain = 1.0 / k_series if cfg.force_feedforward else 0.0
+        self._a_ft = TIMESTEP / (cfg.ft_filter_tau + TIMESTEP)
+        self._a_n = TIMESTEP / (cfg.normal_filter_tau + TIMESTEP)
+        self._lam = cfg.damping_lambda * np.eye(6)
+        self._deadband = math.sin(math.radians(cfg.rot_deadband_deg))
+        self._hold_err2 = cfg.force_hold_distance**2
+        self._cos_max_tilt = math.cos(math.radians(cfg.max_tilt_deg))
+        self._z_start = [0.0, 0.0, -1.0]
+        self.q_posture = data.qpos[:N_JOINTS].copy()
+        # state = force_tool (3), torque_tool (3), velocity_tool (6): one row of the log.
+        self.state = np.zeros(12)
+        self.force_tool = self.state[0:3]
+        self.torque_tool = self.state[3:6]
+        self.velocity_tool = self.state[6:12]
+        self._wrench = [0.0] * 6
+        self.sample: tuple[float, ...] = (0.0,) * 24
+        self.mu = cfg.friction_init
+        self._p_rls = 10.0
+        self._offset = [0.0, 0.0, 0.0]
+        self._f_int = 0.0
+        self._f_err_prev = 0.0
+        self._r_int = [0.0, 0.0, 0.0]
+        self._t_int = [0.0, 0.0]
+        self._n_hat = [0.0, 0.0, 1.0]
+        self._quat_d = [1.0, 0.0, 0.0, 0.0]
+        self._fm = np.zeros(6)
+        self._null_kp = np.zeros((N_JOINTS, N_JOINTS))
+        self._null_kd = np.zeros((N_JOINTS, N_JOINTS))
+        self._null_c = np.zeros(N_JOINTS)
+        self._steps = 0
+        self.reset_reference()
+
+    # ------------------------------------------------------------------ state
+
+    def reset_reference(self) -> None:
+        """Take the current tool pose as the orientation reference; clear integrators."""
+        mujoco.mj_kinematics(self.m, self.d)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, self._xmat)
+        self._quat_d = quat.tolist()
+        z = self._xmat.reshape(3, 3)[:, 2]
+        self._n_hat = (-z).tolist()
+        self._z_start = z.tolist()
+        self._offset = [0.0, 0.0, 0.0]
+        self._f_int = 0.0
+        self._r_int = [0.0, 0.0, 0.0]
+        self._t_int = [0.0, 0.0]
+        self._wrench = [0.0] * 6
+        self.state[:] = 0.0
+
+    @property
+    def rotation_reference(self) -> FloatArray:
+        """(3, 3) desired tool orientation in the world frame."""
+        out = np.zeros(9)
+        mujoco.mju_quat2Mat(out, np.array(self._quat_d))
+        return out.reshape(3, 3)
+
+    @property
+    def force_offset(self) -> FloatArray:
+        """(3,) [m] world offset of the reference along the tool axis built by the force loop."""
+        return np.array(self._offset)
+
+    @property
+    def normal_estimate(self) -> FloatArray:
+        """(3,) world contact normal estimated from force and friction (filtered)."""
+        return np.array(self._n_hat)
+
+    # ------------------------------------------------------------------ control step
+
+    def step(
+        self,
+        target_force: float,
+        target_rate: float,
+        ref_pos: list[float],
+        ref_vel: list[float],
+        sigma: float,
+        noise: list[float] | None = None,
+    ) -> None:
+        """One 1 ms control step; writes data.ctrl for the arm motors.
+
+        target_force [N] and its rate [N/s] along the tool axis; ref_pos (3,) [m] and ref_vel (3,)
+        [m/s] the VMP reference in the world frame; sigma the gain scale in [0, 1]; noise (6,)
+        [N, N*m] added to the raw F/T reading (sensor noise). Small vectors are Python floats
+        here: at 1 kHz numpy's per-call cost would dominate.
+        """
+        cfg = self.config
+        dt = TIMESTEP
+        mujoco.mj_jacSite(self.m, self.d, self._jacp, self._jacr, self.site_id)
+        J = self._J
+        qd = self._qvel
+        # R[i][j] = r[3 i + j]; column j is tool axis j in the world.
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = self._xmat.tolist()
+        # World twist of the tool point; the full (contiguous) Jacobian has zero columns for the
+        # dofs that do not move the tool (sponge slide, table, tray, forearm).
+        v0, v1, v2, w0, w1, w2 = (self._jac @ self._qvel_all).tolist()
+        tv = (
+            r0 * v0 + r3 * v1 + r6 * v2,
+            r1 * v0 + r4 * v1 + r7 * v2,
+            r2 * v0 + r5 * v1 + r8 * v2,
+            r0 * w0 + r3 * w1 + r6 * w2,
+            r1 * w0 + r4 * w1 + r7 * w2,
+            r2 * w0 + r5 * w1 + r8 * w2,
+        )
+
+        # F/T: the sensor reads the flange's wrench on the tool; add back the tool's weight and
+        # move the torque to the tool point (the tool frame's axes are the sensor's).
+        wz = self._weight_z
+        g0, g1, g2 = r6 * wz, r7 * wz, r8 * wz
+        f0, f1, f2, t0, t1, t2 = self._ft.tolist()
+        if noise is not None:
+            f0, f1, f2 = f0 + noise[0], f1 + noise[1], f2 + noise[2]
+            t0, t1, t2 = t0 + noise[3], t1 + noise[4], t2 + noise[5]
+        f0, f1, f2 = f0 + g0, f1 + g1, f2 + g2
+        c, L = self._tool_com_z, self._ft_to_tool
+        t0 += -c * g1 + L * f1
+        t1 += c * g0 - L * f0
+        a = self._a_ft
+        wr = self._wrench
+        wr[0] += a * (f0 - wr[0])
+        wr[1] += a * (f1 - wr[1])
+        wr[2] += a * (f2 - wr[2])
+        wr[3] += a * (t0 - wr[3])
+        wr[4] += a * (t1 - wr[4])
+        wr[5] += a * (t2 - wr[5])
+        self.state[:] = (*wr, *tv)
+        fx, fy, f_n = wr[0], wr[1], wr[2]
+        z0, z1, z2 = r2, r5, r8
+
+        # V_f: force PID along the tool axis (+ feed-forward of the target's rate).
+        err = target_force - f_n
+        # Hold the force loop while the tool is far from its reference across the surface (it
+        # was pushed or pulled away): pressing deeper then would only slam it in on return.
+        x0, x1, x2 = self._x.tolist()
+        ex, ey, ez = ref_pos[0] - x0, ref_pos[1] - x1, ref_pos[2] - x2
+        en = ex * z0 + ey * z1 + ez * z2
+        ex, ey, ez = ex - en * z0, ey - en * z1, ez - en * z2
+        if ex * ex + ey * ey + ez * ez > self._hold_err2 and err > 0.0:
+            err = 0.0
+        if sigma > 0.0:
+            lim = cfg.force_int_limit
+            self._f_int = min(max(self._f_int + sigma * err * dt, -lim), lim)
+        d_err = (err - self._f_err_prev) / dt
+        self._f_err_prev = err
+        vf = sigma * (
+            cfg.force_kp * err
+            + cfg.force_ki * self._f_int
+            + cfg.force_kd * d_err
+            + self._ff_gain * target_rate
+        )
+        vf = min(max(vf, -cfg.max_force_velocity), cfg.max_force_velocity)
+        off = self._offset
+        off[0] += vf * dt * z0
+        off[1] += vf * dt * z1
+        off[2] += vf * dt * z2
+        n_off = math.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+        if n_off > cfg.max_force_offset:
+            k = cfg.max_force_offset / n_off
+            off[0], off[1], off[2] = off[0] * k, off[1] * k, off[2] * k
+
+        # V_r: align the tool axis with the contact normal estimated from force and friction,
+        # updated only while sliding (static friction makes the force direction ambiguous).
+        wr0 = wr1 = wr2 = 0.0
+        qw, qx, qy, qz = self._quat_d
+        if f_n > cfg.contact_threshold and sigma > 0.0:
+            # Sliding velocity in the plane of the current normal estimate.
+            nh = self._n_hat
+            vn = v0 * nh[0] + v1 * nh[1] + v2 * nh[2]
+            vt0, vt1, vt2 = v0 - vn * nh[0], v1 - vn * nh[1], v2 - vn * nh[2]
+            speed = math.sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
+            if speed > cfg.min_slide_speed:
+                # Force of the surface on the tool (world) and its friction part along -v_t.
+                e0 = -(r0 * fx + r1 * fy + r2 * f_n)
+                e1 = -(r3 * fx + r4 * fy + r5 * f_n)
+                e2 = -(r6 * fx + r7 * fy + r8 * f_n)
+                u0, u1, u2 = vt0 / speed, vt1 / speed, vt2 / speed
+                f_t = -(e0 * u0 + e1 * u1 + e2 * u2)
+                # Recursive least squares of f_t = mu f_n with forgetting.
+                lam = cfg.friction_forgetting
+                p = self._p_rls
+                gain = p * f_n / (lam + f_n * p * f_n)
+                self.mu = min(max(self.mu + gain * (f_t - self.mu * f_n), 0.0), 1.5)
+                self._p_rls = min((p - gain * f_n * p) / lam, 10.0)
+                mf = self.mu * f_n
+                e0, e1, e2 = e0 + mf * u0, e1 + mf * u1, e2 + mf * u2
+                nrm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                an = self._a_n
+                nh[0] += an * (e0 / nrm - nh[0])
+                nh[1] += an * (e1 / nrm - nh[1])
+                nh[2] += an * (e2 / nrm - nh[2])
+            n0, n1, n2 = nh
+            # e = z x (-n_hat): the rotation taking the tool axis onto the inward normal.
+            e0, e1, e2 = z2 * n1 - z1 * n2, z0 * n2 - z2 * n0, z1 * n0 - z0 * n1
+            # Dead band: the estimate's noise (a few degrees at mu ~ 0.5) must not steer the tool.
+            e_norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if e_norm > self._deadband:
+                k = 1.0 - self._deadband / e_norm
+                e0, e1, e2 = e0 * k, e1 * k, e2 * k
+            else:
+                e0 = e1 = e2 = 0.0
+            ri = self._r_int
+            ri[0] += e0 * dt
+            ri[1] += e1 * dt
+            ri[2] += e2 * dt
+            kp, ki = sigma * cfg.rot_kp, sigma * cfg.rot_ki
+            wr0, wr1, wr2 = kp * e0 + ki * ri[0], kp * e1 + ki * ri[1], kp * e2 + ki * ri[2]
+            if cfg.torque_kp or cfg.torque_ki:
+                ti = self._t_int
+                ti[0] += wr[3] * dt
+                ti[1] += wr[4] * dt
+                a0 = -sigma * (cfg.torque_kp * wr[3] + cfg.torque_ki * ti[0])
+                a1 = -sigma * (cfg.torque_kp * wr[4] + cfg.torque_ki * ti[1])
+                wr0, wr1, wr2 = (
+                    wr0 + r0 * a0 + r1 * a1,
+                    wr1 + r3 * a0 + r4 * a1,
+                    wr2 + r6 * a0 + r7 * a1,
+                )
+            w_norm = math.sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
+            if w_norm > cfg.max_rot_velocity:
+                k = cfg.max_rot_velocity / w_norm
+                wr0, wr1, wr2 = wr0 * k, wr1 * k, wr2 * k
+            # Integrate the reference quaternion with the world angular velocity: dq = w q / 2.
+            h = 0.5 * dt
+            qw, qx, qy, qz = (
+                qw - h * (wr0 * qx + wr1 * qy + wr2 * qz),
+                qx + h * (wr0 * qw + wr1 * qz - wr2 * qy),
+                qy + h * (wr1 * qw + wr2 * qx - wr0 * qz),
+                qz + h * (wr2 * qw + wr0 * qy - wr1 * qx),
+            )
+            qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
+            # Keep the reference's tool axis within max_tilt of the start axis (a safety bound:
+            # an obstacle's push must not steer the tool into the arm's joint limits).
+            za = self._z_start
+            cos_tilt = (
+                2.0 * (qx * qz + qy * qw) * za[0]
+                + 2.0 * (qy * qz - qx * qw) * za[1]
+                + (1.0 - 2.0 * (qx * qx + qy * qy)) * za[2]
+            )
+            if cos_tilt >= self._cos_max_tilt:
+                self._quat_d = [qw, qx, qy, qz]
+            else:
+                qw, qx, qy, qz = self._quat_d
+
+        # Orientation error: vee of the skew part of R_d R^T (world), R_d from the quaternion.
+        d0 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        d1 = 2.0 * (qx * qy - qz * qw)
+        d2 = 2.0 * (qx * qz + qy * qw)
+        d3 = 2.0 * (qx * qy + qz * qw)
+        d4 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        d5 = 2.0 * (qy * qz - qx * qw)
+        d6 = 2.0 * (qx * qz - qy * qw)
+        d7 = 2.0 * (qy * qz + qx * qw)
+        d8 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        eo0 = 0.5 * ((d6 * r3 + d7 * r4 + d8 * r5) - (d3 * r6 + d4 * r7 + d5 * r8))
+        eo1 = 0.5 * ((d0 * r6 + d1 * r7 + d2 * r8) - (d6 * r0 + d7 * r1 + d8 * r2))
+        eo2 = 0.5 * ((d3 * r0 + d4 * r1 + d5 * r2) - (d0 * r3 + d1 * r4 + d2 * r5))
+
+        # Impedance at the tool point (world coordinates).
+        # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
+        self.sample = (*wr, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
+        kt, kr = sigma * cfg.kc_trans, sigma * cfg.kc_rot
+        dtr, drr = sigma * cfg.dc_trans, sigma * cfg.dc_rot
+        self._fm[:] = (
+            kt * (ref_pos[0] + off[0] - x0) + dtr * (ref_vel[0] + vf * z0 - v0),
+            kt * (ref_pos[1] + off[1] - x1) + dtr * (ref_vel[1] + vf * z1 - v1),
+            kt * (ref_pos[2] + off[2] - x2) + dtr * (ref_vel[2] + vf * z2 - v2),
+            kr * eo0 + drr * (wr0 - w0),
+            kr * eo1 + drr * (wr1 - w1),
+            kr * eo2 + drr * (wr2 - w2),
+        )
+        # Null-space posture torque, projected out of the task space (projector every 5 ms).
+        if self._steps % 5 == 0:
+            A = J @ J.T + self._lam
+            null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(A, J)
+            # tau_posture = N (kp (q0 - q) - kd qd) = c - N kp q - N kd qd.
+            self._null_kp = cfg.null_kp * null
+            self._null_kd = cfg.null_kd * null
+            self._null_c = self._null_kp @ self.q_posture
+        self._steps += 1
+        tau = self._jac.T @ self._fm
+        self._ctrl[:] = (
+            tau[:N_JOINTS]
+            + self._bias
+            + self._null_c
+            - self._null_kp @ self._qpos
+            - self._null_kd @ qd
+        )

@@ -1,0 +1,97 @@
+"""Gain laws of the adaptive controller: modes NORMAL, ADAPTIVE, RECOVERY (DESIGN.md eqs. 7/8).
+
+Every adaptable gain k (impedance stiffness and damping, force and orientation PID gains) follows
+    ADAPTIVE:  k(t) = max(k(t0) - alpha_k (t - t0), 0)
+    RECOVERY:  k(t) = min(k(t0) + beta_k (t - t0), k_max)
+with t0 the time the mode was entered. The rates are proportional to each gain's k_max
+(alpha_k = alpha * k_max, beta_k = beta * k_max), so all gains share one scale
+sigma = k / k_max in [0, 1], which is what the `stiffness_scale` channel records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.schema import Mode
+from sim_collect.errors import SimError
+
+
+@dataclass(frozen=True)
+class GainLaw:
+    """Rates of eqs. (7)/(8) as fractions of k_max per second.
+
+    alpha: 4.0 /s reaches 2 % of k_max 245 ms after entering ADAPTIVE (0 % at 250 ms).
+    beta: 0.4 /s brings the gains from 0 back to k_max in 2.5 s (recovery is deliberately slow).
+    """
+
+    alpha: float = 4.0
+    beta: float = 0.4
+
+    def __post_init__(self) -> None:
+        if not (self.alpha > 0.0 and self.beta > 0.0):
+            raise SimError(f"GainLaw: alpha ({self.alpha}) and beta ({self.beta}) must be > 0 /s")
+
+    def time_to_fraction(self, fraction: float) -> float:
+        """Seconds from k_max to `fraction` of k_max in ADAPTIVE mode."""
+        return (1.0 - fraction) / self.alpha
+
+
+class GainSchedule:
+    """The controller's mode machine and the gain scale sigma(t) it implies.
+
+    `update(t, abnormal)` is called every control step: NORMAL -> ADAPTIVE when abnormal;
+    ADAPTIVE -> RECOVERY once normal again; RECOVERY -> ADAPTIVE when abnormal, -> NORMAL when the
+    gains are back at k_max. With `abnormal=None` (no detector) the mode never changes.
+    """
+
+    __slots__ = ("_law", "_mode", "_sigma", "_sigma0", "_t0")
+
+    def __init__(self, law: GainLaw | None = None) -> None:
+        self._law = law if law is not None else GainLaw()
+        self._mode = Mode.NORMAL
+        self._t0 = 0.0
+        self._sigma0 = 1.0
+        self._sigma = 1.0
+
+    @property
+    def law(self) -> GainLaw:
+        """The rates in use."""
+        return self._law
+
+    @property
+    def mode(self) -> Mode:
+        """The current mode."""
+        return self._mode
+
+    @property
+    def sigma(self) -> float:
+        """Current gain scale k / k_max in [0, 1]."""
+        return self._sigma
+
+    def enter(self, mode: Mode, t: float) -> None:
+        """Switch to `mode` at time t [s]; the law restarts from the current gains (k(t0))."""
+        self._mode = mode
+        self._t0 = t
+        self._sigma0 = self._sigma
+
+    def scale_at(self, t: float) -> float:
+        """Gain scale at t [s] under the current mode (eq. 7 in ADAPTIVE, eq. 8 in RECOVERY)."""
+        if self._mode == Mode.ADAPTIVE:
+            return max(self._sigma0 - self._law.alpha * (t - self._t0), 0.0)
+        if self._mode == Mode.RECOVERY:
+            return min(self._sigma0 + self._law.beta * (t - self._t0), 1.0)
+        return self._sigma
+
+    def update(self, t: float, abnormal: bool | None) -> float:
+        """Advance the mode machine to time t [s] given the detector's flag; return sigma."""
+        mode = self._mode
+        if abnormal is not None:
+            if abnormal and mode != Mode.ADAPTIVE:
+                self.enter(Mode.ADAPTIVE, t)
+            elif not abnormal and mode == Mode.ADAPTIVE:
+                self.enter(Mode.RECOVERY, t)
+        self._sigma = self.scale_at(t)
+        if self._mode == Mode.RECOVERY and self._sigma >= 1.0:
+            self._mode = Mode.NORMAL
+            self._sigma = 1.0
+        return self._sigma

@@ -1,0 +1,76 @@
+"""A model-free baseline detector: abnormal while the contact force leaves fixed limits.
+
+It implements `sim_collect.detection.Detector` without a learned model: the force is abnormal
+when its tangential part exceeds `lateral_limit` or its normal part leaves
+[normal_low, normal_high] for longer than `hold_s`. Its abnormal score integrates the excess
+[N*s]. It is what the learned detector is compared with, and it drives the controller's mode
+machine in tests and demos without a bundle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_collect.detection import Detection
+
+
+class ForceLimitDetector:
+    """Abnormal when |force_xy| > lateral_limit or force_z outside [normal_low, normal_high] [N]."""
+
+    def __init__(
+        self,
+        lateral_limit: float = 12.0,
+        normal_low: float = -math.inf,
+        normal_high: float = 30.0,
+        hold_s: float = 0.02,
+        release_s: float = 0.3,
+    ) -> None:
+        self.lateral_limit = lateral_limit
+        self.normal_low = normal_low
+        self.normal_high = normal_high
+        self.hold_ns = round(hold_s * 1e9)
+        self.release_ns = round(release_s * 1e9)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (start of an episode)."""
+        self._score = 0.0
+        self._since: int | None = None
+        self._last_bad: int | None = None
+        self._abnormal = False
+        self._t_prev: int | None = None
+
+    def update(
+        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+    ) -> Detection:
+        """Take one sample; NaN input counts as abnormal (the safe side is soft)."""
+        f = np.asarray(force_tool, dtype=np.float64)
+        dt = 0.0 if self._t_prev is None else (t_ns - self._t_prev) * 1e-9
+        self._t_prev = t_ns
+        if not np.all(np.isfinite(f)) or not np.all(np.isfinite(velocity_tool)):
+            self._abnormal = True
+            self._last_bad = t_ns
+            return Detection(math.nan, math.inf, True)
+        lateral = math.hypot(float(f[0]), float(f[1]))
+        normal = float(f[2])
+        excess = max(
+            lateral - self.lateral_limit, normal - self.normal_high, self.normal_low - normal, 0.0
+        )
+        if excess > 0.0:
+            self._score += excess * dt
+            if self._since is None:
+                self._since = t_ns
+            self._last_bad = t_ns
+            if t_ns - self._since >= self.hold_ns:
+                self._abnormal = True
+        else:
+            self._since = None
+            if self._abnormal and (
+                self._last_bad is None or t_ns - self._last_bad >= self.release_ns
+            ):
+                self._abnormal = False
+                self._score = 0.0
+        return Detection(-excess, self._score, self._abnormal)

@@ -1,0 +1,253 @@
+"""Run one episode of a scenario: build the cell, place the arm, control at 1 kHz, log, label.
+
+`run_episode(scenario, seed, duration_s, detector=None, **overrides) -> EpisodeLog` gives 1 kHz
+samples with force.*, torque.* (tool frame, filtered, the wrench the tool exerts), lin_vel.*,
+ang_vel.* (tool frame), pos.*, quat.* (tool pose in the world), target_force.z,
+stiffness_scale, mode and abnormal_score (nan without a detector), the scenario's events and
+metadata (scenario, seed, surface, gains, versions, stability figures).
+
+With a detector, `detector.update` gets every sample's tool velocity (6,) and filtered force (3,)
+and its `abnormal` flag drives the mode machine of `sim_collect.gains` (ADAPTIVE while abnormal,
+RECOVERY until the gains are back, then NORMAL); without one the controller stays stiff.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+import forcewatch
+from pipeline.episode import EpisodeLog, Event
+from pipeline.schema import FORCE_NAMES, TORQUE_NAMES, VELOCITY_NAMES, Mode
+from sim_collect.controller import ReferenceController
+from sim_collect.detection import Detector
+from sim_collect.disturbances import DisturbanceDriver
+from sim_collect.errors import SimulationError
+from sim_collect.gains import GainSchedule
+from sim_collect.ik import solve_ik, tool_rotation
+from sim_collect.reference import ReferenceTracks, build_tracks, default_pattern
+from sim_collect.scenarios import ScenarioSpec, make_scenario
+from sim_collect.scene import (
+    JOINT_LOWER,
+    JOINT_UPPER,
+    N_JOINTS,
+    TIMESTEP,
+    SceneOptions,
+    build_model,
+)
+
+FloatArray = NDArray[np.float64]
+RATE_HZ = 1000.0
+POS_NAMES = ("pos.x", "pos.y", "pos.z")
+QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
+# Recorded row: wrench (6), twist (6), pos (3), xmat (9), target, sigma, mode, score.
+_ROW = 28
+ADAPTIVE = float(Mode.ADAPTIVE)
+MAX_JOINT_SPEED = 8.0  # rad/s: beyond this the episode counts as unstable
+MAX_TOOL_FORCE = 400.0  # N: a contact explosion
+START_HEIGHT = 0.008  # m above the surface where the sponge starts
+
+
+class EpisodeSim:
+    """The simulation of one scenario spec; `run()` returns the episode."""
+
+    def __init__(self, spec: ScenarioSpec) -> None:
+        self.spec = spec
+        dist = spec.disturbance
+        self.model = build_model(
+            spec.surface, SceneOptions(tray=dist.kind == "collision", hand=dist.kind == "blocking")
+        )
+        self.data = mujoco.MjData(self.model)
+        self.n_steps = round(spec.duration_s * RATE_HZ)
+        self.pattern = default_pattern(spec.pattern)
+        self.tracks: ReferenceTracks = build_tracks(
+            spec.surface, self.pattern, spec.target, spec.anchor, self.n_steps + 1, spec.settle_s
+        )
+        self.rng = np.random.default_rng(spec.seed)
+        m, d = self.model, self.data
+        p0 = self.tracks.pos[0]
+        n0 = np.array(spec.surface.normal(float(p0[0]), float(p0[1])))
+        rot0 = tool_rotation(-n0, np.array([math.sqrt(0.5), -math.sqrt(0.5), 0.0]))
+        solve_ik(m, d, p0 + START_HEIGHT * n0, rot0)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        self.controller = ReferenceController(m, d, spec.controller)
+        self.controller.q_posture = d.qpos[:N_JOINTS].copy()
+        self.schedule = GainSchedule(spec.controller.gain_law)
+        self.disturbances = DisturbanceDriver(spec, m, d, self.tracks, self.controller.site_id)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, detector: Detector | None = None) -> EpisodeLog:
+        """Simulate the episode and return its log (raises SimulationError if unstable)."""
+        spec, m, d = self.spec, self.model, self.data
+        ctl, sched, tracks = self.controller, self.schedule, self.tracks
+        n = self.n_steps
+        rec = np.zeros((n, _ROW))
+        noise = (
+            self.rng.normal(size=(n, 6)) * np.repeat(np.asarray(spec.sensor_noise), 3)
+        ).tolist()
+        state = ctl.state
+        sigma = sched.sigma
+        qpos, qvel = d.qpos[:N_JOINTS], d.qvel[:N_JOINTS]
+        if detector is not None:
+            detector.reset()
+        surf = spec.surface
+        drive_w = 2.0 * math.pi / surf.drive_period
+        driver = self.disturbances
+        k = 0  # pattern step: held while ADAPTIVE
+        abnormal: bool | None = None
+        score = math.nan
+        max_force = 0.0
+        min_margin = math.inf
+        pos_list = tracks.pos.tolist()
+        vel_list = tracks.vel.tolist()
+        force_list = tracks.force.tolist()
+        rate_list = tracks.force_rate.tolist()
+        moving = surf.drive_axis == "y"
+        idle, begin = driver.idle, driver.start
+        watch_from = driver.start if driver.records else n + 1
+        mode_code = float(sched.mode)
+        for i in range(n):
+            t = i * TIMESTEP
+            if not idle or i == begin:
+                driver.before_step(i, k)
+            mujoco.mj_step1(m, d)
+            if detector is not None:
+                sigma = sched.update(t, abnormal)
+                mode_code = float(sched.mode)
+            ref_pos = pos_list[k]
+            ref_vel = vel_list[k]
+            if moving:
+                ref_pos = [
+                    ref_pos[0],
+                    ref_pos[1] + surf.drive_amplitude * math.sin(drive_w * t),
+                    ref_pos[2],
+                ]
+                ref_vel = [
+                    ref_vel[0],
+                    ref_vel[1] + surf.drive_amplitude * drive_w * math.cos(drive_w * t),
+                    ref_vel[2],
+                ]
+            target = force_list[k]
+            ctl.step(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i])
+            mujoco.mj_step2(m, d)
+            if mode_code != ADAPTIVE:
+                k += 1
+            if detector is not None:
+                det = detector.update(i * 1_000_000, ctl.velocity_tool, ctl.force_tool)
+                abnormal = bool(det.abnormal)
+                score = float(det.abnormal_score)
+            rec[i] = (*ctl.sample, target, sigma, mode_code, score)
+            if i >= watch_from:
+                driver.after_step(i, target, ctl.sample[2])
+            if i % 100 == 0:
+                fmax = float(np.abs(state[:3]).max())
+                max_force = max(max_force, fmax)
+                margin = float(min((qpos - JOINT_LOWER).min(), (JOINT_UPPER - qpos).min()))
+                min_margin = min(min_margin, margin)
+                if (
+                    not math.isfinite(fmax)
+                    or fmax > MAX_TOOL_FORCE
+                    or float(np.abs(qvel).max()) > MAX_JOINT_SPEED
+                    or margin < 0.005
+                ):
+                    raise SimulationError(
+                        f"scenario {spec.name} seed {spec.seed}: unstable at t={t:.3f} s "
+                        f"(max |force| {fmax:.1f} N, max joint speed "
+                        f"{float(np.abs(qvel).max()):.2f} rad/s, joint-limit margin "
+                        f"{margin:.4f} rad)"
+                    )
+        return self._episode(rec, driver.events(), max_force, min_margin)
+
+    def _episode(
+        self, rec: FloatArray, events: list[Event], max_force: float, min_margin: float
+    ) -> EpisodeLog:
+        n = self.n_steps
+        cols: dict[str, FloatArray] = {}
+        for j, name in enumerate(FORCE_NAMES + TORQUE_NAMES + VELOCITY_NAMES):
+            cols[name] = rec[:, j].copy()
+        for j, name in enumerate(POS_NAMES):
+            cols[name] = rec[:, 12 + j].copy()
+        quat = mats_to_quats(rec[:, 15:24].reshape(n, 3, 3))
+        for j, name in enumerate(QUAT_NAMES):
+            cols[name] = quat[:, j].copy()
+        cols["target_force.z"] = rec[:, 24].copy()
+        cols["stiffness_scale"] = rec[:, 25].copy()
+        cols["mode"] = rec[:, 26].copy()
+        cols["abnormal_score"] = rec[:, 27].copy()
+        t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+        spec = self.spec
+        metadata: dict[str, Any] = {
+            "scenario": spec.name,
+            "seed": spec.seed,
+            "surface": spec.surface.kind,
+            "duration_s": spec.duration_s,
+            "rate_hz": RATE_HZ,
+            "frames": {"force": "tool", "torque": "tool", "velocity": "tool", "pose": "world"},
+            "force_convention": "wrench the tool exerts on the surface; pressing gives force.z > 0",
+            "spec": spec.to_json(),
+            "gains": spec.controller.to_json(),
+            "events": [e.to_json() for e in events],
+            "stability": {
+                "max_abs_force_n": max_force,
+                "min_joint_limit_margin_rad": min_margin,
+                "friction_estimate": self.controller.mu,
+            },
+            "versions": {
+                "forcewatch": forcewatch.__version__,
+                "mujoco": mujoco.__version__,
+                "numpy": np.__version__,
+                "python": platform.python_version(),
+            },
+        }
+        return EpisodeLog(t_ns=t_ns, columns=cols, events=events, metadata=metadata)
+
+
+def mats_to_quats(R: FloatArray) -> FloatArray:
+    """Rotation matrices (N, 3, 3) to unit quaternions (N, 4) as (w, x, y, z) with w >= 0.
+
+    Shepperd's method, vectorised: each row uses the largest of 1 + trace and the diagonal
+    terms, so the square root never sees a small argument.
+    """
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    cand = np.stack(
+        [
+            1.0 + m00 + m11 + m22,
+            1.0 + m00 - m11 - m22,
+            1.0 - m00 + m11 - m22,
+            1.0 - m00 - m11 + m22,
+        ],
+        axis=1,
+    )
+    pick = np.argmax(cand, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(cand[np.arange(len(R)), pick], 1e-300))
+    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
+    s01, s02, s12 = R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1]
+    q = np.empty((len(R), 4))
+    rows = [
+        (0.25 * s, d21 / s, d02 / s, d10 / s),
+        (d21 / s, 0.25 * s, s01 / s, s02 / s),
+        (d02 / s, s01 / s, 0.25 * s, s12 / s),
+        (d10 / s, s02 / s, s12 / s, 0.25 * s),
+    ]
+    for case, comps in enumerate(rows):
+        sel = pick == case
+        for j in range(4):
+            q[sel, j] = comps[j][sel]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    return q
+
+
+def run_episode(
+    scenario: str, seed: int, duration_s: float, detector: Detector | None = None, **overrides: Any
+) -> EpisodeLog:
+    """Simulate `scenario` with `seed` for `duration_s` seconds at 1 kHz (see module docstring)."""
+    spec = make_scenario(scenario, seed, duration_s, **overrides)
+    return EpisodeSim(spec).run(detector)

@@ -1,0 +1,180 @@
+"""Benchmark of the simulator and reference controller (one core); prints figures and ratios.
+
+1. Real-time factor of the controlled 1 kHz simulation vs raw mj_step on the same cell, and ratio.
+2. Normal-force RMSE in steady wiping with the sine target on flat, 15-degree slope, concave and
+   convex surfaces (target <= 0.5 N; the paper's real robot: 1.047 N).
+3. Time from ADAPTIVE entry to 2 % stiffness, closed loop with the limit detector (dragging).
+4. Random (scenario, seed) episodes: instabilities (NaN, joint-limit hits, contact explosions).
+
+Run: .venv/bin/python tests/bench/bench_sim.py [--seeds 100] [--episode-s 3.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from pipeline.schema import Mode
+from sim_collect.errors import SimulationError
+from sim_collect.limit_detector import ForceLimitDetector
+from sim_collect.runner import EpisodeSim, run_episode
+from sim_collect.scenarios import SCENARIOS, make_scenario
+
+
+def real_time_factor(duration_s: float = 6.0, repeats: int = 3) -> None:
+    """Controlled episode loop vs raw mj_step on the same model and start state.
+
+    Interleaved `repeats` times; the best of each is reported (other processes on a shared
+    machine only ever make a run slower), by wall clock and by this process's CPU time (what one
+    dedicated core would give).
+    """
+    n = round(duration_s * 1000)
+    runs: dict[str, list[tuple[float, float]]] = {"controlled": [], "whole": [], "raw": []}
+
+    def timed(key: str, fn: Any) -> None:
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        runs[key].append((time.perf_counter() - w0, time.process_time() - c0))
+
+    for _ in range(repeats):
+        spec = make_scenario("flat", 1, duration_s, target="sine", shape="circles")
+        sim = EpisodeSim(spec)
+        m, d = sim.model, sim.data
+        d2 = mujoco.MjData(m)
+        d2.qpos[:] = d.qpos
+        d2.qvel[:] = d.qvel
+        mujoco.mj_forward(m, d2)
+        d2.ctrl[:7] = d2.qfrc_bias[:7]  # hold gravity roughly; no controller in the loop
+
+        def raw_steps(m: Any = m, d2: Any = d2) -> None:
+            for _ in range(n):
+                mujoco.mj_step(m, d2)
+
+        timed("controlled", sim.run)
+        timed("raw", raw_steps)
+        timed("whole", lambda: run_episode("flat", 1, duration_s, target="sine", shape="circles"))
+    best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
+    labels = {
+        "controlled": "controlled 1 kHz loop",
+        "whole": "whole run_episode (scene build, IK, references, log)",
+        "raw": "raw mj_step, same cell",
+    }
+    for key, label in labels.items():
+        wall, cpu = best[key]
+        print(
+            f"[rtf] {label}: {1e6 * wall / n:.1f} us/step wall, real-time factor "
+            f"{duration_s / wall:.1f}x wall, {duration_s / cpu:.1f}x per CPU-second"
+        )
+    print(
+        f"[rtf] ratio controlled / raw stepping time: {best['controlled'][0] / best['raw'][0]:.2f}"
+        f" wall, {best['controlled'][1] / best['raw'][1]:.2f} CPU"
+    )
+
+
+def force_rmse(seeds: int = 3, duration_s: float = 10.0, steady_s: float = 3.0) -> None:
+    """RMSE of force.z - target in steady wiping (t >= steady_s) with the sine target."""
+    cases: list[tuple[str, dict[str, Any]]] = [
+        ("flat", {}),
+        ("slope", {"angle_deg": 15.0}),
+        ("concave", {}),
+        ("convex", {}),
+    ]
+    for kind, extra in cases:
+        values = []
+        for seed in range(seeds):
+            ep = run_episode(
+                kind, 100 + seed, duration_s, target="sine", shape="circles", period_s=6.0, **extra
+            )
+            steady = ep.t_ns >= steady_s * 1e9
+            err = ep.columns["force.z"][steady] - ep.columns["target_force.z"][steady]
+            values.append(float(np.sqrt(np.mean(err**2))))
+        print(
+            f"[rmse] {kind:8s} {extra or ''}: mean {np.mean(values):.3f} N, "
+            f"max {np.max(values):.3f} N over {seeds} seeds (circles, T = 6 s, t >= "
+            f"{steady_s:.0f} s)"
+        )
+    values = []
+    for seed in range(seeds):
+        ep = run_episode(
+            "flat", 200 + seed, duration_s, target="sine", shape="zigzag", period_s=6.0
+        )
+        steady = ep.t_ns >= steady_s * 1e9
+        err = ep.columns["force.z"][steady] - ep.columns["target_force.z"][steady]
+        values.append(float(np.sqrt(np.mean(err**2))))
+    print(f"[rmse] flat zigzag: mean {np.mean(values):.3f} N, max {np.max(values):.3f} N")
+
+
+def adaptive_time(seeds: int = 3) -> None:
+    """Closed loop: first ADAPTIVE sample to stiffness_scale <= 0.02, and detection latency."""
+    to_soft, latency = [], []
+    for seed in range(seeds):
+        ep = run_episode(
+            "dragging", 300 + seed, 6.0, detector=ForceLimitDetector(), event_start_s=2.0
+        )
+        mode, k = ep.columns["mode"], ep.columns["stiffness_scale"]
+        adaptive = np.flatnonzero(mode == Mode.ADAPTIVE)
+        if not adaptive.size:
+            print(f"[adaptive] seed {300 + seed}: never entered ADAPTIVE")
+            continue
+        soft = np.flatnonzero(k[adaptive[0] :] <= 0.02)
+        to_soft.append(float(soft[0]) if soft.size else math.inf)
+        latency.append((ep.t_ns[adaptive[0]] - ep.events[0].start_ns) / 1e6)
+    print(
+        f"[adaptive] ADAPTIVE entry -> 2 % stiffness: {np.mean(to_soft):.0f} ms "
+        f"(max {np.max(to_soft):.0f} ms, requirement <= 300 ms)"
+    )
+    print(f"[adaptive] limit-detector latency from drag onset: mean {np.mean(latency):.0f} ms")
+
+
+def stability(seeds: int = 100, duration_s: float = 3.0) -> None:
+    """Random (scenario, seed) pairs; count SimulationErrors and report the worst figures."""
+    rng = np.random.default_rng(2026)
+    failures, max_force, min_margin = [], 0.0, math.inf
+    t0 = time.perf_counter()
+    for _ in range(seeds):
+        name = str(rng.choice(SCENARIOS))
+        seed = int(rng.integers(0, 1_000_000))
+        try:
+            ep = run_episode(name, seed, duration_s, event_start_s=1.7)
+        except SimulationError as exc:
+            failures.append(f"{name}/{seed}: {exc}")
+            continue
+        stab = ep.metadata["stability"]
+        max_force = max(max_force, stab["max_abs_force_n"])
+        min_margin = min(min_margin, stab["min_joint_limit_margin_rad"])
+        if not all(np.all(np.isfinite(v)) for k, v in ep.columns.items() if k != "abnormal_score"):
+            failures.append(f"{name}/{seed}: non-finite samples")
+    wall = time.perf_counter() - t0
+    print(
+        f"[stability] {seeds} random episodes x {duration_s:.1f} s: {len(failures)} unstable; "
+        f"max |force| {max_force:.1f} N, min joint-limit margin {min_margin:.3f} rad "
+        f"({wall:.0f} s wall)"
+    )
+    for f in failures:
+        print(f"[stability]   {f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, default=100, help="random episodes for stability")
+    parser.add_argument("--episode-s", type=float, default=3.0, help="their duration [s]")
+    args = parser.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    print(
+        f"[load] load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+        "(timings are for one core and shrink under load)"
+    )
+    real_time_factor()
+    force_rmse()
+    adaptive_time()
+    stability(args.seeds, args.episode_s)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The reference controller in the cell: force tracking, gravity compensation, soft mode."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from pipeline.schema import Mode
+from sim_collect.controller import ReferenceController
+from sim_collect.detection import Detection
+from sim_collect.ik import solve_ik, tool_rotation
+from sim_collect.limit_detector import ForceLimitDetector
+from sim_collect.runner import run_episode
+from sim_collect.scene import build_model
+from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
+
+
+def _tilt_deg(
+    ep_cols: dict[str, NDArray[np.float64]], normal: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    w, x, y, z = (ep_cols[k] for k in ("quat.w", "quat.x", "quat.y", "quat.z"))
+    axis = np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], axis=1)
+    return np.degrees(np.arccos(np.clip(-(axis @ normal), -1.0, 1.0)))
+
+
+def test_tracks_the_sine_target_on_the_flat_table() -> None:
+    ep = run_episode("flat", 5, 5.0, target="sine", friction=0.4, period_s=5.0)
+    f, target = ep.columns["force.z"], ep.columns["target_force.z"]
+    steady = slice(2000, None)
+    rmse = float(np.sqrt(np.mean((f[steady] - target[steady]) ** 2)))
+    assert rmse < 0.6, rmse
+    assert np.ptp(target[steady]) > 3.0  # the sine really moves
+    assert _tilt_deg(ep.columns, np.array([0.0, 0.0, 1.0]))[steady].max() < 6.0
+    # The friction fit converges to the surface's coefficient.
+    assert ep.metadata["stability"]["friction_estimate"] == pytest.approx(0.4, abs=0.1)
+    # The tool really wipes: it covers centimetres in x and y.
+    assert np.ptp(ep.columns["pos.x"][steady]) > 0.03 and np.ptp(ep.columns["pos.y"][steady]) > 0.03
+
+
+def test_gravity_compensated_force_is_zero_in_free_space() -> None:
+    m = build_model(Surface())
+    d = mujoco.MjData(m)
+    solve_ik(
+        m,
+        d,
+        np.array([CENTER_X, 0.0, TOP_Z + 0.08]),
+        tool_rotation(np.array([0.3, 0.0, -1.0]), np.array([1.0, -1.0, 0.0])),
+    )
+    mujoco.mj_forward(m, d)
+    ctl = ReferenceController(m, d)
+    pos = d.site_xpos[ctl.site_id].tolist()
+    for _ in range(600):
+        mujoco.mj_step1(m, d)
+        ctl.step(0.0, 0.0, pos, [0.0, 0.0, 0.0], 1.0)
+        mujoco.mj_step2(m, d)
+    assert np.abs(ctl.force_tool).max() < 0.3, ctl.force_tool
+    assert np.abs(ctl.torque_tool).max() < 0.05, ctl.torque_tool
+    # The impedance holds the pose: millimetres.
+    assert np.linalg.norm(d.site_xpos[ctl.site_id] - np.array(pos)) < 0.003
+
+
+class CountingDetector(ForceLimitDetector):
+    """The limit detector, also checking what the controller feeds it every sample."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+        self.last_t = -1
+
+    def update(
+        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+    ) -> Detection:
+        assert velocity_tool.shape == (6,) and force_tool.shape == (3,)
+        assert t_ns == self.last_t + 1_000_000 or self.last_t < 0
+        self.last_t = t_ns
+        self.calls += 1
+        return super().update(t_ns, velocity_tool, force_tool)
+
+
+def test_detector_drives_soft_mode_and_recovery_when_dragged() -> None:
+    detector = CountingDetector()
+    ep = run_episode("dragging", 3, 7.0, detector=detector, event_start_s=2.0)
+    assert detector.calls == len(ep)
+    mode, k = ep.columns["mode"], ep.columns["stiffness_scale"]
+    t = ep.t_ns / 1e9
+    (event,) = ep.events
+    adaptive = np.flatnonzero(mode == Mode.ADAPTIVE)
+    assert adaptive.size and t[adaptive[0]] >= event.start_ns / 1e9
+    # Stiffness reaches 2 % of k_max within 300 ms of entering ADAPTIVE.
+    entry = adaptive[0]
+    soft = np.flatnonzero(k[entry:] <= 0.02)
+    assert soft.size and soft[0] <= 300
+    assert (mode == Mode.RECOVERY).any()
+    assert np.all(np.isfinite(ep.columns["abnormal_score"]))
+    # Without a detector the same episode stays stiff.
+    stiff = run_episode("dragging", 3, 3.0, event_start_s=2.0)
+    assert set(stiff.columns["stiffness_scale"]) == {1.0}
+    assert set(stiff.columns["mode"]) == {float(Mode.NORMAL)}
+    assert np.all(np.isnan(stiff.columns["abnormal_score"]))
+
+
+def test_soft_arm_yields_to_the_pull() -> None:
+    stiff = run_episode("dragging", 4, 4.5, event_start_s=2.0)
+    soft = run_episode("dragging", 4, 4.5, event_start_s=2.0, detector=ForceLimitDetector())
+
+    def travel(ep) -> float:
+        p = np.stack([ep.columns[c] for c in ("pos.x", "pos.y", "pos.z")], axis=1)
+        return float(np.linalg.norm(p[4400] - p[2000]))
+
+    assert travel(soft) > travel(stiff) + 0.03
+    assert math.isfinite(travel(soft))

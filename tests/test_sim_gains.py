@@ -1,0 +1,69 @@
+"""Gain laws (eqs. 7/8) and the mode machine of the reference controller."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.schema import Mode
+from sim_collect.errors import SimError
+from sim_collect.gains import GainLaw, GainSchedule
+
+DT = 0.001
+
+
+def _run(schedule: GainSchedule, t0: float, t1: float, abnormal: bool | None) -> list[float]:
+    out = []
+    n = round((t1 - t0) / DT)
+    for i in range(n):
+        out.append(schedule.update(t0 + i * DT, abnormal))
+    return out
+
+
+def test_adaptive_reaches_two_percent_within_300_ms() -> None:
+    law = GainLaw()
+    assert law.time_to_fraction(0.02) <= 0.3
+    sched = GainSchedule(law)
+    _run(sched, 0.0, 1.0, False)
+    sigma = _run(sched, 1.0, 1.4, True)
+    assert int(sched.mode) == Mode.ADAPTIVE
+    first = next(i for i, s in enumerate(sigma) if s <= 0.02) * DT
+    assert first <= 0.3
+    # Eq. 7 is linear in time from k(t0) = k_max and stops at 0.
+    assert sigma[100] == pytest.approx(1.0 - law.alpha * 0.1, abs=1e-9)
+    assert min(sigma) == 0.0 and sigma[-1] == 0.0
+
+
+def test_recovery_is_linear_slow_and_ends_in_normal() -> None:
+    law = GainLaw(alpha=4.0, beta=0.4)
+    sched = GainSchedule(law)
+    _run(sched, 0.0, 0.5, True)  # fully soft
+    assert sched.sigma == 0.0
+    sigma = _run(sched, 0.5, 3.5, False)
+    assert int(sched.mode) == Mode.NORMAL and sched.sigma == 1.0
+    # Eq. 8: k = min(k(t0) + beta (t - t0), k_max); takes 1 / beta = 2.5 s from zero.
+    assert sigma[1000] == pytest.approx(0.4, abs=2e-3)
+    back = next(i for i, s in enumerate(sigma) if s >= 1.0) * DT
+    assert back == pytest.approx(1.0 / law.beta, abs=0.01)
+    assert back >= 5 * law.time_to_fraction(0.0)  # recovery deliberately slower
+
+
+def test_abnormal_during_recovery_restarts_adaptive_from_current_gain() -> None:
+    sched = GainSchedule(GainLaw(alpha=4.0, beta=0.4))
+    _run(sched, 0.0, 0.3, True)
+    _run(sched, 0.3, 1.3, False)  # recover to 0.4
+    assert int(sched.mode) == Mode.RECOVERY
+    k0 = sched.sigma
+    sigma = _run(sched, 1.3, 1.4, True)
+    assert int(sched.mode) == Mode.ADAPTIVE
+    assert sigma[50] == pytest.approx(k0 - 4.0 * 0.05, abs=1e-6)
+
+
+def test_without_detector_the_gains_stay_high() -> None:
+    sched = GainSchedule()
+    sigma = _run(sched, 0.0, 2.0, None)
+    assert int(sched.mode) == Mode.NORMAL and set(sigma) == {1.0}
+
+
+def test_rates_must_be_positive() -> None:
+    with pytest.raises(SimError, match="alpha"):
+        GainLaw(alpha=0.0)
