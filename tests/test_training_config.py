@@ -1,0 +1,50 @@
+"""Training config: typed dataclasses from YAML, unknown keys and wrong types rejected."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from forcewatch.commands.train import DEFAULT_CONFIG
+from training.config import load_config
+from training.errors import ConfigError
+
+
+def test_default_config_loads_with_its_values() -> None:
+    cfg = load_config(DEFAULT_CONFIG)
+    assert cfg.model.covariance == "diag" and 32 <= cfg.model.hidden_size <= 64
+    assert 3 <= cfg.model.num_components <= 5 and cfg.data.batch_size == 256
+    assert cfg.data.num_workers == 0 and cfg.trainer.max_time == "00:00:03:00"
+    assert cfg.trainer.strategy == "auto" and cfg.trainer.num_nodes == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("model: {hiden_size: 8}", r"model: unknown key 'hiden_size' \(allowed: covariance,"),
+        ("colour: red", r"config.yaml: unknown key 'colour'"),
+        ("model: {hidden_size: 8.5}", r"model.hidden_size: expected an integer, got 8.5"),
+        ("model: {covariance: tril}", r"model.covariance: 'tril' is not one of 'diag', 'full'"),
+        ("trainer: {deterministic: 1}", r"trainer.deterministic: expected true/false, got 1"),
+        ("trainer: {max_time: '3 minutes'}", r"trainer.max_time must look like DD:HH:MM:SS"),
+        ("optim: {lr: -1}", r"optim.lr must be > 0"),
+        ("model: [1, 2]", r"model: expected a mapping, got list"),
+        ("model: {hidden_size: 8", r"not valid YAML"),
+    ],
+)
+def test_bad_config_is_an_error_naming_the_key(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "config.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_union_types_and_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("trainer: {devices: 2, strategy: ddp, torch_threads: null}\noptim: {lr: 1}")
+    cfg = load_config(path)
+    assert cfg.trainer.devices == 2 and cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)
+    with pytest.raises(ConfigError, match=r"nope.yaml: cannot read config"):
+        load_config(tmp_path / "nope.yaml")

@@ -1,0 +1,144 @@
+"""Model member artifacts: a folder with model.safetensors and model.json, written atomically.
+
+model.json (the "card") holds the architecture, channel names/units/frames, the dataset's
+normalisation and manifest hash, metrics and versions. Loading never unpickles.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from training.config import ModelConfig
+from training.errors import ArtifactError
+from training.model import ForceMDN
+
+MODEL_FORMAT = "forcewatch-model"
+MODEL_FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CARD_FILE = "model.json"
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def versions() -> dict[str, str]:
+    """Versions of the software that made an artifact."""
+    import lightning
+
+    import forcewatch
+
+    return {
+        "forcewatch": forcewatch.__version__,
+        "torch": torch.__version__,
+        "lightning": lightning.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to a temporary sibling, fsync, then rename over path."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2, sort_keys=True)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        Path(tmp).chmod(0o644)  # mkstemp makes 0600; artifacts are for everyone to read
+        Path(tmp).replace(path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path:
+    """Write model.safetensors + model.json into member_dir (must not exist yet); return it."""
+    if member_dir.exists():
+        raise ArtifactError(f"{member_dir}: member folder already exists; not overwriting it")
+    member_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{member_dir.name}.tmp-", dir=member_dir.parent))
+    try:
+        state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": MODEL_FORMAT})
+        full = {
+            "format": MODEL_FORMAT,
+            "format_version": MODEL_FORMAT_VERSION,
+            **card,
+            "weights_sha256": sha256_file(tmp / WEIGHTS_FILE),
+        }
+        write_json_atomic(tmp / CARD_FILE, full)
+        (tmp / WEIGHTS_FILE).chmod(0o644)
+        tmp.chmod(0o755)  # mkdtemp makes 0700
+        tmp.rename(member_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return member_dir
+
+
+def read_card(member_dir: Path) -> dict[str, Any]:
+    """Parse and check model.json of a member folder."""
+    path = member_dir / CARD_FILE
+    if not path.is_file():
+        raise ArtifactError(f"{member_dir}: not a model member ({CARD_FILE} missing)")
+    try:
+        card: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: cannot read model card ({exc})") from None
+    if card.get("format") != MODEL_FORMAT:
+        raise ArtifactError(f"{path}: format {card.get('format')!r} is not {MODEL_FORMAT!r}")
+    version = card.get("format_version")
+    if not isinstance(version, int) or version > MODEL_FORMAT_VERSION:
+        raise ArtifactError(
+            f"{path}: format_version {version!r} is not supported "
+            f"(this forcewatch reads up to {MODEL_FORMAT_VERSION})"
+        )
+    for key in ("architecture", "inputs", "targets", "normalization", "L"):
+        if key not in card:
+            raise ArtifactError(f"{path}: required key {key!r} is missing")
+    return card
+
+
+def model_from_card(card: dict[str, Any]) -> ForceMDN:
+    """An untrained ForceMDN with the architecture recorded in a card."""
+    arch = dict(card["architecture"])
+    input_dim, target_dim = int(arch.pop("input_dim")), int(arch.pop("target_dim"))
+    arch.pop("type", None)
+    return ForceMDN(ModelConfig(**arch), input_dim, target_dim)
+
+
+def load_member(member_dir: Path | str) -> tuple[ForceMDN, dict[str, Any]]:
+    """(model in eval mode, card) of a member folder; weights from safetensors, never pickle."""
+    root = Path(member_dir)
+    card = read_card(root)
+    weights = root / WEIGHTS_FILE
+    if not weights.is_file():
+        raise ArtifactError(f"{root}: {WEIGHTS_FILE} missing")
+    expected = card.get("weights_sha256")
+    if expected is not None and sha256_file(weights) != expected:
+        raise ArtifactError(f"{weights}: sha256 does not match {CARD_FILE} (file changed)")
+    model = model_from_card(card)
+    try:
+        state = load_file(str(weights))
+        model.load_state_dict(state, strict=True)
+    except (RuntimeError, OSError) as exc:
+        msg = str(exc).splitlines()[0]
+        raise ArtifactError(f"{weights}: weights do not fit the architecture ({msg})") from None
+    model.eval()
+    return model, card

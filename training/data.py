@@ -1,0 +1,146 @@
+"""LightningDataModule over a window dataset: normalised float32 windows held in memory."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch.utils.data import DataLoader, TensorDataset
+
+from pipeline.errors import DatasetError
+from training.config import DataConfig
+
+if TYPE_CHECKING:
+    from pipeline.window_dataset import Normalization, WindowDataset, WindowSplit
+
+
+def check_finite_split(
+    split: WindowSplit, input_names: Sequence[str], target_names: Sequence[str]
+) -> None:
+    """Raise DatasetError naming the split, sample, episode and channel of the first NaN/inf."""
+    for arr, names in ((split.inputs, input_names), (split.targets, target_names)):
+        values = np.asarray(arr)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.argmax(bad.any(axis=1)))
+            col = int(np.argmax(bad[row]))
+            episode = int(np.searchsorted(split.episode_offsets, row, side="right")) - 1
+            raise DatasetError(
+                f"split {split.name!r}: sample {row} (episode {episode}) has a "
+                f"non-finite {names[col]} ({values[row, col]}); "
+                "refusing to train on it"
+            )
+
+
+def window_indices(
+    split: WindowSplit, step: int = 1, normal_only: bool = True
+) -> NDArray[np.int64]:
+    """(W', L) sample indices of every step-th window, without windows touching abnormal labels."""
+    starts = np.asarray(split.window_starts)[::step]
+    idx = starts[:, None] + np.arange(split.L)[None, :]  # (W, L)
+    if normal_only and idx.size:
+        idx = idx[np.asarray(split.labels)[idx].max(axis=1) == 0]
+    return idx
+
+
+def normalized_windows(
+    split: WindowSplit, norm: Normalization, step: int = 1, normal_only: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(velocity (W, L, C_in), force (W, L, D)) float32 tensors of the selected windows, normalised.
+
+    Windows are every step-th one, without those holding an abnormal sample when normal_only.
+    The split must be finite (see `check_finite_split`).
+    """
+    x = _normalize(np.asarray(split.inputs), norm.input_mean, norm.input_std)
+    y = _normalize(np.asarray(split.targets), norm.target_mean, norm.target_std)
+    idx = window_indices(split, step, normal_only)
+    return torch.from_numpy(x[idx]), torch.from_numpy(y[idx])
+
+
+def _normalize(
+    samples: NDArray[np.float32], mean: NDArray[np.float64], std: NDArray[np.float64]
+) -> NDArray[np.float32]:
+    return ((samples - mean) / std).astype(np.float32)
+
+
+class WindowDataModule(pl.LightningDataModule):
+    """Train/val loaders of normalised windows; knows the dataset, not the model."""
+
+    def __init__(self, dataset: WindowDataset, config: DataConfig, seed: int = 0) -> None:
+        super().__init__()
+        self.dataset = dataset
+        self.config = config
+        self.seed = seed
+        self.train_data: TensorDataset | None = None
+        self.val_data: TensorDataset | None = None
+
+    @property
+    def input_dim(self) -> int:
+        """Number of velocity channels C_in."""
+        return len(self.dataset.input_names)
+
+    @property
+    def target_dim(self) -> int:
+        """Number of force channels D."""
+        return len(self.dataset.target_names)
+
+    def setup(self, stage: str | None = None) -> None:
+        """Load and normalise both splits once (idempotent)."""
+        if self.train_data is not None:
+            return
+        names = self.dataset.split_names
+        for split in (self.config.train_split, self.config.val_split):
+            if split not in names:
+                raise DatasetError(
+                    f"{self.dataset.root}: split {split!r} not found (have: {', '.join(names)})"
+                )
+        norm = self.dataset.normalization
+        train = self.dataset.split(self.config.train_split)
+        val = self.dataset.split(self.config.val_split)
+        for s in (train, val):
+            check_finite_split(s, self.dataset.input_names, self.dataset.target_names)
+        stats = np.concatenate([norm.input_mean, norm.input_std, norm.target_mean, norm.target_std])
+        if not np.isfinite(stats).all():
+            raise DatasetError(f"{self.dataset.root}: normalization in info.json is not finite")
+        c = self.config
+        self.train_data = TensorDataset(
+            *normalized_windows(train, norm, c.window_step, c.normal_only)
+        )
+        self.val_data = TensorDataset(*normalized_windows(val, norm, c.window_step, c.normal_only))
+        for part, data in ((train, self.train_data), (val, self.val_data)):
+            if len(data) == 0:
+                what = "normal windows" if c.normal_only else "windows"
+                raise DatasetError(f"{self.dataset.root}: split {part.name!r} has no {what}")
+
+    @property
+    def n_train_windows(self) -> int:
+        """Windows the model trains on (after window_step and normal_only)."""
+        self.setup()
+        assert self.train_data is not None
+        return len(self.train_data)
+
+    def train_dataloader(self) -> DataLoader[tuple[torch.Tensor, ...]]:
+        """Shuffled batches, order fixed by the seed."""
+        assert self.train_data is not None
+        gen = torch.Generator().manual_seed(self.seed)
+        return DataLoader(
+            self.train_data,
+            batch_size=self.config.batch_size,
+            shuffle=True,
+            num_workers=self.config.num_workers,
+            generator=gen,
+        )
+
+    def val_dataloader(self) -> DataLoader[tuple[torch.Tensor, ...]]:
+        """Validation batches in order."""
+        assert self.val_data is not None
+        return DataLoader(
+            self.val_data,
+            batch_size=max(self.config.batch_size, 1024),
+            shuffle=False,
+            num_workers=self.config.num_workers,
+        )

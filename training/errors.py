@@ -1,0 +1,15 @@
+"""Errors raised by training; messages name the file, field or batch and the reason."""
+
+from forcewatch.errors import ForcewatchError
+
+
+class TrainingError(ForcewatchError):
+    """Base error of training: bad config, non-finite batch, or a failed run."""
+
+
+class ConfigError(TrainingError):
+    """A training config file is malformed: unknown key, wrong type, or an impossible value."""
+
+
+class ArtifactError(TrainingError):
+    """A model or mixture artifact is missing, malformed, or fails its sha256 check."""

@@ -1,0 +1,113 @@
+"""Scorers in raw units: one member, or a whole mixture by the sum rule in log space.
+
+Members may have different normalisations, so each member's density is computed in raw force
+units: log p_raw = log p_norm - sum_d log target_std_d. Normalisation lives in buffers, so the
+export stage can trace these modules into one graph.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from training.density import log_prob, mean_and_std
+from training.model import ForceMDN
+
+
+def _buffer(values: Sequence[float]) -> Tensor:
+    return torch.tensor([float(v) for v in values], dtype=torch.float32)
+
+
+class MemberScorer(nn.Module):
+    """A member with its normalisation; raw velocity (B, L, C_in), force (B, L, D) in SI units."""
+
+    input_mean: Tensor
+    input_std: Tensor
+    target_mean: Tensor
+    target_std: Tensor
+    log_jacobian: Tensor
+
+    def __init__(self, model: ForceMDN, normalization: dict[str, Any]) -> None:
+        super().__init__()
+        self.model = model
+        self.register_buffer("input_mean", _buffer(normalization["input_mean"]))
+        self.register_buffer("input_std", _buffer(normalization["input_std"]))
+        self.register_buffer("target_mean", _buffer(normalization["target_mean"]))
+        self.register_buffer("target_std", _buffer(normalization["target_std"]))
+        self.register_buffer("log_jacobian", torch.log(self.target_std).sum())
+
+    def forward(self, velocity: Tensor, force: Tensor) -> Tensor:
+        """(B, L) log p(force_t | velocity window) per step in raw force units."""
+        params = self.model((velocity - self.input_mean) / self.input_std)
+        force_norm = (force - self.target_mean) / self.target_std
+        return log_prob(params, force_norm) - self.log_jacobian
+
+    def mean_and_std(self, velocity: Tensor) -> tuple[Tensor, Tensor]:
+        """Predicted force mean and marginal std (B, L, D) in raw units [N]."""
+        mean, std = mean_and_std(self.model((velocity - self.input_mean) / self.input_std))
+        return mean * self.target_std + self.target_mean, std * self.target_std
+
+    def outputs(self, velocity: Tensor, force: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log p per step (B, L), mean (B, L, D), std (B, L, D)) from one GRU pass, raw units."""
+        params = self.model((velocity - self.input_mean) / self.input_std)
+        log_p = log_prob(params, (force - self.target_mean) / self.target_std) - self.log_jacobian
+        mean, std = mean_and_std(params)
+        return log_p, mean * self.target_std + self.target_mean, std * self.target_std
+
+
+class MixtureScorer(nn.Module):
+    """The sum rule over members: p(window) = sum_m w_m p_m(window), in log space.
+
+    forward(velocity (B, L, C_in), force (B, L, D)) in raw units returns score (B,) =
+    logsumexp_m(log w_m + member_scores), member_scores (B, M) = sum_t log p_m(force_t), and
+    the predicted mean and std (B, L, D) of the weight-averaged per-step mixture.
+    """
+
+    def __init__(self, members: Sequence[MemberScorer], weights: Sequence[float]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self._typed_members = tuple(members)
+        w = torch.tensor([float(x) for x in weights], dtype=torch.float32)
+        self.register_buffer("log_weights", torch.log(w / w.sum()))
+
+    log_weights: Tensor
+
+    def member_list(self) -> list[MemberScorer]:
+        """The members, typed."""
+        return list(self._typed_members)
+
+    def member_step_log_probs(self, velocity: Tensor, force: Tensor) -> Tensor:
+        """(B, L, M) per-step log-density of every member in raw units."""
+        return torch.stack([m(velocity, force) for m in self.member_list()], dim=-1)
+
+    def forward(self, velocity: Tensor, force: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(score (B,), member_scores (B, M), mean (B, L, D), std (B, L, D)), raw units."""
+        log_w = self.log_weights
+        w = torch.exp(log_w)
+        scores: list[Tensor] = []
+        mean = torch.zeros_like(force)
+        second = torch.zeros_like(force)
+        for i, member in enumerate(self.member_list()):
+            log_p, m, s = member.outputs(velocity, force)
+            scores.append(log_p.sum(dim=1))
+            mean = mean + w[i] * m
+            second = second + w[i] * (s * s + m * m)
+        member_scores = torch.stack(scores, dim=-1)
+        score = torch.logsumexp(member_scores + log_w, dim=-1)
+        std = torch.sqrt(torch.clamp(second - mean * mean, min=1e-12))
+        return score, member_scores, mean, std
+
+    def mean_and_std(self, velocity: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and std (B, L, D) of sum_m w_m p_m(force_t) per step, raw units."""
+        log_w = self.log_weights
+        w = torch.exp(log_w)
+        mean = torch.zeros_like(velocity[..., :1])  # broadcasts to (B, L, D)
+        second = torch.zeros_like(velocity[..., :1])
+        for i, member in enumerate(self.member_list()):
+            m, s = member.mean_and_std(velocity)
+            mean = mean + w[i] * m
+            second = second + w[i] * (s * s + m * m)
+        return mean, torch.sqrt(torch.clamp(second - mean * mean, min=1e-12))

@@ -1,0 +1,330 @@
+"""Train one member with Lightning and write its artifacts; build or extend a mixture.
+
+Only global rank zero writes files: under DDP every process runs this code, and the others
+return None after `Trainer.fit`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch.callbacks import (
+    Callback,
+    EarlyStopping,
+    ModelCheckpoint,
+    RichProgressBar,
+    TQDMProgressBar,
+)
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+from pipeline.window_dataset import INFO_FILE, WindowDataset
+from training.artifacts import read_card, save_member, sha256_file, versions, write_json_atomic
+from training.config import TrainConfig
+from training.data import WindowDataModule, window_indices
+from training.errors import ArtifactError, TrainingError
+from training.evaluate import evaluate_split
+from training.mixture import (
+    MIXTURE_FILE,
+    MemberEntry,
+    Weighting,
+    data_share_weights,
+    entry_for,
+    load_mixture,
+    read_entries,
+    verify_entry,
+    with_given_weight,
+    write_mixture,
+)
+from training.module import ForceMDNModule
+from training.scorer import MemberScorer
+
+EVAL_FILE = "eval.json"
+
+
+def launcher_is_rank_zero() -> bool:
+    """Whether this process is global rank 0 by the launch environment (before DDP starts)."""
+    env = os.environ
+    if "RANK" in env:
+        return env["RANK"] == "0"
+    return env.get("NODE_RANK", "0") == "0" and env.get("LOCAL_RANK", "0") == "0"
+
+
+class EpochHistory(Callback):
+    """Records wall time since fit start and the validation NLL after every validation run."""
+
+    def __init__(self) -> None:
+        self.start = 0.0
+        self.rows: list[dict[str, float]] = []
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.start = time.perf_counter()
+
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking or "val_nll" not in trainer.callback_metrics:
+            return
+        self.rows.append(
+            {
+                "epoch": float(trainer.current_epoch),
+                "wall_s": time.perf_counter() - self.start,
+                "val_nll": float(trainer.callback_metrics["val_nll"]),
+            }
+        )
+
+
+@dataclass
+class MemberResult:
+    """What train_member produced on rank zero."""
+
+    member_dir: Path
+    card: dict[str, Any]
+    data: dict[str, Any]  # dataset path, info_sha256, train_windows (for mixture.json)
+
+
+def _progress_bar(kind: str) -> list[Callback]:
+    if kind == "tqdm":
+        return [TQDMProgressBar(refresh_rate=20)]
+    if kind == "rich":
+        return [RichProgressBar()]
+    return []
+
+
+def train_member(
+    config: TrainConfig, data_dir: Path, member_dir: Path, log_dir: Path, resume: Path | None = None
+) -> MemberResult | None:
+    """Fit one ForceMDN on a window dataset; on rank zero write member_dir and return it."""
+    dataset = WindowDataset.open(data_dir)
+    t = config.trainer
+    if t.torch_threads is not None:
+        torch.set_num_threads(t.torch_threads)
+    pl.seed_everything(t.seed, workers=True, verbose=False)
+    dm = WindowDataModule(dataset, config.data, seed=t.seed)
+    dm.setup("fit")
+    module = ForceMDNModule(
+        dataclasses.asdict(config.model),
+        dm.input_dim,
+        dm.target_dim,
+        lr=config.optim.lr,
+        weight_decay=config.optim.weight_decay,
+    )
+    checkpoint = ModelCheckpoint(
+        dirpath=log_dir / "checkpoints",
+        filename="best",
+        monitor="val_nll",
+        mode="min",
+        save_top_k=1,
+        save_last=True,
+    )
+    history = EpochHistory()
+    callbacks: list[Callback] = [
+        EarlyStopping(monitor="val_nll", mode="min", patience=t.patience, min_delta=t.min_delta),
+        checkpoint,
+        history,
+        *_progress_bar(t.progress_bar),
+    ]
+    trainer = pl.Trainer(
+        accelerator=t.accelerator,
+        strategy=t.strategy,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        precision=t.precision,  # type: ignore[arg-type]
+        max_epochs=t.max_epochs,
+        max_time=t.max_time,
+        deterministic=t.deterministic,
+        gradient_clip_val=config.optim.grad_clip,
+        limit_train_batches=None if t.limit_train_batches == 1.0 else t.limit_train_batches,
+        log_every_n_steps=t.log_every_n_steps,
+        callbacks=callbacks,
+        logger=[
+            CSVLogger(log_dir, name="csv", version=""),
+            TensorBoardLogger(log_dir, name="tensorboard", version=""),
+        ],
+        enable_progress_bar=t.progress_bar != "none",
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        default_root_dir=log_dir,
+    )
+    start = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
+    wall = time.perf_counter() - start
+    if not trainer.is_global_zero:
+        return None
+    if checkpoint.best_model_path:
+        state = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+        module.load_state_dict(state["state_dict"])
+    model = module.model.cpu().eval()
+    norm = dataset.info["normalization"]
+    val = dataset.split(config.data.val_split)
+    member_eval = evaluate_split(
+        [MemberScorer(model, norm)],
+        [1.0],
+        val,
+        dataset.target_names,
+        [member_dir.name],
+        windows=window_indices(val, config.data.window_step, config.data.normal_only),
+    )
+    n_train = dm.n_train_windows
+    data = {
+        "path": str(data_dir),
+        "info_sha256": sha256_file(Path(data_dir) / INFO_FILE),
+        "train_windows": n_train,
+    }
+    best = checkpoint.best_model_score
+    card = {
+        "architecture": {
+            "type": "bigru-mdn",
+            **dataclasses.asdict(config.model),
+            "input_dim": dm.input_dim,
+            "target_dim": dm.target_dim,
+        },
+        "L": dataset.L,
+        "rate_hz": dataset.rate_hz,
+        "stride": dataset.stride,
+        "inputs": dataset.info["inputs"],
+        "targets": dataset.info["targets"],
+        "normalization": norm,
+        "dataset": {
+            **data,
+            "val_windows": member_eval["windows"],
+            "splits": [config.data.train_split, config.data.val_split],
+        },
+        "training": config.to_json(),
+        "metrics": {
+            "best_val_nll_norm": float(best) if best is not None else None,
+            "epochs": trainer.current_epoch,
+            "global_steps": trainer.global_step,
+            "wall_s": wall,
+            "train_windows_per_s": n_train * max(trainer.current_epoch, 1) / max(wall, 1e-9),
+            "history": history.rows,
+            "validation": member_eval["members"][0]
+            | {"split": member_eval["split"], "windows": member_eval["windows"]},
+        },
+        "versions": versions(),
+    }
+    save_member(member_dir, model, card)
+    return MemberResult(member_dir, card, data)
+
+
+def evaluate_mixture(mixture_path: Path, data_dir: Path, config: TrainConfig) -> dict[str, Any]:
+    """Evaluate every member and the mixture on the dataset's validation split; write eval.json."""
+    mixture = load_mixture(mixture_path)
+    dataset = WindowDataset.open(data_dir)
+    names = [Path(e.path).name for e in mixture.entries]
+    val = dataset.split(config.data.val_split)
+    report = evaluate_split(
+        mixture.member_scorers(),
+        mixture.weights,
+        val,
+        dataset.target_names,
+        names,
+        windows=window_indices(val, config.data.window_step, config.data.normal_only),
+    )
+    report["dataset"] = str(data_dir)
+    write_json_atomic(mixture_path.parent / EVAL_FILE, report)
+    return report
+
+
+def _replace_dir(staging: Path, out: Path) -> None:
+    """Move a finished staging folder to out, replacing an older out in one rename."""
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        out.rename(old)
+        staging.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        staging.rename(out)
+
+
+def train_new_mixture(
+    config: TrainConfig, data_dir: Path, out: Path, resume: Path | None = None
+) -> dict[str, Any] | None:
+    """Train member-000 and write out/mixture.json (replacing out as a whole); rank 0 reports."""
+    staging = out.parent / f".{out.name}.partial"
+    rank_zero = launcher_is_rank_zero()
+    if rank_zero:
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+    try:
+        result = train_member(
+            config, data_dir, staging / "member-000", staging / "logs" / "member-000", resume=resume
+        )
+        if result is None:
+            return None
+        entries = data_share_weights([entry_for(staging, result.member_dir, result.data)])
+        write_mixture(staging / MIXTURE_FILE, entries, "data_share")
+        report = evaluate_mixture(staging / MIXTURE_FILE, data_dir, config)
+        _replace_dir(staging, out)
+    except BaseException:
+        if rank_zero:  # a failed run leaves neither out nor a half-written staging folder
+            shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return report
+
+
+def _next_member_name(mixture_dir: Path, entries: list[MemberEntry]) -> str:
+    taken = {Path(e.path).name for e in entries}
+    i = len(entries)
+    while f"member-{i:03d}" in taken or (mixture_dir / f"member-{i:03d}").exists():
+        i += 1
+    return f"member-{i:03d}"
+
+
+def _check_same_channels(member_dir: Path, dataset: WindowDataset) -> None:
+    """A new member must read and predict the same channels with the same L as the mixture."""
+    card = read_card(member_dir)
+    have = (
+        tuple(c["name"] for c in card["inputs"]),
+        tuple(c["name"] for c in card["targets"]),
+        int(card["L"]),
+    )
+    new = (dataset.input_names, dataset.target_names, dataset.L)
+    if have != new:
+        raise ArtifactError(
+            f"{dataset.root}: channels/L {new} differ from the mixture's members {have}"
+        )
+
+
+def add_member(
+    mixture_path: Path,
+    config: TrainConfig,
+    data_dir: Path,
+    weight: float | None = None,
+    resume: Path | None = None,
+) -> dict[str, Any] | None:
+    """Train one more member on data_dir next to mixture.json; existing members stay untouched."""
+    mixture_dir = mixture_path.parent
+    weighting, entries = read_entries(mixture_path)
+    if weighting == "given" and weight is None:
+        raise ArtifactError(
+            f"{mixture_path}: members have given weights; pass --weight for the new member"
+        )
+    for entry in entries:
+        verify_entry(mixture_dir, entry)
+    _check_same_channels(mixture_dir / entries[0].path, WindowDataset.open(data_dir))
+    name = _next_member_name(mixture_dir, entries)
+    log_dir = mixture_dir / "logs" / name
+    if launcher_is_rank_zero():
+        shutil.rmtree(log_dir, ignore_errors=True)
+    result = train_member(config, data_dir, mixture_dir / name, log_dir, resume=resume)
+    if result is None:
+        return None
+    for entry in entries:  # nothing may have touched the old members while training
+        verify_entry(mixture_dir, entry)
+    new = [*entries, entry_for(mixture_dir, result.member_dir, result.data)]
+    new_weighting: Weighting
+    if weight is not None:
+        new, new_weighting = with_given_weight(new, weight), "given"
+    else:
+        new, new_weighting = data_share_weights(new), "data_share"
+    write_mixture(mixture_path, new, new_weighting)
+    return evaluate_mixture(mixture_path, data_dir, config)
+
+
+__all__ = ["TrainingError", "add_member", "train_member", "train_new_mixture"]
