@@ -194,15 +194,26 @@ def write_window_dataset(
     targets_meta = _channel_json(target_names)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp makes 0700; the dataset should read like any folder
     try:
         split_info: dict[str, Any] = {}
         norm: Normalization | None = None
         for split_name, episodes in splits.items():
             split_dir = tmp / split_name
-            split_dir.mkdir()
+            split_dir.mkdir(mode=0o777 & ~umask)
             ins = [ep.stack(list(input_names)).astype(np.float32) for ep in episodes]
             tgs = [ep.stack(list(target_names)).astype(np.float32) for ep in episodes]
             labs = [ep.labels() for ep in episodes]
+            for k, (ep, xi, yi) in enumerate(zip(episodes, ins, tgs, strict=True)):
+                for arr, names in ((xi, input_names), (yi, target_names)):
+                    bad = ~np.isfinite(arr)
+                    if bad.any():
+                        row, col = (int(v) for v in np.argwhere(bad)[0])
+                        label = ep.metadata.get("name", k)
+                        raise DatasetError(f"{out}: split {split_name!r} episode {label!r} has a "
+                                           f"non-finite {names[col]!r} at sample {row}")
             lengths = np.array([len(ep) for ep in episodes], dtype=np.int64)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             x = np.concatenate(ins) if ins else np.zeros((0, len(input_names)), np.float32)

@@ -68,6 +68,11 @@ def test_errors(tmp_path: Path) -> None:
     out = write_window_dataset(tmp_path / "ds", {"train": [_episode(30, 0, 1)]})
     with pytest.raises(DatasetError, match="split 'test' not found"):
         WindowDataset.open(out).split("test")
+    nan_ep = _episode(30, 0, 4)
+    nan_ep.columns["force.y"][7] = np.nan
+    with pytest.raises(DatasetError, match=r"'ep4' has a non-finite 'force\.y' at sample 7"):
+        write_window_dataset(tmp_path / "nan", {"train": [nan_ep]})
+    assert (out.stat().st_mode & 0o755) == 0o755
     (out / "train" / "labels.npy").unlink()
     with pytest.raises(DatasetError, match="missing file of split 'train'"):
         WindowDataset.open(out).split("train")
