@@ -1,0 +1,582 @@
+"""Ingest: one source log + a recipe -> canonical episodes (uniform grid, tool frame, events).
+
+Each topic the recipe maps is streamed chunk by chunk through `StreamGuard` (validation and
+counts), orientation normalisation (quaternion sign continuity, Euler angles to quaternions) and
+`StreamResampler` (anti-alias FIR + interpolation onto the grid k * period). Only the decimated
+streams are kept. The streams meet on their common grid indices; runs of consecutive indices
+are the episode's segments (a gap in any topic splits it). Per segment, signals in the world
+frame are rotated into the tool frame with the pose, and the velocity is differentiated from the
+pose when no twist is mapped.
+
+Canonical episodes are stored as Parquet (DESIGN.md contract 2) by `write_canonical` and read
+back by `read_canonical`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.align import (
+    StreamResampler,
+    common_grid,
+    contiguous_runs,
+    design_anti_alias,
+    take_on_grid,
+)
+from pipeline.episode import EpisodeLog, Event
+from pipeline.errors import PipelineError, ReaderError, SchemaError
+from pipeline.frames import (
+    quat_continuous,
+    quat_from_euler_xyz,
+    quat_from_xyzw,
+    quat_normalize,
+    velocity_from_pose,
+    world_to_tool,
+)
+from pipeline.quality import Piece, StreamCounts, StreamGuard, check_rate, total_counts
+from pipeline.readers import DEFAULT_CHUNK_SIZE, LogReader, open_log
+from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, load_recipe
+from pipeline.schema import CHANNELS_BY_NAME, EVENT_COLUMN, TIME_COLUMN
+
+INGEST_VERSION = "1"  # bump when the output of ingest changes for the same inputs
+CANONICAL_KEY = b"forcewatch.canonical"
+CANONICAL_FORMAT = "forcewatch.canonical"
+QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
+RATE_PROBE_SAMPLES = 256  # samples seen before the source rate is estimated for the filter
+KIND_WIDTHS = {"vector": 3, "linear": 1, "hold": 1}  # orientation kinds: 4 (quaternion)
+SUFFIX_FORMATS = {
+    ".mcap": "mcap",
+    ".bag": "ros1",
+    ".db3": "ros2",
+    ".csv": "csv",
+    ".parquet": "parquet",
+    ".pq": "parquet",
+}
+
+I64 = NDArray[np.int64]
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class IngestResult:
+    """The canonical segments of one source file and what happened on the way."""
+
+    source: Path
+    sha256: str
+    segments: list[EpisodeLog]
+    quality: dict[str, Any] = field(default_factory=dict)
+
+
+def source_sha256(path: Path) -> str:
+    """sha256 of a file, or of a directory's files (names and bytes, sorted), read in blocks."""
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        if path.is_dir():
+            h.update(str(f.relative_to(path)).encode() + b"\0")
+        with f.open("rb") as fh:
+            while block := fh.read(1 << 20):
+                h.update(block)
+    return h.hexdigest()
+
+
+# ---- topic streams --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Group:
+    """Channels read together: one topic with one stamp source (one `read_fields` pass)."""
+
+    topic: str
+    stamp: str
+    channels: tuple[str, ...]
+    fields: tuple[str, ...]
+    kinds: tuple[str, ...]
+    expected_hz: float | None
+
+    @property
+    def label(self) -> str:
+        return f"{self.topic or '(table)'}[{','.join(self.channels)}]"
+
+    @property
+    def hold(self) -> bool:
+        """Whether the group is resampled by zero-order hold (integer codes)."""
+        return "hold" in self.kinds
+
+    def widths(self) -> list[int]:
+        """Columns per channel after orientation normalisation (quaternions are 4 wide)."""
+        return [KIND_WIDTHS.get(kind, 4) for kind in self.kinds]
+
+
+def _stamp_arg(spec: ChannelSpec, recipe: Recipe) -> str:
+    if isinstance(spec.stamp, ColumnStamp):
+        return spec.stamp.reader_arg()
+    return spec.stamp or recipe.stamp
+
+
+def _groups(recipe: Recipe) -> list[_Group]:
+    by_key: dict[tuple[str, str, bool], list[tuple[str, ChannelSpec]]] = {}
+    for name, spec in [*recipe.channels.items(), *recipe.extras.items()]:
+        key = (spec.topic, _stamp_arg(spec, recipe), spec.kind == "hold")
+        by_key.setdefault(key, []).append((name, spec))
+    groups = []
+    for (topic, stamp, _), members in by_key.items():
+        rates = [s.rate_hz for _, s in members if s.rate_hz is not None]
+        groups.append(
+            _Group(
+                topic=topic,
+                stamp=stamp,
+                channels=tuple(n for n, _ in members),
+                fields=tuple(f for _, s in members for f in s.fields),
+                kinds=tuple(s.kind for _, s in members),
+                expected_hz=rates[0] if rates else None,
+            )
+        )
+    return groups
+
+
+class _Orientation:
+    """Turns a group's raw columns into canonical ones: sign-continuous quaternions (w, x, y, z)."""
+
+    def __init__(self, group: _Group) -> None:
+        self.group = group
+        self.previous: F64 | None = None
+
+    def __call__(self, values: F64) -> F64:
+        parts: list[F64] = []
+        col = 0
+        for kind in self.group.kinds:
+            if kind in KIND_WIDTHS:
+                w = KIND_WIDTHS[kind]
+                parts.append(values[:, col : col + w])
+                col += w
+                continue
+            if kind == "euler_xyz":
+                q = quat_from_euler_xyz(values[:, col : col + 3])
+                col += 3
+            else:
+                raw = values[:, col : col + 4]
+                q = quat_from_xyzw(raw) if kind == "quat_xyzw" else raw
+                col += 4
+            q = quat_continuous(q, self.previous)
+            if len(q):
+                self.previous = q[-1].copy()
+            parts.append(q)
+        return np.concatenate(parts, axis=1) if parts else values
+
+
+def _median_rate(pieces: list[Piece]) -> float | None:
+    diffs = [np.diff(p.t_ns) for p in pieces if len(p.t_ns) > 1]
+    if not diffs:
+        return None
+    dt = float(np.median(np.concatenate(diffs)))
+    return 1e9 / dt if dt > 0 else None
+
+
+def _stream_group(
+    reader: LogReader, source: str, group: _Group, recipe: Recipe, chunk_size: int
+) -> tuple[I64, F64, StreamCounts, float | None]:
+    """Read, validate and resample one group: (grid k (M,), values (M, width), counts, rate)."""
+    guard = StreamGuard(source, group.topic, group.fields, recipe.quality)
+    orient = _Orientation(group)
+    width = sum(group.widths())
+    probe: list[Piece] = []
+    probed = 0
+    resampler: StreamResampler | None = None
+    source_hz: float | None = None
+
+    def feed(pieces: list[Piece]) -> None:
+        assert resampler is not None
+        for p in pieces:
+            if p.new_segment:
+                resampler.start_segment()
+            resampler.push(p.t_ns, p.values)
+
+    def start() -> StreamResampler:
+        nonlocal source_hz
+        source_hz = _median_rate(probe)
+        taps = (
+            None
+            if source_hz is None
+            else design_anti_alias(source_hz, recipe.rate_hz, recipe.anti_alias)
+        )
+        return StreamResampler(recipe.period_ns, width, taps, hold=group.hold)
+
+    def take(pieces: list[Piece]) -> None:
+        nonlocal resampler, probed
+        clean = [Piece(p.t_ns, orient(p.values), p.new_segment) for p in pieces]
+        if resampler is not None:
+            feed(clean)
+            return
+        probe.extend(clean)
+        probed += sum(len(p.t_ns) for p in clean)
+        if probed >= RATE_PROBE_SAMPLES:
+            resampler = start()
+            feed(probe)
+            probe.clear()
+
+    chunks = reader.read_fields(
+        group.topic, list(group.fields), stamp=group.stamp, chunk_size=chunk_size
+    )
+    for chunk in chunks:
+        take(guard.push(chunk.t_ns, chunk.values))
+    take(guard.finish())
+    if resampler is None:
+        resampler = start()
+        feed(probe)
+    k, v = resampler.result()
+    return k, v, guard.counts, source_hz
+
+
+# ---- events and metadata --------------------------------------------------------------------
+
+
+def _events_from_topic(reader: LogReader, path: Path, topic: str) -> tuple[list[Event], bool]:
+    if topic not in reader.topics():
+        return [], False
+    events = []
+    for i, (_, obj) in enumerate(reader.read_json(topic)):
+        try:
+            start: Any = obj["start_ns"]
+            end: Any = obj["end_ns"]
+            events.append(Event(str(obj["kind"]), int(start), int(end)))
+        except KeyError as exc:
+            raise SchemaError(
+                f"{path}: topic {topic} message {i}: field {exc.args[0]} is "
+                "missing (need kind, start_ns, end_ns)"
+            ) from None
+        except (TypeError, ValueError):
+            raise SchemaError(
+                f"{path}: topic {topic} message {i}: start_ns/end_ns are not integers"
+            ) from None
+    return events, True
+
+
+def _events_from_labels(reader: LogReader, column: str, stamp: str, chunk_size: int) -> list[Event]:
+    ts, labels = [], []
+    for chunk in reader.read_fields("", [column], stamp=stamp, chunk_size=chunk_size):
+        ts.append(chunk.t_ns)
+        labels.append(chunk.values[:, 0] >= 0.5)
+    if not ts:
+        return []
+    t = np.concatenate(ts)
+    on = np.concatenate(labels).astype(np.int8)
+    edges = np.diff(np.concatenate([[0], on, [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [
+        Event("abnormal", int(t[a]), int(t[b]) if b < len(t) else int(t[-1]) + 1)
+        for a, b in zip(starts, stops, strict=True)
+    ]
+
+
+def _source_metadata(reader: LogReader) -> dict[str, Any]:
+    record = reader.metadata().get("episode", {})
+    out: dict[str, Any] = {}
+    for key, text in record.items():
+        try:
+            out[key] = json.loads(text)
+        except ValueError:
+            out[key] = text
+    return out
+
+
+def _check_format(path: Path, recipe: Recipe) -> None:
+    if recipe.format == "auto":
+        return
+    found = "ros2" if path.is_dir() else SUFFIX_FORMATS.get(path.suffix.lower(), "unknown")
+    if found != recipe.format:
+        raise ReaderError(
+            f"{path}: recipe {recipe.path.name} expects format {recipe.format}, "
+            f"the file looks like {found}"
+        )
+
+
+# ---- assembling segments --------------------------------------------------------------------
+
+
+def _segment_columns(recipe: Recipe, blocks: dict[str, F64]) -> dict[str, F64]:
+    """Canonical tool-frame columns of one segment from its per-channel blocks (n, 3|4)."""
+    q: F64 | None = None
+    if "orientation" in blocks:
+        q = quat_normalize(quat_continuous(blocks["orientation"]))
+    out: dict[str, F64] = {}
+    for name, names in VECTOR_CHANNELS.items():
+        if name not in blocks:
+            continue
+        v = blocks[name]
+        if recipe.channels[name].frame == "world" and name != "position":
+            assert q is not None
+            v = world_to_tool(v, q)
+        for j, col in enumerate(names):
+            out[col] = v[:, j]  # a view into the resampled stream: no second copy in memory
+    if q is not None:
+        for j, col in enumerate(QUAT_NAMES):
+            out[col] = np.ascontiguousarray(q[:, j])
+    for name in recipe.extras:
+        out[name] = blocks[name][:, 0]
+    if recipe.velocity_source() == "pose":
+        assert q is not None
+        lin, ang = velocity_from_pose(
+            blocks["position"],
+            q,
+            1.0 / recipe.rate_hz,
+            recipe.velocity.savgol_window,
+            recipe.velocity.savgol_order,
+        )
+        for j, ax in enumerate("xyz"):
+            out[f"lin_vel.{ax}"] = np.ascontiguousarray(lin[:, j])
+            out[f"ang_vel.{ax}"] = np.ascontiguousarray(ang[:, j])
+    return out
+
+
+def min_segment_samples(recipe: Recipe) -> int:
+    """Shortest segment kept: min_segment_s, one window, and the Savitzky-Golay window."""
+    n = max(math.ceil(recipe.quality.min_segment_s * recipe.rate_hz), recipe.window.L)
+    if recipe.velocity_source() == "pose":
+        n = max(n, recipe.velocity.savgol_window)
+    return n
+
+
+def ingest_file(
+    path: str | Path,
+    recipe: Recipe,
+    *,
+    rate_hz: float | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    sha256: str | None = None,
+) -> IngestResult:
+    """Turn one source log into canonical segments at the recipe's (or the given) rate.
+
+    Raises a PipelineError naming the file, topic/field and reason for bad input; recoverable
+    oddities are counted in `IngestResult.quality`.
+    """
+    if rate_hz is not None:
+        recipe = recipe.with_rate(rate_hz)
+    src = Path(path)
+    if not src.exists():
+        raise ReaderError(f"{src}: file not found")
+    _check_format(src, recipe)
+    digest = sha256 or source_sha256(src)
+    reader = open_log(src)
+    streams: dict[str, tuple[_Group, I64, F64]] = {}
+    per_topic: dict[str, StreamCounts] = {}
+    source_rates: dict[str, float | None] = {}
+    for group in _groups(recipe):
+        k, v, counts, source_hz = _stream_group(reader, str(src), group, recipe, chunk_size)
+        check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
+        streams[group.label] = (group, k, v)
+        per_topic[group.label] = counts
+        source_rates[group.label] = source_hz
+    common = common_grid([k for _, k, _ in streams.values()])
+    if len(common) == 0:
+        spans = ", ".join(f"{lbl} {c.first_ns}..{c.last_ns} ns" for lbl, c in per_topic.items())
+        raise SchemaError(f"{src}: the topics do not overlap in time ({spans})")
+
+    events: list[Event] = []
+    events_found = True
+    if recipe.events is not None and recipe.events.topic is not None:
+        events, events_found = _events_from_topic(reader, src, recipe.events.topic)
+    elif recipe.events is not None and recipe.events.label_column is not None:
+        stamp = _stamp_arg(recipe.channels["force"], recipe)
+        events = _events_from_labels(reader, recipe.events.label_column, stamp, chunk_size)
+    meta = _source_metadata(reader)
+
+    min_len = min_segment_samples(recipe)
+    runs = contiguous_runs(common)
+    kept = [(a, b) for a, b in runs if b - a >= min_len]
+    short = [(a, b) for a, b in runs if b - a < min_len]
+    if not kept:
+        raise SchemaError(
+            f"{src}: no segment of at least {min_len} samples at "
+            f"{recipe.rate_hz:g} Hz (longest {max(b - a for a, b in runs)})"
+        )
+    P = recipe.period_ns
+    segments: list[EpisodeLog] = []
+    for i, (a, b) in enumerate(kept):
+        k = common[a:b]
+        blocks: dict[str, F64] = {}
+        for group, ks, vs in streams.values():
+            values = take_on_grid(ks, vs, k)
+            col = 0
+            for name, w in zip(group.channels, group.widths(), strict=True):
+                blocks[name] = values[:, col : col + w]
+                col += w
+        t_ns = (k * P).astype(np.int64)
+        end_ns = int(t_ns[-1]) + P
+        seg_events = [e for e in events if e.end_ns > int(t_ns[0]) and e.start_ns < end_ns]
+        name = src.stem if len(kept) == 1 else f"{src.stem}#{i}"
+        segments.append(
+            EpisodeLog(
+                t_ns=t_ns,
+                columns=_segment_columns(recipe, blocks),
+                events=seg_events,
+                metadata={
+                    **meta,
+                    "name": name,
+                    "source": str(src),
+                    "sha256": digest,
+                    "segment": i,
+                    "segments": len(kept),
+                    "rate_hz": recipe.rate_hz,
+                    "recipe_hash": recipe.ingest_hash,
+                },
+            )
+        )
+        segments[-1].validate(f"{src} segment {i}")
+    quality = {
+        "topics": {
+            lbl: {**c.to_json(), "source_rate_hz": source_rates[lbl]}
+            for lbl, c in per_topic.items()
+        },
+        "totals": total_counts(per_topic),
+        "segments": len(kept),
+        "short_segments_dropped": len(short),
+        "short_segment_samples_dropped": int(sum(b - a for a, b in short)),
+        "events": len(events),
+        "events_topic_absent": not events_found,
+        "grid_samples": len(common),
+    }
+    return IngestResult(src, digest, segments, quality)
+
+
+def read_episode(
+    path: str | Path, recipe: Recipe | str | Path, rate_hz: float | None = None
+) -> EpisodeLog:
+    """One source log (or canonical Parquet) as a canonical EpisodeLog with its events.
+
+    Raises PipelineError when gaps split the log into several segments (use `ingest_file`).
+    """
+    src = Path(path)
+    if src.suffix == ".parquet" and is_canonical(src):
+        episode = read_canonical(src)
+        stored = float(episode.metadata.get("rate_hz", 0.0))
+        if rate_hz is not None and abs(stored - rate_hz) > 1e-9:
+            raise PipelineError(
+                f"{src}: canonical episode is at {stored:g} Hz, asked for {rate_hz:g} Hz"
+            )
+        return episode
+    rec = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    result = ingest_file(src, rec, rate_hz=rate_hz)
+    if len(result.segments) != 1:
+        gap = result.quality["totals"]["longest_gap_s"]
+        raise PipelineError(
+            f"{src}: gaps split the episode into {len(result.segments)} "
+            f"segments (longest gap {gap:.3f} s > tolerance "
+            f"{rec.quality.gap_tolerance_s:g} s); use pipeline.ingest.ingest_file"
+        )
+    return result.segments[0]
+
+
+# ---- canonical Parquet ----------------------------------------------------------------------
+
+
+def _arrow() -> tuple[Any, Any]:
+    # pyarrow ships no type information; use it through Any.
+    return importlib.import_module("pyarrow"), importlib.import_module("pyarrow.parquet")
+
+
+def write_canonical(path: str | Path, episode: EpisodeLog) -> Path:
+    """Write a canonical episode as Parquet with schema metadata; atomic (temp + rename)."""
+    pa, pq = _arrow()
+    out = Path(path)
+    names = [c for c in CHANNELS_BY_NAME if c in episode.columns]
+    table = pa.table(
+        {
+            TIME_COLUMN: pa.array(np.asarray(episode.t_ns, np.int64)),
+            **{n: pa.array(np.asarray(episode.columns[n], np.float64)) for n in names},
+            "label": pa.array(episode.labels()),
+            EVENT_COLUMN: pa.array(episode.event_names(), type=pa.string()),
+        }
+    )
+    meta = {
+        "format": CANONICAL_FORMAT,
+        "version": 1,
+        "source": episode.metadata.get("source"),
+        "sha256": episode.metadata.get("sha256"),
+        "rate_hz": episode.metadata.get("rate_hz"),
+        "recipe_hash": episode.metadata.get("recipe_hash"),
+        "frames": {n: CHANNELS_BY_NAME[n].frame.value for n in names},
+        "units": {n: CHANNELS_BY_NAME[n].unit for n in names},
+        "events": [e.to_json() for e in episode.events],
+        "metadata": episode.metadata,
+    }
+    table = table.replace_schema_metadata({CANONICAL_KEY: json.dumps(meta, default=str)})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        pq.write_table(table, tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def _canonical_meta(path: Path) -> dict[str, Any] | None:
+    _, pq = _arrow()
+    try:
+        schema = pq.read_schema(path)
+    except (OSError, ValueError) as exc:
+        raise ReaderError(f"{path}: not a readable Parquet file ({exc})") from None
+    raw = (schema.metadata or {}).get(CANONICAL_KEY)
+    return None if raw is None else dict(json.loads(raw))
+
+
+def is_canonical(path: str | Path) -> bool:
+    """Whether a Parquet file is a canonical episode written by `write_canonical`."""
+    return _canonical_meta(Path(path)) is not None
+
+
+def read_canonical(path: str | Path) -> EpisodeLog:
+    """Read a canonical episode Parquet back into an EpisodeLog (columns, events, metadata)."""
+    _, pq = _arrow()
+    src = Path(path)
+    meta = _canonical_meta(src)
+    if meta is None or meta.get("format") != CANONICAL_FORMAT:
+        raise SchemaError(
+            f"{src}: not a canonical episode (schema metadata {CANONICAL_KEY.decode()!r} missing)"
+        )
+    table = pq.read_table(src)
+    t_ns = np.asarray(table.column(TIME_COLUMN).to_numpy(), dtype=np.int64)
+    columns = {
+        n: np.asarray(table.column(n).to_numpy(), dtype=np.float64)
+        for n in table.column_names
+        if n in CHANNELS_BY_NAME and n != "label"
+    }
+    episode = EpisodeLog(
+        t_ns=t_ns,
+        columns=columns,
+        events=[Event.from_json(e) for e in meta["events"]],
+        metadata=dict(meta["metadata"]),
+    )
+    episode.validate(str(src))
+    return episode
+
+
+def iter_segments(results: list[IngestResult]) -> Iterator[EpisodeLog]:
+    """All segments of several ingest results, in order."""
+    for r in results:
+        yield from r.segments
+
+
+__all__ = [
+    "INGEST_VERSION",
+    "IngestResult",
+    "ingest_file",
+    "is_canonical",
+    "min_segment_samples",
+    "read_canonical",
+    "read_episode",
+    "source_sha256",
+    "write_canonical",
+]
