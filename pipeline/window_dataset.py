@@ -193,6 +193,8 @@ def write_window_dataset(
     inputs_meta = _channel_json(input_names)
     targets_meta = _channel_json(target_names)
     out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by a run that was killed half-way
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     umask = os.umask(0)
     os.umask(umask)

@@ -79,6 +79,7 @@ def test_errors(tmp_path: Path) -> None:
 
 
 def test_failed_write_leaves_previous_dataset(tmp_path: Path) -> None:
+    (tmp_path / ".ds.tmp-killed").mkdir()  # what a killed run leaves behind
     out = write_window_dataset(tmp_path / "ds", {"train": [_episode(30, 0, 1)]})
     bad = _episode(30, 0, 2)
     del bad.columns["force.z"]
