@@ -117,11 +117,14 @@ def test_same_seed_same_weights(dataset, tmp_path):
 
 
 def test_nan_in_dataset_raises_naming_the_window(tmp_path):
-    bad = synthetic_episode(200, seed=5)
-    bad.columns["lin_vel.y"][150] = np.nan
-    train = [synthetic_episode(100, seed=4), bad]
+    train = [synthetic_episode(100, seed=4), synthetic_episode(200, seed=5)]
     val = [synthetic_episode(100, 6)]
     out = write_window_dataset(tmp_path / "ds", {"train": train, "val": val})
+    # The writer refuses NaN, so damage the dataset on disk afterwards (bit rot, a bad copy).
+    inputs = np.load(out / "train" / "inputs.npy", mmap_mode="r+")
+    inputs[250, 1] = np.nan  # lin_vel.y of sample 150 of episode 1
+    inputs.flush()
+    del inputs
     with pytest.raises(
         DatasetError,
         match=r"split 'train': sample 250 \(episode 1\) has a "
