@@ -26,6 +26,7 @@ test: $(STAMP) ## Run the test suite
 
 lint: $(STAMP) ## Run ruff and mypy
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
 # Each area appends its benchmark script with `BENCH_SCRIPTS += tests/bench/bench_x.py`.
@@ -128,3 +129,58 @@ build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CON
 train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
 
 BENCH_SCRIPTS += tests/bench/bench_training.py
+
+# --- incremental mixture (export/adapt.py, export/demo.py --record): adapt ------------------
+# Bundle 1 in closed loop -> stuck episodes -> dataset sim_stuck -> member 2 added to a copy of
+# the mixture (member 1 byte-identical, checked) -> bundle 2 calibrated on the same eval episodes
+# -> both bundles in closed loop on the same fresh seeds -> side-by-side summary.
+.PHONY: adapt
+ADAPT_SCENARIOS ?= collision,dragging,blocking
+ADAPT_EPISODES ?= 12
+ADAPT_DURATION ?= 14
+ADAPT_EVENT_START ?= 3
+ADAPT_SEED ?= 100
+ADAPT_EVAL_SEED ?= 200
+ADAPT_DEMO = --scenarios $(ADAPT_SCENARIOS) --episodes $(ADAPT_EPISODES) --duration $(ADAPT_DURATION) --event-start $(ADAPT_EVENT_START)
+CLOSED_LOOP := build/episodes/closed_loop/manifest.json
+DATASET_STUCK := build/datasets/sim_stuck/info.json
+MIXTURE_SIM2 := build/models/sim2/mixture.json
+BUNDLE_SIM2 := build/bundles/sim2/bundle.json
+CALIBRATION_SIM2 := build/bundles/sim2/calibration.json
+ADAPT_EVAL1 := build/reports/adapt/eval_sim/summary.json
+ADAPT_EVAL2 := build/reports/adapt/eval_sim2/summary.json
+ADAPT_REPORT := build/reports/adapt/comparison.json
+
+$(CLOSED_LOOP): $(CALIBRATION_SIM)
+	$(FW) demo build/bundles/sim --out build/reports/adapt/record --record build/episodes/closed_loop $(ADAPT_DEMO) --seed $(ADAPT_SEED) --no-plots
+
+$(DATASET_STUCK): $(CLOSED_LOOP) datasets/sim_stuck.yaml
+	$(FW) dataset datasets/sim_stuck.yaml --out build/datasets/sim_stuck --jobs $(JOBS)
+
+$(MIXTURE_SIM2): $(MIXTURE_SIM) $(DATASET_STUCK) $(TRAIN_CONFIG)
+	rm -rf build/models/.sim2.partial
+	cp -r build/models/sim build/models/.sim2.partial
+	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim_stuck --add-to build/models/.sim2.partial/mixture.json
+	$(BIN)/python -m export.adapt check $(MIXTURE_SIM) build/models/.sim2.partial/mixture.json
+	rm -rf build/models/sim2 && mv build/models/.sim2.partial build/models/sim2
+
+$(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
+	$(FW) export $(MIXTURE_SIM2) --out build/bundles/sim2 --data build/datasets/sim
+
+$(CALIBRATION_SIM2): $(BUNDLE_SIM2) $(EPISODES_EVAL)
+	$(FW) calibrate build/bundles/sim2 --normal build/episodes/eval --events build/episodes/eval --reports build/reports/adapt/calibration
+
+$(ADAPT_EVAL1): $(CALIBRATION_SIM)
+	$(FW) demo build/bundles/sim --out build/reports/adapt/eval_sim $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
+
+$(ADAPT_EVAL2): $(CALIBRATION_SIM2)
+	$(FW) demo build/bundles/sim2 --out build/reports/adapt/eval_sim2 $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
+
+$(ADAPT_REPORT): $(ADAPT_EVAL1) $(ADAPT_EVAL2) $(CLOSED_LOOP)
+	$(BIN)/python -m export.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
+
+adapt: $(ADAPT_REPORT) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
+	@$(BIN)/python -m export.adapt show $(ADAPT_REPORT)
+
+# Measured: `make adapt` after `make demo` takes about 3 min on 2 cores, so `make all` includes it.
+all: $(ADAPT_REPORT)

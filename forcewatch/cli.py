@@ -42,8 +42,15 @@ def build_app() -> typer.Typer:
 
     @app.callback()
     def _root(
-        version: Annotated[bool, typer.Option("--version", is_eager=True, callback=_print_version,
-                                              help="Print the version and exit.")] = False,
+        version: Annotated[
+            bool,
+            typer.Option(
+                "--version",
+                is_eager=True,
+                callback=_print_version,
+                help="Print the version and exit.",
+            ),
+        ] = False,
     ) -> None:
         """Learn normal contact forces from robot logs and detect abnormal contact."""
 

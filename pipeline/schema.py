@@ -47,8 +47,10 @@ class Channel:
 
 
 def _vec(prefix: str, unit: str, frame: Frame, required: bool, what: str) -> tuple[Channel, ...]:
-    return tuple(Channel(f"{prefix}.{ax}", unit, frame, required, description=f"{what} {ax}")
-                 for ax in ("x", "y", "z"))
+    return tuple(
+        Channel(f"{prefix}.{ax}", unit, frame, required, description=f"{what} {ax}")
+        for ax in ("x", "y", "z")
+    )
 
 
 FORCE = _vec("force", "N", Frame.TOOL, True, "contact force on the tool,")
@@ -56,14 +58,21 @@ TORQUE = _vec("torque", "N*m", Frame.TOOL, False, "contact torque on the tool,")
 LIN_VEL = _vec("lin_vel", "m/s", Frame.TOOL, True, "tool linear velocity,")
 ANG_VEL = _vec("ang_vel", "rad/s", Frame.TOOL, True, "tool angular velocity,")
 POS = _vec("pos", "m", Frame.WORLD, False, "tool position,")
-QUAT = tuple(Channel(f"quat.{c}", "1", Frame.WORLD, False, description=f"tool orientation {c}")
-             for c in ("w", "x", "y", "z"))
+QUAT = tuple(
+    Channel(f"quat.{c}", "1", Frame.WORLD, False, description=f"tool orientation {c}")
+    for c in ("w", "x", "y", "z")
+)
 EXTRA = (
     Channel("target_force.z", "N", Frame.TOOL, description="controller's target normal force"),
     Channel("stiffness_scale", "1", Frame.NONE, description="K_c / K_c,max of the controller"),
     Channel("mode", "1", Frame.NONE, integer=True, description="controller Mode code"),
-    Channel("abnormal_score", "1", Frame.NONE, nan_allowed=True,
-            description="detector's integrated score; NaN when no detector ran"),
+    Channel(
+        "abnormal_score",
+        "1",
+        Frame.NONE,
+        nan_allowed=True,
+        description="detector's integrated score; NaN when no detector ran",
+    ),
     Channel("label", "1", Frame.NONE, integer=True, description="0 normal, 1 abnormal"),
 )
 
@@ -91,8 +100,9 @@ def is_abnormal_event(kind: str) -> bool:
     return kind not in NORMAL_EVENT_KINDS and kind != ""
 
 
-def validate_columns(columns: Mapping[str, Any], source: str,
-                     required: tuple[str, ...] = REQUIRED_NAMES) -> int:
+def validate_columns(
+    columns: Mapping[str, Any], source: str, required: tuple[str, ...] = REQUIRED_NAMES
+) -> int:
     """Check a canonical episode table given as column name -> 1-D array; return its length.
 
     Raises SchemaError naming `source`, the offending column and the reason: missing column,
@@ -105,8 +115,9 @@ def validate_columns(columns: Mapping[str, Any], source: str,
     if t.ndim != 1:
         raise SchemaError(f"{source}: column {TIME_COLUMN!r} must be 1-D, has shape {t.shape}")
     if t.dtype.kind not in "iu":
-        raise SchemaError(f"{source}: column {TIME_COLUMN!r} must be int64 nanoseconds, "
-                          f"has dtype {t.dtype}")
+        raise SchemaError(
+            f"{source}: column {TIME_COLUMN!r} must be int64 nanoseconds, has dtype {t.dtype}"
+        )
     n = int(t.shape[0])
     if n == 0:
         raise SchemaError(f"{source}: episode has no samples")
@@ -114,8 +125,10 @@ def validate_columns(columns: Mapping[str, Any], source: str,
     if n > 1 and not np.all(dt > 0):
         i = int(np.argmax(dt <= 0))
         what = "duplicate" if dt[i] == 0 else "decreasing"
-        raise SchemaError(f"{source}: column {TIME_COLUMN!r} has a {what} stamp at row {i + 1} "
-                          f"({int(t[i])} -> {int(t[i + 1])} ns)")
+        raise SchemaError(
+            f"{source}: column {TIME_COLUMN!r} has a {what} stamp at row {i + 1} "
+            f"({int(t[i])} -> {int(t[i + 1])} ns)"
+        )
     for name in required:
         if name not in columns:
             have = ", ".join(sorted(k for k in columns if k != TIME_COLUMN)) or "none"
@@ -123,8 +136,7 @@ def validate_columns(columns: Mapping[str, Any], source: str,
     for name, values in columns.items():
         if name in (TIME_COLUMN, EVENT_COLUMN):
             if name == EVENT_COLUMN and len(values) != n:
-                raise SchemaError(f"{source}: column {name!r} has {len(values)} rows, "
-                                  f"expected {n}")
+                raise SchemaError(f"{source}: column {name!r} has {len(values)} rows, expected {n}")
             continue
         if name not in CHANNELS_BY_NAME:
             raise SchemaError(f"{source}: column {name!r} is not a known channel")
@@ -139,6 +151,7 @@ def validate_columns(columns: Mapping[str, Any], source: str,
             bad &= ~np.isnan(as_float)
         if bad.any():
             i = int(np.argmax(bad))
-            raise SchemaError(f"{source}: column {name!r} has a non-finite value ({arr[i]}) "
-                              f"at row {i}")
+            raise SchemaError(
+                f"{source}: column {name!r} has a non-finite value ({arr[i]}) at row {i}"
+            )
     return n

@@ -22,7 +22,6 @@ import itertools
 import json
 import os
 import shutil
-import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
+from forcewatch.files import replace_dir, staging_dir
 from pipeline.episode import EpisodeLog
 from pipeline.errors import DatasetError
 from pipeline.schema import CHANNELS_BY_NAME, FORCE_NAMES, VELOCITY_NAMES
@@ -41,8 +41,18 @@ FORMAT_VERSION = 1
 INFO_FILE = "info.json"
 SPLIT_FILES = ("inputs.npy", "targets.npy", "labels.npy", "episodes.npy", "windows.npy")
 KNOWN_INFO_KEYS = frozenset(
-    {"format_version", "L", "stride", "rate_hz", "inputs", "targets", "splits", "normalization",
-     "provenance", "codebase_version"}
+    {
+        "format_version",
+        "L",
+        "stride",
+        "rate_hz",
+        "inputs",
+        "targets",
+        "splits",
+        "normalization",
+        "provenance",
+        "codebase_version",
+    }
 )
 # Standard deviations below this are replaced by 1 so a constant channel does not blow up.
 MIN_STD = 1e-6
@@ -77,8 +87,9 @@ class Normalization:
         )
 
 
-def _window_view(samples: NDArray[np.float32], starts: NDArray[np.int64],
-                 L: int) -> NDArray[np.float32]:
+def _window_view(
+    samples: NDArray[np.float32], starts: NDArray[np.int64], L: int
+) -> NDArray[np.float32]:
     """(W, L, C) read-only view of `samples` (T, C) at `starts` with no copy when regular."""
     if starts.size == 0:
         return np.empty((0, L, samples.shape[1]), dtype=samples.dtype)
@@ -120,8 +131,10 @@ class WindowSplit:
         A view when the window starts are regular (one episode, or stride-aligned episodes);
         otherwise numpy gathers a copy. Use `batch` to gather only a mini-batch.
         """
-        return (_window_view(self.inputs, self.window_starts, self.L),
-                _window_view(self.targets, self.window_starts, self.L))
+        return (
+            _window_view(self.inputs, self.window_starts, self.L),
+            _window_view(self.targets, self.window_starts, self.L),
+        )
 
     def window(self, i: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Window i as (velocity (L, C_in), force (L, D)) views."""
@@ -131,8 +144,10 @@ class WindowSplit:
     def batch(self, indices: NDArray[np.int64]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Windows `indices` (B,) as (velocity (B, L, C_in), force (B, L, D)) copies."""
         starts = self.window_starts[indices]
-        return (_window_view(self.inputs, starts, self.L).copy(),
-                _window_view(self.targets, starts, self.L).copy())
+        return (
+            _window_view(self.inputs, starts, self.L).copy(),
+            _window_view(self.targets, starts, self.L).copy(),
+        )
 
     def window_labels(self) -> NDArray[np.int8]:
         """(W,) label of each window's last sample."""
@@ -146,8 +161,11 @@ class WindowSplit:
 
 def window_starts_for(episode_offsets: NDArray[np.int64], L: int, stride: int) -> NDArray[np.int64]:
     """Start samples (W,) of all windows of length L with the given stride inside each episode."""
-    parts = [np.arange(a, b - L + 1, stride, dtype=np.int64)
-             for a, b in itertools.pairwise(episode_offsets) if b - a >= L]
+    parts = [
+        np.arange(a, b - L + 1, stride, dtype=np.int64)
+        for a, b in itertools.pairwise(episode_offsets)
+        if b - a >= L
+    ]
     return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
@@ -192,19 +210,13 @@ def write_window_dataset(
         raise DatasetError(f"{out}: the 'train' split has no episodes; normalisation needs it")
     inputs_meta = _channel_json(input_names)
     targets_meta = _channel_json(target_names)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.parent.glob(f".{out.name}.tmp-*"):
-        shutil.rmtree(stale, ignore_errors=True)  # left by a run that was killed half-way
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    tmp.chmod(0o777 & ~umask)  # mkdtemp makes 0700; the dataset should read like any folder
+    tmp = staging_dir(out)
     try:
         split_info: dict[str, Any] = {}
         norm: Normalization | None = None
         for split_name, episodes in splits.items():
             split_dir = tmp / split_name
-            split_dir.mkdir(mode=0o777 & ~umask)
+            split_dir.mkdir()
             ins = [ep.stack(list(input_names)).astype(np.float32) for ep in episodes]
             tgs = [ep.stack(list(target_names)).astype(np.float32) for ep in episodes]
             labs = [ep.labels() for ep in episodes]
@@ -214,8 +226,10 @@ def write_window_dataset(
                     if bad.any():
                         row, col = (int(v) for v in np.argwhere(bad)[0])
                         label = ep.metadata.get("name", k)
-                        raise DatasetError(f"{out}: split {split_name!r} episode {label!r} has a "
-                                           f"non-finite {names[col]!r} at sample {row}")
+                        raise DatasetError(
+                            f"{out}: split {split_name!r} episode {label!r} has a "
+                            f"non-finite {names[col]!r} at sample {row}"
+                        )
             lengths = np.array([len(ep) for ep in episodes], dtype=np.int64)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             x = np.concatenate(ins) if ins else np.zeros((0, len(input_names)), np.float32)
@@ -237,14 +251,19 @@ def write_window_dataset(
             for fname, arr in zip(SPLIT_FILES, split_arrays, strict=True):
                 _save_npy(split_dir / fname, arr)
             win_labels = lab[starts + L - 1] if starts.size else np.zeros(0, np.int8)
-            names = list(episode_names[split_name]) if episode_names else [
-                str(ep.metadata.get("name", i)) for i, ep in enumerate(episodes)]
+            names = (
+                list(episode_names[split_name])
+                if episode_names
+                else [str(ep.metadata.get("name", i)) for i, ep in enumerate(episodes)]
+            )
             split_info[split_name] = {
                 "episodes": names,
                 "samples": int(x.shape[0]),
                 "windows": int(starts.size),
-                "label_counts": {"normal": int((win_labels == 0).sum()),
-                                 "abnormal": int((win_labels == 1).sum())},
+                "label_counts": {
+                    "normal": int((win_labels == 0).sum()),
+                    "abnormal": int((win_labels == 1).sum()),
+                },
             }
         assert norm is not None
         info = {
@@ -262,13 +281,7 @@ def write_window_dataset(
             json.dump(info, fh, indent=2, sort_keys=True)
             fh.flush()
             os.fsync(fh.fileno())
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -301,8 +314,10 @@ class WindowDataset:
             raise DatasetError(f"{info_path}: cannot read dataset manifest ({exc})") from exc
         version = info.get("format_version")
         if not isinstance(version, int) or version > FORMAT_VERSION:
-            raise DatasetError(f"{info_path}: format_version {version!r} is not supported "
-                               f"(this forcewatch reads up to {FORMAT_VERSION})")
+            raise DatasetError(
+                f"{info_path}: format_version {version!r} is not supported "
+                f"(this forcewatch reads up to {FORMAT_VERSION})"
+            )
         unknown = sorted(set(info) - KNOWN_INFO_KEYS)
         if unknown:
             warnings.warn(f"{info_path}: ignoring unknown keys {unknown}", stacklevel=2)
@@ -319,8 +334,9 @@ class WindowDataset:
     def split(self, name: str) -> WindowSplit:
         """Memory-map split `name`; DatasetError when it is absent or its files disagree."""
         if name not in self.info["splits"]:
-            raise DatasetError(f"{self.root}: split {name!r} not found "
-                               f"(have: {', '.join(self.split_names)})")
+            raise DatasetError(
+                f"{self.root}: split {name!r} not found (have: {', '.join(self.split_names)})"
+            )
         d = self.root / name
         arrays: list[NDArray[Any]] = []
         for fname in SPLIT_FILES:
@@ -330,9 +346,11 @@ class WindowDataset:
             arrays.append(np.load(p, mmap_mode="r", allow_pickle=False))
         x, y, lab, offsets, starts = arrays
         if x.shape[0] != y.shape[0] or x.shape[0] != lab.shape[0] or int(offsets[-1]) != x.shape[0]:
-            raise DatasetError(f"{d}: arrays of split {name!r} disagree in length "
-                               f"(inputs {x.shape[0]}, targets {y.shape[0]}, labels "
-                               f"{lab.shape[0]}, episodes end at {int(offsets[-1])})")
+            raise DatasetError(
+                f"{d}: arrays of split {name!r} disagree in length "
+                f"(inputs {x.shape[0]}, targets {y.shape[0]}, labels "
+                f"{lab.shape[0]}, episodes end at {int(offsets[-1])})"
+            )
         if x.shape[1] != len(self.input_names) or y.shape[1] != len(self.target_names):
             raise DatasetError(f"{d}: channel count of split {name!r} does not match info.json")
         return WindowSplit(name, self.L, x, y, lab, np.asarray(offsets), np.asarray(starts))

@@ -33,7 +33,8 @@ class Detector(Protocol):
     def reset(self) -> None:
         """Forget the history (start of an episode)."""
 
-    def update(self, t_ns: int, velocity_tool: NDArray[np.float64],
-               force_tool: NDArray[np.float64]) -> Detection:
+    def update(
+        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+    ) -> Detection:
         """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame."""
         ...

@@ -23,8 +23,9 @@ print(json.dumps({"code": result.exit_code, "out": result.output, "heavy": heavy
 
 
 def _probe() -> dict[str, object]:
-    proc = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True,
-                          cwd=ROOT, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", PROBE], capture_output=True, text=True, cwd=ROOT, check=True
+    )
     result: dict[str, object] = json.loads(proc.stdout.strip().splitlines()[-1])
     return result
 
@@ -53,9 +54,17 @@ def test_console_script_runs() -> None:
 
 def test_datasets_folder_does_not_shadow() -> None:
     assert not (ROOT / "datasets" / "__init__.py").exists()
-    proc = subprocess.run([sys.executable, "-c",
-                           "import importlib.util as u; s = u.find_spec('datasets');"
-                           "print(s.origin if s else None)"],
-                          capture_output=True, text=True, cwd=ROOT, check=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import importlib.util as u; s = u.find_spec('datasets');"
+            "print(s.origin if s else None)",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
     origin = proc.stdout.strip()
     assert origin == "None" or "site-packages" in origin, origin

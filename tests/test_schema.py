@@ -52,12 +52,18 @@ def test_valid_table_passes() -> None:
     [
         (lambda c: c.pop("force.z"), "ep.parquet: required column 'force.z' is missing"),
         (lambda c: c.__setitem__("bogus", np.zeros(5)), "column 'bogus' is not a known channel"),
-        (lambda c: c["force.x"].__setitem__(2, np.nan),
-         "column 'force.x' has a non-finite value (nan) at row 2"),
-        (lambda c: c.__setitem__("t_ns", np.array([0, 1, 1, 2, 3], dtype=np.int64)),
-         "column 't_ns' has a duplicate stamp at row 2 (1 -> 1 ns)"),
-        (lambda c: c.__setitem__("t_ns", np.array([0, 2, 1, 3, 4], dtype=np.int64)),
-         "column 't_ns' has a decreasing stamp at row 2"),
+        (
+            lambda c: c["force.x"].__setitem__(2, np.nan),
+            "column 'force.x' has a non-finite value (nan) at row 2",
+        ),
+        (
+            lambda c: c.__setitem__("t_ns", np.array([0, 1, 1, 2, 3], dtype=np.int64)),
+            "column 't_ns' has a duplicate stamp at row 2 (1 -> 1 ns)",
+        ),
+        (
+            lambda c: c.__setitem__("t_ns", np.array([0, 2, 1, 3, 4], dtype=np.int64)),
+            "column 't_ns' has a decreasing stamp at row 2",
+        ),
         (lambda c: c.__setitem__("t_ns", np.arange(5) * 1.0), "must be int64 nanoseconds"),
         (lambda c: c.__setitem__("lin_vel.x", np.zeros(4)), "has shape (4,), expected (5,)"),
     ],
@@ -74,8 +80,11 @@ def test_validation_names_column_and_reason(edit: object, message: str) -> None:
 def test_episode_labels_from_events() -> None:
     cols = _cols(10)
     t = cols.pop("t_ns")
-    ep = EpisodeLog(t, cols, [Event("collision", 2_000_000, 5_000_000),
-                              Event("friction_change", 6_000_000, 9_000_000)])
+    ep = EpisodeLog(
+        t,
+        cols,
+        [Event("collision", 2_000_000, 5_000_000), Event("friction_change", 6_000_000, 9_000_000)],
+    )
     ep.validate()
     np.testing.assert_array_equal(ep.labels(), [0, 0, 1, 1, 1, 0, 0, 0, 0, 0])
     names = ep.event_names()

@@ -34,16 +34,20 @@ def test_layout_views_and_labels(tmp_path: Path) -> None:
     assert vel.shape == (len(tr), 20, 6) and force.shape == (len(tr), 20, 3)
     # The window starting at sample 81 of the concatenation is the first of episode 2.
     assert tr.window_starts[81] == 100
-    np.testing.assert_array_equal(vel[81], train[1].stack(list(VELOCITY_NAMES))[:20]
-                                  .astype(np.float32))
+    np.testing.assert_array_equal(
+        vel[81], train[1].stack(list(VELOCITY_NAMES))[:20].astype(np.float32)
+    )
     labels = tr.window_labels()
     # Window i ends at sample i + 19: abnormal when that sample is in 30..49.
     assert labels[:11].sum() == 0 and labels[11:31].all() and labels[31:81].sum() == 0
     info = json.loads((out / "info.json").read_text())
     assert info["splits"]["train"]["label_counts"] == {"normal": len(tr) - 20, "abnormal": 20}
     # Normalisation from the training split only (val has mean 5).
-    np.testing.assert_allclose(ds.normalization.input_mean, np.concatenate(
-        [e.stack(list(VELOCITY_NAMES)) for e in train]).mean(axis=0), atol=1e-5)
+    np.testing.assert_allclose(
+        ds.normalization.input_mean,
+        np.concatenate([e.stack(list(VELOCITY_NAMES)) for e in train]).mean(axis=0),
+        atol=1e-5,
+    )
     assert np.all(np.abs(ds.normalization.input_mean) < 1.0)
     # Single-episode split: windows are a view of the memory-mapped samples.
     v_val, _ = ds.split("val").windows()

@@ -6,9 +6,7 @@ normalisation and manifest hash, metrics and versions. Loading never unpickles.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import platform
 import shutil
 import tempfile
@@ -18,6 +16,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from forcewatch.files import atomic_write_json, sha256_file
 from training.config import ModelConfig
 from training.errors import ArtifactError
 from training.model import ForceMDN
@@ -26,15 +25,6 @@ MODEL_FORMAT = "forcewatch-model"
 MODEL_FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CARD_FILE = "model.json"
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def versions() -> dict[str, str]:
@@ -49,22 +39,6 @@ def versions() -> dict[str, str]:
         "lightning": lightning.__version__,
         "python": platform.python_version(),
     }
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to a temporary sibling, fsync, then rename over path."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        Path(tmp).chmod(0o644)  # mkstemp makes 0600; artifacts are for everyone to read
-        Path(tmp).replace(path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path:
@@ -82,7 +56,7 @@ def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path
             **card,
             "weights_sha256": sha256_file(tmp / WEIGHTS_FILE),
         }
-        write_json_atomic(tmp / CARD_FILE, full)
+        atomic_write_json(tmp / CARD_FILE, full)
         (tmp / WEIGHTS_FILE).chmod(0o644)
         tmp.chmod(0o755)  # mkdtemp makes 0700
         tmp.rename(member_dir)

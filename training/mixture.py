@@ -11,13 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from forcewatch.files import atomic_write_json, sha256_file
 from training.artifacts import (
     CARD_FILE,
     WEIGHTS_FILE,
     load_member,
-    sha256_file,
     versions,
-    write_json_atomic,
 )
 from training.errors import ArtifactError
 from training.model import ForceMDN
@@ -120,7 +119,7 @@ def write_mixture(path: Path, entries: list[MemberEntry], weighting: Weighting) 
         "members": [{**e.to_json(), "weight": e.weight / total} for e in entries],
         "versions": versions(),
     }
-    write_json_atomic(path, data)
+    atomic_write_json(path, data)
     return path
 
 

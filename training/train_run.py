@@ -25,8 +25,9 @@ from lightning.pytorch.callbacks import (
 )
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+from forcewatch.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.window_dataset import INFO_FILE, WindowDataset
-from training.artifacts import read_card, save_member, sha256_file, versions, write_json_atomic
+from training.artifacts import read_card, save_member, versions
 from training.config import TrainConfig
 from training.data import WindowDataModule, window_indices
 from training.errors import ArtifactError, TrainingError
@@ -227,19 +228,8 @@ def evaluate_mixture(mixture_path: Path, data_dir: Path, config: TrainConfig) ->
         windows=window_indices(val, config.data.window_step, config.data.normal_only),
     )
     report["dataset"] = str(data_dir)
-    write_json_atomic(mixture_path.parent / EVAL_FILE, report)
+    atomic_write_json(mixture_path.parent / EVAL_FILE, report)
     return report
-
-
-def _replace_dir(staging: Path, out: Path) -> None:
-    """Move a finished staging folder to out, replacing an older out in one rename."""
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        out.rename(old)
-        staging.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        staging.rename(out)
 
 
 def train_new_mixture(
@@ -260,7 +250,7 @@ def train_new_mixture(
         entries = data_share_weights([entry_for(staging, result.member_dir, result.data)])
         write_mixture(staging / MIXTURE_FILE, entries, "data_share")
         report = evaluate_mixture(staging / MIXTURE_FILE, data_dir, config)
-        _replace_dir(staging, out)
+        replace_dir(staging, out)
     except BaseException:
         if rank_zero:  # a failed run leaves neither out nor a half-written staging folder
             shutil.rmtree(staging, ignore_errors=True)
