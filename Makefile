@@ -176,11 +176,12 @@ $(ADAPT_EVAL1): $(CALIBRATION_SIM)
 $(ADAPT_EVAL2): $(CALIBRATION_SIM2)
 	$(FW) demo build/bundles/sim2 --out build/reports/adapt/eval_sim2 $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
 
-$(ADAPT_REPORT): $(ADAPT_EVAL1) $(ADAPT_EVAL2) $(CLOSED_LOOP)
+$(ADAPT_REPORT): $(CLOSED_LOOP) $(ADAPT_EVAL2) $(ADAPT_EVAL1)
 	$(BIN)/python -m export.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
 
 adapt: $(ADAPT_REPORT) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
 	@$(BIN)/python -m export.adapt show $(ADAPT_REPORT)
 
-# Measured: `make adapt` after `make demo` takes about 3 min on 2 cores, so `make all` includes it.
+# Measured: `make adapt` after `make demo` took 149 s on 2 cores (268 s with other jobs running);
+# `make all` (about 200 s before) stays far below 20 min, so it includes the loop.
 all: $(ADAPT_REPORT)

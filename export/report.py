@@ -1,7 +1,8 @@
 """The short summary `make all` ends with: calibration figures, demo outcomes, plot paths.
 
-Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json and
-the demo's summary.json (no torch, no simulation).
+Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json,
+the demo's summary.json and, when present, `make adapt`'s build/reports/adapt/comparison.json
+(no torch, no simulation).
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ def _fmt(value: Any, spec: str = ".0f", unit: str = "") -> str:
     return "n/a" if value is None else f"{value:{spec}}{unit}"
 
 
-def summary_lines(bundle: Path, demo_dir: Path) -> list[str]:
-    """Lines of the end-of-pipeline summary."""
+ADAPT_COMPARISON = Path("build/reports/adapt/comparison.json")
+
+
+def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARISON) -> list[str]:
+    """Lines of the end-of-pipeline summary (with `make adapt`'s comparison when it exists)."""
     manifest = json.loads((bundle / "bundle.json").read_text())
     cal = json.loads((bundle / "calibration.json").read_text())
     fig, meth = cal.get("figures") or {}, cal.get("method") or {}
@@ -59,6 +63,11 @@ def summary_lines(bundle: Path, demo_dir: Path) -> list[str]:
     )
     plots += sorted(demo_dir.glob("*.png"))
     lines += [f"plot {p}" for p in plots]
+    if adapt_file.is_file():
+        from export.adapt import report_lines
+
+        lines += report_lines(json.loads(adapt_file.read_text()))
+        lines.append(f"adapt comparison {adapt_file}")
     return lines
 
 

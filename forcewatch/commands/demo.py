@@ -16,17 +16,51 @@ def demo(
         "build/reports/demo"
     ),
     scenarios: Annotated[
-        str, typer.Option(help="Comma-separated scenarios to run.")
+        str, typer.Option(help="Comma-separated scenarios, cycled over the episodes.")
     ] = "collision,dragging,contact_loss,flat",
     duration: Annotated[float, typer.Option(help="Episode length [s].")] = 10.0,
-    seed: Annotated[int, typer.Option(help="Seed of the first episode.")] = 7,
+    seed: Annotated[int, typer.Option(help="Seed of the first episode (then seed + 1, ...).")] = 7,
+    episodes: Annotated[
+        int | None,
+        typer.Option(help="Number of episodes (scenarios cycled); default one per scenario."),
+    ] = None,
+    event_start: Annotated[
+        float | None,
+        typer.Option(help="Event onset [s] in every episode; default: the scenario's random one."),
+    ] = None,
+    record: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write each episode as MCAP into this folder (stuck/, not_stuck/) "
+            "with manifest.json listing the stuck verdicts."
+        ),
+    ] = None,
+    grace: Annotated[
+        float | None,
+        typer.Option(
+            help="Stuck if out of NORMAL later than this after the event ended [s]; "
+            "default 1/beta + 1 s."
+        ),
+    ] = None,
+    plots: Annotated[bool, typer.Option(help="Draw one plot per episode.")] = True,
 ) -> None:
     """Run the reference controller with DetectorRuntime; plot force, score, mode, stiffness."""
     with user_errors():
         from export.demo import run_demo
 
         names = [s.strip() for s in scenarios.split(",") if s.strip()]
-        summary = run_demo(bundle, out, scenarios=names, duration_s=duration, seed=seed)
+        summary = run_demo(
+            bundle,
+            out,
+            scenarios=names,
+            duration_s=duration,
+            seed=seed,
+            episodes=episodes,
+            event_start_s=event_start,
+            record_dir=record,
+            grace_s=grace,
+            plots=plots,
+        )
         for ep in summary["episodes"]:
             if "error" in ep:
                 typer.echo(f"{ep['episode']}: simulation failed ({ep['error']})")
@@ -36,9 +70,19 @@ def demo(
                 f"{ep['episode']}: events {len(ep['events'])}, ADAPTIVE after onset "
                 f"{'yes' if ep['detected'] else 'no'} (latency {lat}), false alarms "
                 f"{ep['false_alarms']}, min stiffness {ep['min_stiffness_scale']:.2f}, "
-                f"final mode {ep['final_mode']}"
+                f"final mode {ep['final_mode']}, "
+                f"{'STUCK' if ep['stuck'] else 'not stuck'} ({ep['stuck_check']['reason']})"
             )
-            typer.echo(f"  plot {ep['plot']}")
+            if "plot" in ep:
+                typer.echo(f"  plot {ep['plot']}")
+        c = summary["counts"]
+        typer.echo(
+            f"{c['episodes']} episodes ({c['failed']} failed): {c['with_events']} with events, "
+            f"{c['detected']} detected, {c['back_to_normal']} back to NORMAL, "
+            f"{c['stuck']} stuck of {c['judgeable']} judgeable, {c['false_alarms']} false alarms"
+        )
+        if "recording" in summary:
+            typer.echo(f"wrote {summary['recording']}")
         typer.echo(f"wrote {Path(out) / 'summary.json'}")
 
 
