@@ -11,8 +11,14 @@ JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 .DEFAULT_GOAL := help
 .PHONY: help setup test lint bench clean
 
+# `make help` lists these first, in pipeline order, then any other documented target.
+HELP_ORDER := all test setup collect dataset train export calibrate demo adapt plot-sim dataset-kuka bench lint clean help
+
 help: ## List the targets a newcomer would type
-	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-10s %s\n", $$1, $$2}'
+	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' -v order="$(HELP_ORDER)" \
+	  'BEGIN { n = split(order, o, " "); for (i = 1; i <= n; i++) rank[o[i]] = i } \
+	   { r = ($$1 in rank) ? rank[$$1] : 100; printf "%03d  make %-13s %s\n", r, $$1, $$2 }' \
+	  | sort | cut -c6-
 
 setup: $(STAMP) ## Create .venv with pip and install forcewatch (editable) with the pinned versions
 
@@ -24,7 +30,7 @@ $(STAMP): pyproject.toml constraints.txt
 test: $(STAMP) ## Run the test suite
 	$(BIN)/python -m pytest -q -n $(JOBS) --timeout 600 tests
 
-lint: $(STAMP) ## Run ruff and mypy
+lint: $(STAMP) ## Run ruff (lint and format check) and mypy
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
@@ -113,7 +119,7 @@ calibrate: $(CALIBRATION_SIM) ## Calibrate the bundle's threshold on build/episo
 
 demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in build/reports/demo)
 
-all: $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> demo, then print a summary
+all: $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> demo -> adapt, then print a summary
 	@$(BIN)/python -m export.report build/bundles/sim build/reports/demo
 
 BENCH_SCRIPTS += tests/bench/bench_detector.py
