@@ -16,6 +16,26 @@ Each step, with sigma the gain scale of `sim_collect.gains`:
   inertia term M_c (a_d - a) of DESIGN.md is left out (M_c = 0): it needs a measured
   acceleration, and the wiping accelerations are small.
 - tau = J^T F_m + qfrc_bias + (I - J^T (J J^T + lambda I)^-1 J) tau_posture; motor limits clip.
+
+Mode transitions (the set-point, not only the gains, changes with the mode), so that leaving the
+soft mode never slams the tool back onto its path:
+- The impedance set-point is x_sp = x_n + delta with x_n = VMP position + force offset (the
+  nominal set-point) and delta (3,) [m] a deviation; the orientation set-point is q_sp, or the
+  nominal R_d when attached. In NORMAL, delta = 0 and q_sp = R_d: the law above, unchanged.
+- ADAPTIVE (`adaptive=True`): the robot yields. delta follows the measured position
+  (x_n + delta -> x with time constant `yield_tau`) and q_sp the measured orientation, so the
+  impedance error is bled off instead of stored; the force, orientation and torque integrators
+  decay with `integrator_decay_tau`. Nothing winds up while a person holds the arm.
+- RECOVERY (and NORMAL until reattached): delta shrinks toward 0 at most `return_speed` [m/s],
+  slowed to `return_speed_contact` in contact (sliding back fast raises the friction force) and
+  within `approach_distance` of the nominal depth (the tool touches down slowly); q_sp turns
+  toward R_d at most `return_rot_speed` [rad/s]; meanwhile the gains grow by eq. (8). The
+  desired velocity includes that return velocity. While delta != 0 and out of contact the force
+  loop may ease but not press deeper (pressing into the air would only wind up the offset). In
+  ADAPTIVE the friction fit and the normal estimate hold (the force is the disturbance's).
+- Always: the spring terms are bounded, |K_c (x_sp - x)| <= `max_spring_force` and
+  |K_rot e_rot| <= `max_spring_torque` (error clipped), so a blocked or displaced tool is pushed
+  with a bounded force at any stiffness; in normal wiping the bound is never reached.
 """
 
 from __future__ import annotations
@@ -67,6 +87,14 @@ class ControllerConfig:
     damping_lambda: float = 1e-3
     friction_forgetting: float = 0.999
     friction_init: float = 0.3
+    yield_tau: float = 0.02  # s: ADAPTIVE set-point follows the measured pose this fast
+    integrator_decay_tau: float = 0.1  # s: ADAPTIVE decay of the PID integrators
+    return_speed: float = 0.1  # m/s: bounded return of the set-point to the path, off contact
+    return_speed_contact: float = 0.04  # m/s: the same in contact or near the surface
+    approach_distance: float = 0.02  # m: "near" = this close to the nominal depth
+    return_rot_speed: float = 0.5  # rad/s: bounded return of the orientation set-point
+    max_spring_force: float = 60.0  # N: bound of |K_c (x_sp - x)|
+    max_spring_torque: float = 12.0  # N*m: bound of |K_rot e_rot|
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:
@@ -143,6 +171,16 @@ class ReferenceController:
         self._null_kd = np.zeros((N_JOINTS, N_JOINTS))
         self._null_c = np.zeros(N_JOINTS)
         self._steps = 0
+        self._a_yield = TIMESTEP / (cfg.yield_tau + TIMESTEP)
+        self._int_decay = math.exp(-TIMESTEP / cfg.integrator_decay_tau)
+        self._ret_rot_step = cfg.return_rot_speed * TIMESTEP
+        self._quat_meas = np.zeros(4)
+        # Set-point deviation from the nominal (mode transitions, see the module docstring).
+        self._dev = [0.0, 0.0, 0.0]
+        self._attached = True
+        self._q_sp = [1.0, 0.0, 0.0, 0.0]
+        self._rot_attached = True
+        self.clipped_steps = 0  # steps where a spring bound was active
         self.reset_reference()
 
     # ------------------------------------------------------------------ state
@@ -162,6 +200,10 @@ class ReferenceController:
         self._t_int = [0.0, 0.0]
         self._wrench = [0.0] * 6
         self.state[:] = 0.0
+        self._dev = [0.0, 0.0, 0.0]
+        self._attached = True
+        self._q_sp = list(self._quat_d)
+        self._rot_attached = True
 
     @property
     def rotation_reference(self) -> FloatArray:
@@ -174,6 +216,17 @@ class ReferenceController:
     def force_offset(self) -> FloatArray:
         """(3,) [m] world offset of the reference along the tool axis built by the force loop."""
         return np.array(self._offset)
+
+    @property
+    def setpoint_deviation(self) -> FloatArray:
+        """(3,) [m] world offset of the impedance set-point from the nominal one (0 when
+        attached)."""
+        return np.array(self._dev)
+
+    @property
+    def attached(self) -> bool:
+        """Whether the set-point is back on the nominal path and orientation."""
+        return self._attached and self._rot_attached
 
     @property
     def normal_estimate(self) -> FloatArray:
@@ -190,13 +243,15 @@ class ReferenceController:
         ref_vel: list[float],
         sigma: float,
         noise: list[float] | None = None,
+        adaptive: bool = False,
     ) -> None:
         """One 1 ms control step; writes data.ctrl for the arm motors.
 
         target_force [N] and its rate [N/s] along the tool axis; ref_pos (3,) [m] and ref_vel (3,)
         [m/s] the VMP reference in the world frame; sigma the gain scale in [0, 1]; noise (6,)
-        [N, N*m] added to the raw F/T reading (sensor noise). Small vectors are Python floats
-        here: at 1 kHz numpy's per-call cost would dominate.
+        [N, N*m] added to the raw F/T reading (sensor noise); adaptive: the mode is ADAPTIVE (the
+        set-point yields). Small vectors are Python floats here: at 1 kHz numpy's per-call cost
+        would dominate.
         """
         cfg = self.config
         dt = TIMESTEP
@@ -249,9 +304,12 @@ class ReferenceController:
         ex, ey, ez = ref_pos[0] - x0, ref_pos[1] - x1, ref_pos[2] - x2
         en = ex * z0 + ey * z1 + ez * z2
         ex, ey, ez = ex - en * z0, ey - en * z1, ez - en * z2
-        if ex * ex + ey * ey + ez * ez > self._hold_err2 and err > 0.0:
+        returning = not self._attached and f_n < cfg.contact_threshold
+        if err > 0.0 and (returning or ex * ex + ey * ey + ez * ez > self._hold_err2):
             err = 0.0
-        if sigma > 0.0:
+        if adaptive:
+            self._f_int *= self._int_decay
+        elif sigma > 0.0:
             lim = cfg.force_int_limit
             self._f_int = min(max(self._f_int + sigma * err * dt, -lim), lim)
         d_err = (err - self._f_err_prev) / dt
@@ -282,7 +340,9 @@ class ReferenceController:
             vn = v0 * nh[0] + v1 * nh[1] + v2 * nh[2]
             vt0, vt1, vt2 = v0 - vn * nh[0], v1 - vn * nh[1], v2 - vn * nh[2]
             speed = math.sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
-            if speed > cfg.min_slide_speed:
+            # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
+            # friction fit and the normal estimate.
+            if speed > cfg.min_slide_speed and not adaptive:
                 # Force of the surface on the tool (world) and its friction part along -v_t.
                 e0 = -(r0 * fx + r1 * fy + r2 * f_n)
                 e1 = -(r3 * fx + r4 * fy + r5 * f_n)
@@ -313,15 +373,22 @@ class ReferenceController:
             else:
                 e0 = e1 = e2 = 0.0
             ri = self._r_int
-            ri[0] += e0 * dt
-            ri[1] += e1 * dt
-            ri[2] += e2 * dt
+            if adaptive:
+                decay = self._int_decay
+                ri[0], ri[1], ri[2] = ri[0] * decay, ri[1] * decay, ri[2] * decay
+                ti = self._t_int
+                ti[0], ti[1] = ti[0] * decay, ti[1] * decay
+            else:
+                ri[0] += e0 * dt
+                ri[1] += e1 * dt
+                ri[2] += e2 * dt
             kp, ki = sigma * cfg.rot_kp, sigma * cfg.rot_ki
             wr0, wr1, wr2 = kp * e0 + ki * ri[0], kp * e1 + ki * ri[1], kp * e2 + ki * ri[2]
             if cfg.torque_kp or cfg.torque_ki:
                 ti = self._t_int
-                ti[0] += wr[3] * dt
-                ti[1] += wr[4] * dt
+                if not adaptive:
+                    ti[0] += wr[3] * dt
+                    ti[1] += wr[4] * dt
                 a0 = -sigma * (cfg.torque_kp * wr[3] + cfg.torque_ki * ti[0])
                 a1 = -sigma * (cfg.torque_kp * wr[4] + cfg.torque_ki * ti[1])
                 wr0, wr1, wr2 = (
@@ -356,6 +423,44 @@ class ReferenceController:
             else:
                 qw, qx, qy, qz = self._quat_d
 
+        # Set-point deviation: yield in ADAPTIVE, bounded return otherwise (module docstring).
+        dev = self._dev
+        rv0 = rv1 = rv2 = 0.0  # return velocity of the set-point [m/s]
+        if adaptive:
+            b = self._a_yield
+            dev[0] += b * (x0 - ref_pos[0] - off[0] - dev[0])
+            dev[1] += b * (x1 - ref_pos[1] - off[1] - dev[1])
+            dev[2] += b * (x2 - ref_pos[2] - off[2] - dev[2])
+            self._attached = False
+            mujoco.mju_mat2Quat(self._quat_meas, self._xmat)
+            mw, mx, my, mz = self._quat_meas.tolist()
+            self._q_sp = self._toward(mw, mx, my, mz, b, 0.0)
+            self._rot_attached = False
+        else:
+            if not self._attached:
+                # Slow in contact and within approach_distance of the nominal depth along the
+                # tool axis: the surface is near, the tool must touch down gently.
+                above = -(dev[0] * z0 + dev[1] * z1 + dev[2] * z2)
+                speed = (
+                    cfg.return_speed_contact
+                    if f_n > cfg.contact_threshold or above < cfg.approach_distance
+                    else cfg.return_speed
+                )
+                n_dev = math.sqrt(dev[0] * dev[0] + dev[1] * dev[1] + dev[2] * dev[2])
+                if n_dev <= speed * dt:
+                    dev[0] = dev[1] = dev[2] = 0.0
+                    self._attached = True
+                else:
+                    k = 1.0 - speed * dt / n_dev
+                    dev[0], dev[1], dev[2] = dev[0] * k, dev[1] * k, dev[2] * k
+                    k = -speed / n_dev
+                    rv0, rv1, rv2 = dev[0] * k, dev[1] * k, dev[2] * k
+            if not self._rot_attached:
+                self._q_sp = self._toward(qw, qx, qy, qz, 0.0, self._ret_rot_step)
+                self._rot_attached = self._q_sp == [qw, qx, qy, qz]
+        if not self._rot_attached:
+            qw, qx, qy, qz = self._q_sp
+
         # Orientation error: vee of the skew part of R_d R^T (world), R_d from the quaternion.
         d0 = 1.0 - 2.0 * (qy * qy + qz * qz)
         d1 = 2.0 * (qx * qy - qz * qw)
@@ -375,10 +480,24 @@ class ReferenceController:
         self.sample = (*wr, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
         kt, kr = sigma * cfg.kc_trans, sigma * cfg.kc_rot
         dtr, drr = sigma * cfg.dc_trans, sigma * cfg.dc_rot
+        ep0 = ref_pos[0] + off[0] + dev[0] - x0
+        ep1 = ref_pos[1] + off[1] + dev[1] - x1
+        ep2 = ref_pos[2] + off[2] + dev[2] - x2
+        # Bounded spring terms: clip the errors so that |K e| stays below the limits.
+        e2 = (ep0 * ep0 + ep1 * ep1 + ep2 * ep2) * kt * kt
+        if e2 > cfg.max_spring_force * cfg.max_spring_force:
+            k = cfg.max_spring_force / math.sqrt(e2)
+            ep0, ep1, ep2 = ep0 * k, ep1 * k, ep2 * k
+            self.clipped_steps += 1
+        e2 = (eo0 * eo0 + eo1 * eo1 + eo2 * eo2) * kr * kr
+        if e2 > cfg.max_spring_torque * cfg.max_spring_torque:
+            k = cfg.max_spring_torque / math.sqrt(e2)
+            eo0, eo1, eo2 = eo0 * k, eo1 * k, eo2 * k
+            self.clipped_steps += 1
         self._fm[:] = (
-            kt * (ref_pos[0] + off[0] - x0) + dtr * (ref_vel[0] + vf * z0 - v0),
-            kt * (ref_pos[1] + off[1] - x1) + dtr * (ref_vel[1] + vf * z1 - v1),
-            kt * (ref_pos[2] + off[2] - x2) + dtr * (ref_vel[2] + vf * z2 - v2),
+            kt * ep0 + dtr * (ref_vel[0] + vf * z0 + rv0 - v0),
+            kt * ep1 + dtr * (ref_vel[1] + vf * z1 + rv1 - v1),
+            kt * ep2 + dtr * (ref_vel[2] + vf * z2 + rv2 - v2),
             kr * eo0 + drr * (wr0 - w0),
             kr * eo1 + drr * (wr1 - w1),
             kr * eo2 + drr * (wr2 - w2),
@@ -400,3 +519,26 @@ class ReferenceController:
             - self._null_kp @ self._qpos
             - self._null_kd @ qd
         )
+
+    def _toward(
+        self, gw: float, gx: float, gy: float, gz: float, fraction: float, max_angle: float
+    ) -> list[float]:
+        """The orientation set-point q_sp moved toward the goal quaternion g: by `fraction` of
+        the way (fraction > 0), else by at most `max_angle` [rad], reaching g exactly when closer.
+        """
+        pw, px, py, pz = self._q_sp
+        goal = [gw, gx, gy, gz]
+        dot = pw * gw + px * gx + py * gy + pz * gz
+        if dot < 0.0:  # the same rotation, the short way round
+            gw, gx, gy, gz, dot = -gw, -gx, -gy, -gz, -dot
+        if fraction <= 0.0:
+            angle = 2.0 * math.acos(min(dot, 1.0))
+            if angle <= max_angle:
+                return goal  # exactly the goal, so that the caller sees it is reached
+            fraction = max_angle / angle
+        qw = pw + fraction * (gw - pw)
+        qx = px + fraction * (gx - px)
+        qy = py + fraction * (gy - py)
+        qz = pz + fraction * (gz - pz)
+        qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        return [qw * qn, qx * qn, qy * qn, qz * qn]

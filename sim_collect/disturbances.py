@@ -1,8 +1,9 @@
 """The scenario's actions on the cell, step by step, and the ground truth they leave.
 
 `DisturbanceDriver.before_step(i, k)` acts before physics step i (pattern step k): it drives the
-table's slide (moving table, dropping table), changes the friction, puts the tray down, moves the
-person's forearm, applies the person's pull. `after_step(i, target)` records what happened:
+table's slide (moving table, dropping table), changes the friction, puts the tray down (and parks
+it again after `stay_s`), moves the person's forearm in (and out after `stay_s`), applies the
+person's pull. `after_step(i, target)` records what happened:
 robot-obstacle contacts above CONTACT_ONSET_N, loss and return of the contact force. `events()`
 turns that record into `pipeline.episode.Event`s:
 - collision, blocking: first to last robot contact with the tray / forearm;
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 from pipeline.episode import Event
 from sim_collect.reference import ReferenceTracks
 from sim_collect.scenarios import ScenarioSpec
-from sim_collect.scene import HAND_HOME, N_JOINTS, TIMESTEP, TRAY_HALF
+from sim_collect.scene import HAND_HOME, N_JOINTS, PARKED_TRAY, TIMESTEP, TRAY_HALF
 
 FloatArray = NDArray[np.float64]
 RATE_HZ = 1000.0
@@ -35,6 +36,7 @@ PLACE_CLEARANCE = 0.2  # m: the forearm is put down at least this far from the t
 CONTACT_ONSET_N = 1.0  # N: robot-obstacle contact counts for the event above this normal force
 HAND_TRAVEL = 0.4  # m: the person's forearm slides in over the table this far
 HAND_SPEED = 0.3  # m/s
+HAND_LIFT = 0.15  # m: the forearm is lifted this high when the person takes it away
 TABLE_DROP_S = 0.06  # s: the table drops within this time
 
 
@@ -56,6 +58,10 @@ class DisturbanceDriver:
         self.kind = dist.kind
         self.start = round(dist.start_s * RATE_HZ) if dist.kind else self.n + 1
         self.drag_end = self.start + round((2.0 * dist.ramp_s + dist.duration_s) * RATE_HZ)
+        # Step at which the person takes the tray / forearm away again (never when None).
+        self.remove_at = (
+            self.start + round(dist.stay_s * RATE_HZ) if dist.stay_s is not None else self.n + 1
+        )
         m = model
         surface = spec.surface
         self.table_ctrl = -1
@@ -106,9 +112,17 @@ class DisturbanceDriver:
             elif i >= self.start:
                 s = min((i - self.start) * TIMESTEP / TABLE_DROP_S, 1.0)
                 d.ctrl[self.table_ctrl] = -dist.magnitude * s
+        if self.kind == "collision" and i == self.remove_at:
+            self._park_tray()
         if self.kind == "blocking" and i >= self.start:
             s = min((i - self.start) * TIMESTEP * HAND_SPEED / HAND_TRAVEL, 1.0)
+            lift = 0.0
+            if i >= self.remove_at:  # the person lifts the forearm and draws it back
+                back = (i - self.remove_at) * TIMESTEP * HAND_SPEED
+                s = min(s, max(1.0 - back / HAND_TRAVEL, 0.0))
+                lift = min(back, HAND_LIFT)
             target = self.hand_from + s * (self.hand_to - self.hand_from)
+            target[2] += lift
             d.ctrl[self.hand_ctrl : self.hand_ctrl + 3] = target - np.asarray(HAND_HOME)
         elif self.kind == "dragging" and self.start <= i <= self.drag_end:
             d.xfrc_applied[self.wrist, :3] = self._pull(i) if i < self.drag_end else 0.0
@@ -158,6 +172,14 @@ class DisturbanceDriver:
         elif self.kind == "dragging":
             self.drag_goal = np.array(self.tool) + DRAG_DISTANCE * np.asarray(dist.direction)
             self.tool_prev = np.array(self.tool)
+
+    def _park_tray(self) -> None:
+        """The person takes the tray away: back to its parking pose, at rest."""
+        m, d = self.m, self.d
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "tray_free")
+        qadr, dadr = int(m.jnt_qposadr[jid]), int(m.jnt_dofadr[jid])
+        d.qpos[qadr : qadr + 7] = (*PARKED_TRAY, 1.0, 0.0, 0.0, 0.0)
+        d.qvel[dadr : dadr + 6] = 0.0
 
     def _pull(self, i: int) -> FloatArray:
         """The person's pull [N] (world) at step i: a ramped, force-limited spring-damper toward

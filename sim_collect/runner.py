@@ -135,7 +135,7 @@ class EpisodeSim:
                     ref_vel[2],
                 ]
             target = force_list[k]
-            ctl.step(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i])
+            ctl.step(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
             mujoco.mj_step2(m, d)
             if mode_code != ADAPTIVE:
                 k += 1

@@ -5,6 +5,8 @@ and `friction_change` (the surface's friction jumps mid-episode; normal, but dif
 Disturbances with ground truth (on the flat table unless `surface=` overrides it):
 - `collision`: a tray is put down on the path ahead of the sponge; event = robot-tray contact.
 - `blocking`: a person's forearm moves in onto the path and stays; event = robot-arm contact.
+  With `event_stay_s` the tray / forearm is taken away again after that time (so wiping can
+  resume); without it, it stays to the end.
 - `dragging`: a person pulls the wrist (ramped external force on link 7); event = force on.
 - `contact_loss`: the table drops by a few cm; event = from the drop until contact is back.
 """
@@ -56,6 +58,7 @@ OVERRIDE_KEYS: tuple[str, ...] = (
     "period_s",
     "target",
     "event_start_s",
+    "event_stay_s",
     "sensor_noise",
     "settle_s",
     "controller",
@@ -68,13 +71,16 @@ class Disturbance:
 
     kind: "" (none) or a scenario name of EVENT_SCENARIOS or "friction_change".
     start_s: when it begins. lead_s: how far ahead on the path an object is put (collision,
-    blocking). duration_s: dragging hold time. ramp_s: dragging ramp time. magnitude: drag force
-    [N], table drop [m] or new friction coefficient. direction: unit drag direction (world).
+    blocking). stay_s: how long the tray / forearm stays after start_s before the person takes
+    it away (None: for good). duration_s: dragging hold time. ramp_s: dragging ramp time.
+    magnitude: drag force [N], table drop [m] or new friction coefficient. direction: unit drag
+    direction (world).
     """
 
     kind: str = ""
     start_s: float = 0.0
     lead_s: float = 0.5
+    stay_s: float | None = None
     duration_s: float = 1.5
     ramp_s: float = 0.6
     magnitude: float = 0.0
@@ -168,12 +174,19 @@ def make_scenario(name: str, seed: int, duration_s: float, **overrides: Any) -> 
             f"scenario {name}: event_start_s {start} s is not inside the episode (0, {duration_s})"
         )
     dist = Disturbance()
+    if overrides.get("event_stay_s") is not None and name not in ("collision", "blocking"):
+        raise ScenarioError(f"scenario {name}: event_stay_s applies to collision and blocking only")
     if name == "friction_change":
         new = friction + (1.0 if u() < 0.5 else -1.0) * u(0.15, 0.3)
         new = min(max(new, 0.1), 0.9)
         dist = Disturbance("friction_change", start, magnitude=new)
     elif name in ("collision", "blocking"):
-        dist = Disturbance(name, start, lead_s=u(0.35, 0.6))
+        stay = overrides.get("event_stay_s")
+        if stay is not None and not (math.isfinite(float(stay)) and float(stay) > 0.0):
+            raise ScenarioError(f"scenario {name}: event_stay_s {stay} s is not > 0")
+        dist = Disturbance(
+            name, start, lead_s=u(0.35, 0.6), stay_s=None if stay is None else float(stay)
+        )
     elif name == "dragging":
         ang = u(-math.pi, math.pi)
         d = np.array([math.cos(ang), math.sin(ang), u(0.0, 0.4)])

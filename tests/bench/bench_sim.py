@@ -4,7 +4,9 @@
 2. Normal-force RMSE in steady wiping with the sine target on flat, 15-degree slope, concave and
    convex surfaces (target <= 0.5 N; the paper's real robot: 1.047 N).
 3. Time from ADAPTIVE entry to 2 % stiffness, closed loop with the limit detector (dragging).
-4. Random (scenario, seed) episodes: instabilities (NaN, joint-limit hits, contact explosions).
+4. Closed loop with the limit detector: peak normal force in RECOVERY and after each dragging,
+   collision and blocking event (obstacle taken away after 2 s), against target + 10 N.
+5. Random (scenario, seed) episodes: instabilities (NaN, joint-limit hits, contact explosions).
 
 Run: .venv/bin/python tests/bench/bench_sim.py [--seeds 100] [--episode-s 3.0]
 """
@@ -132,6 +134,35 @@ def adaptive_time(seeds: int = 3) -> None:
     print(f"[adaptive] limit-detector latency from drag onset: mean {np.mean(latency):.0f} ms")
 
 
+SETTLE_S = 0.05  # s after the event's last contact: the filtered F/T still shows the hit
+
+
+def recovery_peaks(seeds: int = 5, duration_s: float = 10.0) -> None:
+    """Closed loop (limit detector): peak force.z - target from SETTLE_S after the event's end,
+    and peak force.z in RECOVERY, per event kind; requirement < 10 N (gentle re-contact), and
+    the mode ends NORMAL."""
+    for kind in ("dragging", "collision", "blocking"):
+        excess, peak_rec, back = [], [], 0
+        for seed in range(1, seeds + 1):
+            extra: dict[str, Any] = {} if kind == "dragging" else {"event_stay_s": 2.0}
+            ep = run_episode(
+                kind, seed, duration_s, detector=ForceLimitDetector(), event_start_s=2.0, **extra
+            )
+            t = ep.t_ns / 1e9
+            f, target, mode = (ep.columns[c] for c in ("force.z", "target_force.z", "mode"))
+            end = ep.events[0].end_ns / 1e9 if ep.events else math.inf
+            rec = mode == Mode.RECOVERY
+            sel = t >= end + SETTLE_S
+            excess.append(float((f - target)[sel].max()) if sel.any() else -math.inf)
+            peak_rec.append(float(f[rec].max()) if rec.any() else 0.0)
+            back += int(mode[-1] == Mode.NORMAL)
+        print(
+            f"[recovery] {kind:9s}: peak force.z - target after the event max {max(excess):.1f} N"
+            f" (mean {np.mean(excess):.1f} N, requirement < 10 N); peak force.z in RECOVERY "
+            f"{max(peak_rec):.1f} N; back to NORMAL {back}/{seeds} ({duration_s:.0f} s episodes)"
+        )
+
+
 def stability(seeds: int = 100, duration_s: float = 3.0) -> None:
     """Random (scenario, seed) pairs; count SimulationErrors and report the worst figures."""
     rng = np.random.default_rng(2026)
@@ -173,6 +204,7 @@ def main() -> None:
     real_time_factor()
     force_rmse()
     adaptive_time()
+    recovery_peaks()
     stability(args.seeds, args.episode_s)
 
 
