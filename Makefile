@@ -35,11 +35,8 @@ lint: $(STAMP) ## Run ruff (lint and format check) and mypy
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-# Each area appends its benchmark script with `BENCH_SCRIPTS += tests/bench/bench_x.py`.
-BENCH_SCRIPTS :=
-
-bench: $(STAMP) ## Run the benchmarks in tests/bench/ and print their figures
-	@set -e; for script in $(BENCH_SCRIPTS); do echo "== $$script"; $(BIN)/python $$script; done
+bench: $(STAMP) ## Run the benchmarks in tests/bench/ and print their figures (forcewatch bench)
+	$(FW) bench
 
 clean: ## Remove build outputs (keeps .venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
@@ -56,13 +53,6 @@ dataset: $(DATASET_SIM) ## Build the simulated window dataset build/datasets/sim
 dataset-kuka: $(STAMP) ## Build build/datasets/kuka_iiwa from the real KUKA CSV in ../shared/realdata
 	$(FW) dataset datasets/kuka_iiwa.yaml --out build/datasets/kuka_iiwa --jobs $(JOBS)
 
-BENCH_SCRIPTS += tests/bench/bench_dataset.py
-
-# --- synthetic logs and the simulator MCAP writer (tests/synthetic, sim_collect/mcap_writer) ---
-BENCH_SCRIPTS += tests/bench/bench_mcap_writer.py
-
-# --- via-point movement primitive and wiping pattern (sim_collect/vmp, sim_collect/wiping_pattern) ---
-BENCH_SCRIPTS += tests/bench/bench_vmp.py
 
 # --- simulator and reference controller (sim_collect): collect, plot-sim ---------------------
 .PHONY: collect plot-sim
@@ -91,10 +81,6 @@ build/reports/sim/closed_loop.png: $(STAMP) $(SIM_SOURCES)
 
 plot-sim: build/reports/sim/episodes.png build/reports/sim/closed_loop.png ## Plot normal and disturbed episodes, stiff and closed loop (force vs target, stiffness, mode)
 
-BENCH_SCRIPTS += tests/bench/bench_sim.py
-
-# --- readers (pipeline/readers): messages/s against the bare libraries -----------------------
-BENCH_SCRIPTS += tests/bench/bench_readers.py
 
 # --- export, calibration and closed loop (export/): export, calibrate, demo, all ------------
 .PHONY: export calibrate demo all
@@ -122,7 +108,6 @@ demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in
 all: $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> demo -> adapt, then print a summary
 	@$(BIN)/python -m export.report build/bundles/sim build/reports/demo
 
-BENCH_SCRIPTS += tests/bench/bench_detector.py
 
 # --- train (training/): Bi-GRU mixture density model on the simulated dataset -----------------
 .PHONY: train
@@ -134,7 +119,6 @@ build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CON
 
 train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
 
-BENCH_SCRIPTS += tests/bench/bench_training.py
 
 # --- incremental mixture (export/adapt.py, export/demo.py --record): adapt ------------------
 # Bundle 1 in closed loop -> stuck episodes -> dataset sim_stuck -> member 2 added to a copy of
