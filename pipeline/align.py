@@ -64,7 +64,8 @@ class StreamResampler:
     width: number of value columns. taps: FIR from `design_anti_alias`, or None; hold: take the
     last sample at or before each grid stamp instead of interpolating (no filter). A segment
     never borrows samples from another: at a gap the filter is flushed (edges padded by odd
-    reflection of the last samples, like filtfilt's "odd" padding) and restarted.
+    reflection of the last samples, like filtfilt's "odd" padding) and restarted, and at least
+    one grid index is left between two segments, so even a gap shorter than the period splits.
     """
 
     def __init__(self, period_ns: int, width: int, taps: F64 | None, *, hold: bool = False) -> None:
@@ -76,6 +77,7 @@ class StreamResampler:
         self._out_k: list[I64] = []
         self._out_v: list[F64] = []
         self._active = False
+        self._emitted_k: int | None = None  # last grid index given out, over all segments
 
     def start_segment(self) -> None:
         """Begin a new segment (flushing the current one)."""
@@ -136,6 +138,10 @@ class StreamResampler:
         if self._anchor_t is None:
             self._origin = int(t_ns[0])
             self._next_k = -(-int(t_ns[0]) // P)  # ceil
+            if self._emitted_k is not None:
+                # A gap shorter than one period would make two segments one run of indices
+                # (or repeat an index): keep at least one grid index between segments.
+                self._next_k = max(self._next_k, self._emitted_k + 2)
             tt, yy = t_ns, y
         else:
             tt = np.concatenate([np.array([self._anchor_t], np.int64), t_ns])
@@ -156,6 +162,7 @@ class StreamResampler:
             self._out_k.append(k)
             self._out_v.append(out)
             self._next_k = last_k + 1
+            self._emitted_k = last_k
         self._anchor_t = int(t_ns[-1])
         self._anchor_v = y[-1].copy()
 

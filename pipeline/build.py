@@ -26,15 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import read_canonical, write_canonical
 from pipeline.episode import EpisodeLog
-from pipeline.ingest import (
-    INGEST_VERSION,
-    ingest_file,
-    min_segment_samples,
-    read_canonical,
-    source_sha256,
-    write_canonical,
-)
+from pipeline.ingest import INGEST_VERSION, ingest_file, min_segment_samples, source_sha256
 from pipeline.recipe import Recipe, find_repo_root, load_recipe
 from pipeline.window_dataset import write_window_dataset
 
@@ -102,6 +96,7 @@ def ingest_cached(source: str, recipe: Recipe, cache_dir: str) -> SourceResult:
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{key}.tmp-{os.getpid()}-", dir=entry.parent))
     try:
+        tmp.chmod(0o755)  # mkdtemp makes 0700; a shared cache is for all to read
         files = []
         for i, seg in enumerate(result.segments):
             name = f"segment{i:03d}.parquet"
@@ -251,7 +246,14 @@ def _sum_quality(results: list[SourceResult]) -> dict[str, Any]:
     totals["longest_gap_s"] = max(
         (r.quality["totals"]["longest_gap_s"] for r in results), default=0.0
     )
-    for k in ("segments", "short_segments_dropped", "short_segment_samples_dropped", "events"):
+    counted = (
+        "segments",
+        "short_segments_dropped",
+        "short_segment_samples_dropped",
+        "events",
+        "events_outside_segments",
+    )
+    for k in counted:
         totals[k] = sum(int(r.quality[k]) for r in results)
     totals["events_topic_absent"] = sum(bool(r.quality["events_topic_absent"]) for r in results)
     return totals

@@ -8,17 +8,15 @@ are the episode's segments (a gap in any topic splits it). Per segment, signals 
 frame are rotated into the tool frame with the pose, and the velocity is differentiated from the
 pose when no twist is mapped.
 
-Canonical episodes are stored as Parquet (DESIGN.md contract 2) by `write_canonical` and read
-back by `read_canonical`.
+Canonical episodes are stored as Parquet (DESIGN.md contract 2) by `pipeline.canonical`
+(re-exported here).
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import math
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,12 +25,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from forcewatch.files import sha256_file
 from pipeline.align import (
     StreamResampler,
     common_grid,
     contiguous_runs,
     design_anti_alias,
     take_on_grid,
+)
+from pipeline.canonical import (
+    is_canonical,
+    read_canonical,
+    write_canonical,
 )
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import PipelineError, ReaderError, SchemaError
@@ -47,11 +51,8 @@ from pipeline.frames import (
 from pipeline.quality import Piece, StreamCounts, StreamGuard, check_rate, total_counts
 from pipeline.readers import DEFAULT_CHUNK_SIZE, LogReader, open_log
 from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, load_recipe
-from pipeline.schema import CHANNELS_BY_NAME, EVENT_COLUMN, TIME_COLUMN
 
-INGEST_VERSION = "1"  # bump when the output of ingest changes for the same inputs
-CANONICAL_KEY = b"forcewatch.canonical"
-CANONICAL_FORMAT = "forcewatch.canonical"
+INGEST_VERSION = "2"  # bump when the output of ingest changes for the same inputs
 QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
 RATE_PROBE_SAMPLES = 256  # samples seen before the source rate is estimated for the filter
 KIND_WIDTHS = {"vector": 3, "linear": 1, "hold": 1}  # orientation kinds: 4 (quaternion)
@@ -79,12 +80,12 @@ class IngestResult:
 
 
 def source_sha256(path: Path) -> str:
-    """sha256 of a file, or of a directory's files (names and bytes, sorted), read in blocks."""
+    """sha256 of a file's bytes, or of a bag directory's files (names and bytes, sorted)."""
+    if not path.is_dir():
+        return sha256_file(path)
     h = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for f in files:
-        if path.is_dir():
-            h.update(str(f.relative_to(path)).encode() + b"\0")
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode() + b"\0")
         with f.open("rb") as fh:
             while block := fh.read(1 << 20):
                 h.update(block)
@@ -250,7 +251,7 @@ def _events_from_topic(reader: LogReader, path: Path, topic: str) -> tuple[list[
         try:
             start: Any = obj["start_ns"]
             end: Any = obj["end_ns"]
-            events.append(Event(str(obj["kind"]), int(start), int(end)))
+            event = Event(str(obj["kind"]), int(start), int(end))
         except KeyError as exc:
             raise SchemaError(
                 f"{path}: topic {topic} message {i}: field {exc.args[0]} is "
@@ -260,12 +261,27 @@ def _events_from_topic(reader: LogReader, path: Path, topic: str) -> tuple[list[
             raise SchemaError(
                 f"{path}: topic {topic} message {i}: start_ns/end_ns are not integers"
             ) from None
+        if event.end_ns < event.start_ns:  # it would label no sample
+            raise SchemaError(
+                f"{path}: topic {topic} message {i}: end_ns {event.end_ns} is before "
+                f"start_ns {event.start_ns}"
+            )
+        events.append(event)
     return events, True
 
 
-def _events_from_labels(reader: LogReader, column: str, stamp: str, chunk_size: int) -> list[Event]:
+def _events_from_labels(
+    reader: LogReader, path: Path, column: str, stamp: str, chunk_size: int
+) -> list[Event]:
     ts, labels = [], []
     for chunk in reader.read_fields("", [column], stamp=stamp, chunk_size=chunk_size):
+        bad = ~np.isfinite(chunk.values[:, 0])
+        if bad.any():  # a NaN label would otherwise read as "normal"
+            i = int(np.argmax(bad))
+            raise SchemaError(
+                f"{path}: column {column}: non-finite label {chunk.values[i, 0]} "
+                f"at t={int(chunk.t_ns[i])} ns"
+            )
         ts.append(chunk.t_ns)
         labels.append(chunk.values[:, 0] >= 0.5)
     if not ts:
@@ -389,7 +405,7 @@ def ingest_file(
         events, events_found = _events_from_topic(reader, src, recipe.events.topic)
     elif recipe.events is not None and recipe.events.label_column is not None:
         stamp = _stamp_arg(recipe.channels["force"], recipe)
-        events = _events_from_labels(reader, recipe.events.label_column, stamp, chunk_size)
+        events = _events_from_labels(reader, src, recipe.events.label_column, stamp, chunk_size)
     meta = _source_metadata(reader)
 
     min_len = min_segment_samples(recipe)
@@ -434,9 +450,16 @@ def ingest_file(
             )
         )
         segments[-1].validate(f"{src} segment {i}")
+    kept_spans = [(int(s.t_ns[0]), int(s.t_ns[-1]) + P) for s in segments]
+    outside = [e for e in events if not any(e.end_ns > a and e.start_ns < b for a, b in kept_spans)]
     quality = {
         "topics": {
-            lbl: {**c.to_json(), "source_rate_hz": source_rates[lbl]}
+            lbl: {
+                **c.to_json(),
+                "source_rate_hz": source_rates[lbl],
+                # resampled samples of this topic; those outside the common grid are left out
+                "grid_samples": len(streams[lbl][1]),
+            }
             for lbl, c in per_topic.items()
         },
         "totals": total_counts(per_topic),
@@ -444,6 +467,7 @@ def ingest_file(
         "short_segments_dropped": len(short),
         "short_segment_samples_dropped": int(sum(b - a for a, b in short)),
         "events": len(events),
+        "events_outside_segments": len(outside),  # no kept segment overlaps them
         "events_topic_absent": not events_found,
         "grid_samples": len(common),
     }
@@ -476,91 +500,6 @@ def read_episode(
             f"{rec.quality.gap_tolerance_s:g} s); use pipeline.ingest.ingest_file"
         )
     return result.segments[0]
-
-
-# ---- canonical Parquet ----------------------------------------------------------------------
-
-
-def _arrow() -> tuple[Any, Any]:
-    # pyarrow ships no type information; use it through Any.
-    return importlib.import_module("pyarrow"), importlib.import_module("pyarrow.parquet")
-
-
-def write_canonical(path: str | Path, episode: EpisodeLog) -> Path:
-    """Write a canonical episode as Parquet with schema metadata; atomic (temp + rename)."""
-    pa, pq = _arrow()
-    out = Path(path)
-    names = [c for c in CHANNELS_BY_NAME if c in episode.columns]
-    table = pa.table(
-        {
-            TIME_COLUMN: pa.array(np.asarray(episode.t_ns, np.int64)),
-            **{n: pa.array(np.asarray(episode.columns[n], np.float64)) for n in names},
-            "label": pa.array(episode.labels()),
-            EVENT_COLUMN: pa.array(episode.event_names(), type=pa.string()),
-        }
-    )
-    meta = {
-        "format": CANONICAL_FORMAT,
-        "version": 1,
-        "source": episode.metadata.get("source"),
-        "sha256": episode.metadata.get("sha256"),
-        "rate_hz": episode.metadata.get("rate_hz"),
-        "recipe_hash": episode.metadata.get("recipe_hash"),
-        "frames": {n: CHANNELS_BY_NAME[n].frame.value for n in names},
-        "units": {n: CHANNELS_BY_NAME[n].unit for n in names},
-        "events": [e.to_json() for e in episode.events],
-        "metadata": episode.metadata,
-    }
-    table = table.replace_schema_metadata({CANONICAL_KEY: json.dumps(meta, default=str)})
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
-        pq.write_table(table, tmp)
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
-
-
-def _canonical_meta(path: Path) -> dict[str, Any] | None:
-    _, pq = _arrow()
-    try:
-        schema = pq.read_schema(path)
-    except (OSError, ValueError) as exc:
-        raise ReaderError(f"{path}: not a readable Parquet file ({exc})") from None
-    raw = (schema.metadata or {}).get(CANONICAL_KEY)
-    return None if raw is None else dict(json.loads(raw))
-
-
-def is_canonical(path: str | Path) -> bool:
-    """Whether a Parquet file is a canonical episode written by `write_canonical`."""
-    return _canonical_meta(Path(path)) is not None
-
-
-def read_canonical(path: str | Path) -> EpisodeLog:
-    """Read a canonical episode Parquet back into an EpisodeLog (columns, events, metadata)."""
-    _, pq = _arrow()
-    src = Path(path)
-    meta = _canonical_meta(src)
-    if meta is None or meta.get("format") != CANONICAL_FORMAT:
-        raise SchemaError(
-            f"{src}: not a canonical episode (schema metadata {CANONICAL_KEY.decode()!r} missing)"
-        )
-    table = pq.read_table(src)
-    t_ns = np.asarray(table.column(TIME_COLUMN).to_numpy(), dtype=np.int64)
-    columns = {
-        n: np.asarray(table.column(n).to_numpy(), dtype=np.float64)
-        for n in table.column_names
-        if n in CHANNELS_BY_NAME and n != "label"
-    }
-    episode = EpisodeLog(
-        t_ns=t_ns,
-        columns=columns,
-        events=[Event.from_json(e) for e in meta["events"]],
-        metadata=dict(meta["metadata"]),
-    )
-    episode.validate(str(src))
-    return episode
 
 
 def iter_segments(results: list[IngestResult]) -> Iterator[EpisodeLog]:

@@ -335,6 +335,15 @@ class _Parser:
         )
         if name in ("position", "orientation") and frame != "world":
             raise self.fail(f"{where}.frame", "a pose must be given in the world frame")
+        stamp, rate = self.stamp_and_rate(d, where, topic)
+        return ChannelSpec(
+            topic, tuple(fields), cast(Literal["tool", "world"], frame), stamp, kind, rate
+        )
+
+    def stamp_and_rate(
+        self, d: dict[str, Any], where: str, topic: str
+    ) -> tuple[Stamp | None, float | None]:
+        """A channel's optional stamp and rate_hz; a table channel must name its stamp column."""
         stamp = self.stamp(d["stamp"], f"{where}.stamp") if "stamp" in d else None
         if topic == "" and not isinstance(stamp, ColumnStamp):
             raise self.fail(
@@ -345,9 +354,7 @@ class _Parser:
         rate = (
             self.number(d["rate_hz"], f"{where}.rate_hz", positive=True) if "rate_hz" in d else None
         )
-        return ChannelSpec(
-            topic, tuple(fields), cast(Literal["tool", "world"], frame), stamp, kind, rate
-        )
+        return stamp, rate
 
     def extra(self, name: str, value: Any) -> ChannelSpec:
         where = f"extras.{name}"
@@ -360,16 +367,7 @@ class _Parser:
             f"{where}.interpolation",
             ("linear", "hold"),
         )
-        stamp = self.stamp(d["stamp"], f"{where}.stamp") if "stamp" in d else None
-        if topic == "" and not isinstance(stamp, ColumnStamp):
-            raise self.fail(
-                f"{where}.stamp",
-                'a table channel (topic "") needs a stamp '
-                "mapping: {column: ...} or {secs: ..., nsecs: ...}",
-            )
-        rate = (
-            self.number(d["rate_hz"], f"{where}.rate_hz", positive=True) if "rate_hz" in d else None
-        )
+        stamp, rate = self.stamp_and_rate(d, where, topic)
         return ChannelSpec(
             topic, (self.string(d["field"], f"{where}.field"),), "tool", stamp, kind, rate
         )

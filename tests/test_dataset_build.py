@@ -106,7 +106,8 @@ def test_rerun_reuses_the_cache_and_a_changed_source_is_redone(tmp_path: Path) -
     again = build_dataset(recipe, out, jobs=1)
     assert (first.reused, again.reused) == (0, 3)
     assert (out / "train" / "inputs.npy").read_bytes() == before
-    assert (tmp_path / "build" / ".cache" / "canonical").is_dir()
+    cache = tmp_path / "build" / ".cache" / "canonical"
+    assert [e.stat().st_mode & 0o777 for e in cache.iterdir()] == [0o755] * 3
     write_mcap_ros2(tmp_path / "ep" / "ep01.mcap", make_episode(99, 2.0))
     changed = build_dataset(recipe, out, jobs=1)
     assert changed.reused == 2
@@ -182,6 +183,7 @@ def test_cli_builds_and_reports_errors(sources: Path, tmp_path: Path) -> None:
     result = runner.invoke(app, ["dataset", str(sources), "--out", str(out), "--jobs", "1"])
     assert result.exit_code == 0, result.output
     assert "train: 3 episodes, 543 windows" in result.output
+    assert "short segments dropped 0, events outside segments 0" in result.output
     assert f"wrote {out / 'info.json'}" in result.output
     assert json.loads((out / "info.json").read_text())["format_version"] == 1
     missing = tmp_path / "none.yaml"

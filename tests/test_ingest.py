@@ -13,17 +13,11 @@ import pandas as pd
 import pytest
 import yaml
 
+from pipeline.canonical import CANONICAL_KEY, is_canonical, read_canonical, write_canonical
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import PipelineError, ReaderError, RecipeError, SchemaError
 from pipeline.frames import quat_from_euler_xyz, quat_to_matrix
-from pipeline.ingest import (
-    CANONICAL_KEY,
-    ingest_file,
-    is_canonical,
-    read_canonical,
-    read_episode,
-    write_canonical,
-)
+from pipeline.ingest import ingest_file, read_episode
 from pipeline.recipe import Recipe, load_recipe
 from pipeline.schema import FORCE_NAMES, VELOCITY_NAMES
 from tests.synthetic import writers
@@ -362,6 +356,29 @@ def test_non_finite_values_are_errors_naming_file_topic_and_field(tmp_path: Path
         )
 
 
+def test_a_non_finite_label_is_an_error_naming_file_and_column(tmp_path: Path) -> None:
+    t, cols = smooth_table(1000)
+    cols["label"][500] = np.nan
+    path = write_table(tmp_path / "nan_label.csv", t, cols)
+    with pytest.raises(SchemaError) as err:
+        ingest_file(path, table_recipe(tmp_path))
+    assert str(err.value) == f"{path}: column label: non-finite label nan at t={t[500]} ns"
+
+
+def test_an_event_ending_before_it_starts_is_an_error(
+    episode: EpisodeLog, sim_recipe: Recipe, tmp_path: Path
+) -> None:
+    (ev,) = episode.events
+    bad = dataclasses.replace(episode, events=[Event(ev.kind, ev.end_ns, ev.start_ns)])
+    path = writers.write_mcap_ros2(tmp_path / "ep.mcap", bad)
+    with pytest.raises(SchemaError) as err:
+        ingest_file(path, sim_recipe)
+    assert str(err.value) == (
+        f"{path}: topic /scenario/events message 0: end_ns {ev.start_ns} is before "
+        f"start_ns {ev.end_ns}"
+    )
+
+
 def test_duplicate_stamps_are_dropped_and_counted_or_errors(tmp_path: Path) -> None:
     t, cols = smooth_table()
     t_dup = t.copy()
@@ -419,14 +436,32 @@ def test_a_gap_longer_than_the_tolerance_splits_the_episode(tmp_path: Path) -> N
     assert len(ingest_file(path, loose).segments) == 1
 
 
+def test_a_gap_shorter_than_the_grid_period_still_splits(tmp_path: Path) -> None:
+    t, cols = smooth_table(3000)
+    # Last sample 1.201 s (grid index 120), next 1.209 s (grid index 121): an 8 ms hole.
+    keep = (np.arange(3000) <= 1201) | (np.arange(3000) >= 1209)
+    path = write_table(tmp_path / "gap.csv", t[keep], {k: v[keep] for k, v in cols.items()})
+    result = ingest_file(path, table_recipe(tmp_path, quality={"gap_tolerance_s": 0.005}))
+    assert result.quality["totals"]["gaps_split"] == 1
+    first, second = result.segments
+    assert first.t_ns[-1] <= t[1201] and second.t_ns[0] >= t[1209]
+    assert second.t_ns[0] - first.t_ns[-1] >= 2 * 10 * MS  # never one run across the gap
+
+
 def test_short_pieces_are_dropped_and_counted(tmp_path: Path) -> None:
     t, cols = smooth_table(3000)
     keep = (np.arange(3000) < 300) | (np.arange(3000) >= 500)  # 0.3 s piece, then 2.5 s
+    cols["label"][100:150] = 1.0  # an event inside the short piece: counted, not lost silently
+    cols["label"][1000:1100] = 1.0  # and one inside the kept segment
     path = write_table(tmp_path / "short.csv", t[keep], {k: v[keep] for k, v in cols.items()})
     result = ingest_file(path, table_recipe(tmp_path))
     assert len(result.segments) == 1
     assert result.quality["short_segments_dropped"] == 1
     assert result.quality["short_segment_samples_dropped"] == 30
+    assert result.quality["events"] == 2 and result.quality["events_outside_segments"] == 1
+    assert [e.kind for e in result.segments[0].events] == ["abnormal"]
+    (topic,) = result.quality["topics"].values()
+    assert topic["grid_samples"] == 30 + len(result.segments[0])
     t2, cols2 = smooth_table(300)
     tiny = write_table(tmp_path / "tiny.csv", t2, cols2)
     with pytest.raises(SchemaError) as err:

@@ -144,3 +144,39 @@ def test_member_errors(tmp_path: Path) -> None:
     )
     with pytest.raises(ArtifactError, match=r"'members' must be a non-empty list"):
         load_mixture(tmp_path / "mixture.json")
+
+
+def test_raw_unit_scores_match_torch_distributions_in_raw_units(tmp_path: Path) -> None:
+    """Member and mixture scores against MixtureSameFamily built directly in SI units.
+
+    Independent of `log_prob` and of the Jacobian term: the raw-unit Gaussian has mean
+    target_mean + std * mu and precision S^-1 U^T U S^-1 (S = diag(target_std)).
+    """
+    path, _ = _mixture(tmp_path)
+    mixture = load_mixture(path)
+    torch.manual_seed(1)
+    v = torch.randn(3, 20, 6, dtype=torch.float64) * 0.1
+    f = torch.randn(3, 20, 3, dtype=torch.float64) * 2 + torch.tensor([0.0, 0.0, 11.0])
+    raw_scores = []
+    for model, card in zip(mixture.models, mixture.cards, strict=True):
+        n = {k: torch.tensor(x, dtype=torch.float64) for k, x in card["normalization"].items()}
+        with torch.no_grad():
+            p = model.double()((v - n["input_mean"]) / n["input_std"])
+        s_inv = torch.diag(1.0 / n["target_std"])
+        u = p.precision_factor
+        precision = s_inv @ u.transpose(-1, -2) @ u @ s_inv
+        dist = torch.distributions.MixtureSameFamily(
+            torch.distributions.Categorical(logits=p.log_weights),
+            torch.distributions.MultivariateNormal(
+                n["target_mean"] + p.means * n["target_std"], precision_matrix=precision
+            ),
+        )
+        raw_scores.append(dist.log_prob(f).sum(dim=1))  # type: ignore[no-untyped-call]
+        model.float()
+    expected = torch.stack(raw_scores, dim=-1)
+    with torch.no_grad():
+        score, member_scores, _, _ = mixture.scorer()(v.float(), f.float())
+    torch.testing.assert_close(member_scores.double(), expected, atol=2e-3, rtol=1e-5)
+    weights = torch.tensor(mixture.weights, dtype=torch.float64)
+    sum_rule = torch.logsumexp(expected + weights.log(), dim=-1)
+    torch.testing.assert_close(score.double(), sum_rule, atol=2e-3, rtol=1e-5)

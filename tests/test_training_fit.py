@@ -23,6 +23,7 @@ from training.synthetic import NOISE_STD, synthetic_episode, true_force, write_s
 from training.train_run import train_new_mixture
 
 torch.set_num_threads(1)
+L_STEPS = 20  # window length of the synthetic dataset
 
 TINY: dict[str, dict[str, Any]] = {
     "model": {"hidden_size": 24, "num_components": 2},
@@ -60,8 +61,11 @@ def test_trained_model_beats_constant_gaussian_and_tracks_true_function(dataset,
     out, report = trained
     baseline = _constant_gaussian_nll(dataset)
     model_nll = report["mixture"]["nll_window"]
-    # Baseline ~ 40 nats/window above the noise floor; a working model sits near the floor.
+    # Baseline ~ 130 nats/window above the noise floor (about -3.3: the NLL of the true
+    # function with the true noise); a working model sits within a few nats of the floor.
+    floor = float(L_STEPS * np.sum(0.5 * np.log(2 * np.pi * NOISE_STD**2) + 0.5))
     assert model_nll < baseline - 60.0, (model_nll, baseline)
+    assert floor - 1.0 < model_nll < floor + 10.0, (model_nll, floor)
     mixture = load_mixture(out / "mixture.json")
     velocity, force = WindowDataset.open(dataset).split("val").windows()
     with torch.no_grad():
@@ -174,3 +178,44 @@ def test_abnormal_windows_are_left_out_of_training(tmp_path: Path) -> None:
         WindowDataset.open(out), dataclasses.replace(cfg, normal_only=False)
     )
     assert keep_all.n_train_windows == 281
+
+
+def test_batches_are_the_normalised_windows_gathered_from_samples(tmp_path: Path) -> None:
+    from training.data import WindowDataModule
+
+    train = [synthetic_episode(120, seed=9), synthetic_episode(80, seed=10)]
+    out = write_window_dataset(
+        tmp_path / "ds", {"train": train, "val": [synthetic_episode(60, 11)]}
+    )
+    ds = WindowDataset.open(out)
+    dm = WindowDataModule(ds, dataclasses.replace(config_from_dict(TINY).data, batch_size=32))
+    dm.setup("fit")
+    assert dm.train_data is not None
+    # The samples are held once (T, C), not once per window (W, L, C).
+    assert tuple(dm.train_data.inputs.shape) == (200, 6)
+    velocity, force = ds.split("train").windows()
+    n = ds.normalization
+    want_v = (np.asarray(velocity, np.float64) - n.input_mean) / n.input_std
+    want_f = (np.asarray(force, np.float64) - n.target_mean) / n.target_std
+    got = list(dm.train_dataloader())
+    assert [tuple(v.shape) for v, _ in got] == [(32, 20, 6)] * 5 + [(2, 20, 6)]
+    # Shuffled: the same 162 windows in some order (rows sorted to compare).
+    got_v = torch.cat([v for v, _ in got]).double().numpy().reshape(162, -1)
+    got_f = torch.cat([f for _, f in got]).double().numpy().reshape(162, -1)
+
+    def rows(a: np.ndarray) -> np.ndarray:
+        return a[np.lexsort(a.T[::-1])]
+
+    np.testing.assert_allclose(rows(got_v), rows(want_v.reshape(162, -1)), atol=1e-5)
+    np.testing.assert_allclose(rows(got_f), rows(want_f.reshape(162, -1)), atol=1e-5)
+    # Validation batches come in order.
+    val_v, val_f = ds.split("val").windows()
+    (v0, f0), *_ = list(dm.val_dataloader())
+    np.testing.assert_allclose(
+        v0.numpy(), (np.asarray(val_v) - n.input_mean) / n.input_std, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        f0.numpy(), (np.asarray(val_f) - n.target_mean) / n.target_std, atol=1e-5
+    )
+    one_v, _ = dm.train_data[161]  # single items too (the last window of episode 2)
+    np.testing.assert_allclose(one_v.double().numpy(), want_v[161], atol=1e-5)

@@ -50,8 +50,9 @@ def test_layout_views_and_labels(tmp_path: Path) -> None:
     )
     assert np.all(np.abs(ds.normalization.input_mean) < 1.0)
     # Single-episode split: windows are a view of the memory-mapped samples.
-    v_val, _ = ds.split("val").windows()
-    assert np.shares_memory(v_val, ds.split("val").inputs) or v_val.base is not None
+    val_split = ds.split("val")
+    v_val, _ = val_split.windows()
+    assert np.shares_memory(v_val, val_split.inputs)
     assert v_val.shape == (21, 20, 6)
 
 

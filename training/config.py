@@ -36,7 +36,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Which splits to read and how to batch them (windows stay in memory)."""
+    """Which splits to read and how to batch them (samples in memory, batches gathered)."""
 
     train_split: str = "train"
     val_split: str = "val"
@@ -164,6 +164,7 @@ def _validate(cfg: TrainConfig, where: str) -> None:
         (d.num_workers >= 0, "data.num_workers must be >= 0"),
         (d.window_step >= 1, "data.window_step must be >= 1"),
         (o.lr > 0, "optim.lr must be > 0"),
+        (o.weight_decay >= 0, "optim.weight_decay must be >= 0"),
         (o.grad_clip is None or o.grad_clip > 0, "optim.grad_clip must be > 0 or null"),
         (t.max_epochs >= 1, "trainer.max_epochs must be >= 1"),
         (
@@ -171,6 +172,14 @@ def _validate(cfg: TrainConfig, where: str) -> None:
             "trainer.max_time must look like DD:HH:MM:SS",
         ),
         (t.patience >= 1, "trainer.patience must be >= 1"),
+        (t.min_delta >= 0, "trainer.min_delta must be >= 0"),
+        (t.log_every_n_steps >= 1, "trainer.log_every_n_steps must be >= 1"),
+        (
+            t.limit_train_batches >= 1
+            if isinstance(t.limit_train_batches, int)
+            else 0 < t.limit_train_batches <= 1,
+            "trainer.limit_train_batches must be a fraction in (0, 1] or a count >= 1",
+        ),
         (t.num_nodes >= 1, "trainer.num_nodes must be >= 1"),
         (t.torch_threads is None or t.torch_threads >= 1, "trainer.torch_threads must be >= 1"),
     ]

@@ -1,15 +1,21 @@
-"""LightningDataModule over a window dataset: normalised float32 windows held in memory."""
+"""LightningDataModule over a window dataset: normalised float32 samples held in memory.
+
+The samples (T, C) are held once; a batch of windows is gathered from them in one indexing
+operation (`WindowTensors.__getitems__`), so memory does not grow L-fold and no Python work is
+done per window.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import lightning.pytorch as pl
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from torch.utils.data import DataLoader, TensorDataset
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset
 
 from pipeline.errors import DatasetError
 from training.config import DataConfig
@@ -47,10 +53,43 @@ def window_indices(
     return idx
 
 
+class WindowTensors(Dataset[tuple[Tensor, Tensor]]):
+    """Windows of normalised samples: item i is (velocity (L, C_in), force (L, D)) float32.
+
+    inputs (T, C_in), targets (T, D): the split's normalised samples; starts (W,): the first
+    sample of each selected window. A list of indices gives a whole batch (B, L, .) at once.
+    """
+
+    def __init__(self, inputs: Tensor, targets: Tensor, starts: Tensor, L: int) -> None:
+        self.inputs = inputs
+        self.targets = targets
+        self.starts = starts
+        self.offsets = torch.arange(L)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> tuple[Tensor, Tensor]:
+        start = int(self.starts[i])
+        stop = start + len(self.offsets)
+        return self.inputs[start:stop], self.targets[start:stop]
+
+    def __getitems__(self, indices: Sequence[int]) -> tuple[Tensor, Tensor]:
+        """(velocity (B, L, C_in), force (B, L, D)) of the windows `indices`, one gather each."""
+        idx = self.starts[torch.as_tensor(indices, dtype=torch.int64)][:, None] + self.offsets
+        return self.inputs[idx], self.targets[idx]
+
+
+def batch_as_is(batch: Any) -> Any:
+    """collate_fn for `WindowTensors`: its `__getitems__` already returns the stacked batch
+    (velocity (B, L, C_in), force (B, L, D)), which DataLoader hands over unchanged."""
+    return batch
+
+
 def normalized_windows(
     split: WindowSplit, norm: Normalization, step: int = 1, normal_only: bool = True
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(velocity (W, L, C_in), force (W, L, D)) float32 tensors of the selected windows, normalised.
+) -> WindowTensors:
+    """The selected windows of a split over its normalised float32 samples.
 
     Windows are every step-th one, without those holding an abnormal sample when normal_only.
     The split must be finite (see `check_finite_split`).
@@ -58,7 +97,10 @@ def normalized_windows(
     x = _normalize(np.asarray(split.inputs), norm.input_mean, norm.input_std)
     y = _normalize(np.asarray(split.targets), norm.target_mean, norm.target_std)
     idx = window_indices(split, step, normal_only)
-    return torch.from_numpy(x[idx]), torch.from_numpy(y[idx])
+    starts = idx[:, 0] if len(idx) else np.empty(0, np.int64)
+    return WindowTensors(
+        torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(starts.copy()), split.L
+    )
 
 
 def _normalize(
@@ -75,8 +117,8 @@ class WindowDataModule(pl.LightningDataModule):
         self.dataset = dataset
         self.config = config
         self.seed = seed
-        self.train_data: TensorDataset | None = None
-        self.val_data: TensorDataset | None = None
+        self.train_data: WindowTensors | None = None
+        self.val_data: WindowTensors | None = None
 
     @property
     def input_dim(self) -> int:
@@ -107,10 +149,8 @@ class WindowDataModule(pl.LightningDataModule):
         if not np.isfinite(stats).all():
             raise DatasetError(f"{self.dataset.root}: normalization in info.json is not finite")
         c = self.config
-        self.train_data = TensorDataset(
-            *normalized_windows(train, norm, c.window_step, c.normal_only)
-        )
-        self.val_data = TensorDataset(*normalized_windows(val, norm, c.window_step, c.normal_only))
+        self.train_data = normalized_windows(train, norm, c.window_step, c.normal_only)
+        self.val_data = normalized_windows(val, norm, c.window_step, c.normal_only)
         for part, data in ((train, self.train_data), (val, self.val_data)):
             if len(data) == 0:
                 what = "normal windows" if c.normal_only else "windows"
@@ -133,6 +173,7 @@ class WindowDataModule(pl.LightningDataModule):
             shuffle=True,
             num_workers=self.config.num_workers,
             generator=gen,
+            collate_fn=batch_as_is,
         )
 
     def val_dataloader(self) -> DataLoader[tuple[torch.Tensor, ...]]:
@@ -143,4 +184,5 @@ class WindowDataModule(pl.LightningDataModule):
             batch_size=max(self.config.batch_size, 1024),
             shuffle=False,
             num_workers=self.config.num_workers,
+            collate_fn=batch_as_is,
         )

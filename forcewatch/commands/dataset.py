@@ -57,7 +57,8 @@ def dataset(
             f"sources: {summary.sources} ({summary.reused} reused from cache); "
             f"duplicates dropped {q['duplicates_dropped']}, reordered {q['reordered']}, "
             f"gaps split {q['gaps_split']}, short segments dropped "
-            f"{q['short_segments_dropped']}"
+            f"{q['short_segments_dropped']}, events outside segments "
+            f"{q['events_outside_segments']}"
         )
         typer.echo(f"wrote {summary.out / 'info.json'}")
 

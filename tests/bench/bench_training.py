@@ -15,11 +15,11 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import torch
-from torch.utils.data import DataLoader, TensorDataset
+from torch.utils.data import DataLoader
 
 from pipeline.window_dataset import WindowDataset
 from training.config import load_config
-from training.data import WindowDataModule
+from training.data import WindowDataModule, WindowTensors, batch_as_is
 from training.density import window_nll
 from training.module import ForceMDNModule
 from training.synthetic import write_synthetic_dataset
@@ -41,8 +41,8 @@ def plateau(history: list[dict[str, float]]) -> dict[str, float]:
 
 def bare_loop(
     module: ForceMDNModule,
-    train: TensorDataset,
-    val: TensorDataset,
+    train: WindowTensors,
+    val: WindowTensors,
     batch: int,
     epochs: int,
     clip: float | None,
@@ -51,8 +51,10 @@ def bare_loop(
     """(wall, CPU) seconds for `epochs` epochs of plain PyTorch: Adam, clipping, validation."""
     opt = module.configure_optimizers()
     gen = torch.Generator().manual_seed(seed)
-    loader = DataLoader(train, batch_size=batch, shuffle=True, generator=gen)
-    val_loader = DataLoader(val, batch_size=max(batch, 1024))
+    loader = DataLoader(
+        train, batch_size=batch, shuffle=True, generator=gen, collate_fn=batch_as_is
+    )
+    val_loader = DataLoader(val, batch_size=max(batch, 1024), collate_fn=batch_as_is)
     start, cpu = time.perf_counter(), time.process_time()
     for _ in range(epochs):
         module.train()
