@@ -8,10 +8,8 @@ no longer fits the new graph) is replaced.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +35,7 @@ from export.onnx_export import export_onnx, extract_score_graph
 from export.parity import check_parity
 from export.scorer import ScorerSpec, load_scorer
 from export.torchscript_export import export_torchscript
+from forcewatch.files import replace_dir, staging_dir
 from pipeline.errors import DatasetError
 from pipeline.window_dataset import WindowDataset
 
@@ -173,7 +172,7 @@ def export_bundle(
         ),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = staging_dir(out)
     try:
         facts = export_onnx(
             scorer, tmp / ONNX_FILE, L=L, n_inputs=C, n_targets=D, metadata=metadata
@@ -192,13 +191,7 @@ def export_bundle(
         }
         manifest = bundle_manifest(spec, mix_path, facts, parity, files)
         atomic_write_json(tmp / BUNDLE_FILE, manifest)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

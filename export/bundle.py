@@ -15,16 +15,16 @@ Every file is written to a temporary name and renamed into place.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from export.errors import BundleError, TamperedBundleError
+from forcewatch.files import atomic_write_bytes as atomic_write_bytes
+from forcewatch.files import atomic_write_json as atomic_write_json
+from forcewatch.files import sha256_file as sha256_file
 
 FORMAT_VERSION = 1
 BUNDLE_FILE = "bundle.json"
@@ -35,35 +35,6 @@ CALIBRATION_FILE = "calibration.json"
 INPUT_NAMES = ("velocity", "force")
 OUTPUT_NAMES = ("score", "member_scores", "mean", "std")
 SCORE_OUTPUT_NAMES = ("score", "member_scores")
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary sibling of `path`, fsync it and rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        Path(tmp).replace(path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, data: Mapping[str, Any]) -> None:
-    """Write `data` as indented JSON atomically (temporary name, then rename)."""
-    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def read_json(path: Path, what: str) -> dict[str, Any]:

@@ -8,7 +8,6 @@ so a folder with a manifest is complete. Episode names are `<scenario>_s<seed>`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing
 import os
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import forcewatch
+from forcewatch.files import sha256_file
 from sim_collect.detection import Detector
 from sim_collect.errors import SimError
 
@@ -53,15 +53,6 @@ def make_detector(name: str) -> Detector | None:
 
         return ForceLimitDetector()
     raise SimError(f"detector {name!r} is unknown (have: {', '.join(DETECTORS)})")
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def collect_one(job: EpisodeJob, out_dir: str) -> dict[str, Any]:
