@@ -6,11 +6,9 @@ KeyError on some valid files) and the ROS2 messages decoded with mcap_ros2's dec
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,64 +41,48 @@ class EpisodeSeries:
 
 
 def read_series(path: Path) -> EpisodeSeries:
-    """Read the plotted channels of one episode MCAP (SimError if a topic is missing)."""
-    from mcap.reader import NonSeekingReader
-    from mcap_ros2.decoder import DecoderFactory
+    """Read the plotted channels of one episode MCAP with the pipeline's reader.
 
-    if not path.is_file():
-        raise SimError(f"{path}: no such episode file")
-    factory = DecoderFactory()
-    t_w: list[int] = []
-    forces: list[tuple[float, float, float]] = []
+    Bad files (missing, empty, truncated, lacking a topic) raise the reader's one-line
+    ReaderError; a topic without messages raises SimError.
+    """
+    from pipeline.readers import open_log
+
+    reader = open_log(path)
+    t_parts: list[NDArray[np.int64]] = []
+    f_parts: list[NDArray[np.float64]] = []
+    fields = ["wrench.force.x", "wrench.force.y", "wrench.force.z"]
+    for chunk in reader.read_fields(WRENCH_TOPIC, fields, stamp="log"):
+        t_parts.append(chunk.t_ns)
+        f_parts.append(chunk.values)
     t_s: list[int] = []
     state: list[tuple[float, float, float]] = []
+    for _, st in reader.read_json(STATE_TOPIC):
+        t_s.append(int(str(st["t_ns"])))
+        state.append(
+            (
+                float(str(st.get("target_force", "nan"))),
+                float(str(st.get("stiffness_scale", 1.0))),
+                float(str(st.get("mode", 0))),
+            )
+        )
     events: list[tuple[str, float, float]] = []
-    decoders: dict[int, Any] = {}
-    with path.open("rb") as f:
-        reader = NonSeekingReader(f)
-        for schema, channel, message in reader.iter_messages(
-            topics=[WRENCH_TOPIC, STATE_TOPIC, EVENTS_TOPIC]
-        ):
-            if channel.topic == WRENCH_TOPIC:
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = factory.decoder_for(channel.message_encoding, schema)
-                    if dec is None:
-                        raise SimError(
-                            f"{path}: cannot decode {WRENCH_TOPIC} ({channel.message_encoding})"
-                        )
-                    decoders[channel.id] = dec
-                msg = dec(message.data)
-                t_w.append(message.log_time)
-                fw = msg.wrench.force
-                forces.append((fw.x, fw.y, fw.z))
-            elif channel.topic == STATE_TOPIC:
-                st = json.loads(message.data)
-                t_s.append(int(st["t_ns"]))
-                state.append(
-                    (
-                        float(st.get("target_force", np.nan)),
-                        float(st.get("stiffness_scale", 1.0)),
-                        float(st.get("mode", 0)),
-                    )
-                )
-            else:
-                ev = json.loads(message.data)
-                events.append((str(ev["kind"]), ev["start_ns"] / 1e9, ev["end_ns"] / 1e9))
-    with path.open("rb") as f:
-        metadata: dict[str, str] = {}
-        for record in NonSeekingReader(f).iter_metadata():
-            if record.name == "episode":
-                metadata = dict(record.metadata)
-    if not t_w:
+    if EVENTS_TOPIC in reader.topics():
+        for _, ev in reader.read_json(EVENTS_TOPIC):
+            start, end = int(str(ev["start_ns"])), int(str(ev["end_ns"]))
+            events.append((str(ev["kind"]), start / 1e9, end / 1e9))
+    metadata = dict(reader.metadata().get("episode", {}))
+    if not t_parts or sum(len(t) for t in t_parts) == 0:
         raise SimError(f"{path}: topic {WRENCH_TOPIC} has no messages")
     if not t_s:
         raise SimError(f"{path}: topic {STATE_TOPIC} has no messages")
+    t_w = np.concatenate(t_parts)
+    forces = np.concatenate(f_parts)
     st_arr = np.asarray(state, dtype=np.float64)
     return EpisodeSeries(
         name=path.stem,
-        t_wrench=np.asarray(t_w, dtype=np.float64) / 1e9,
-        force=np.asarray(forces, dtype=np.float64),
+        t_wrench=t_w.astype(np.float64) / 1e9,
+        force=forces,
         t_state=np.asarray(t_s, dtype=np.float64) / 1e9,
         target=st_arr[:, 0],
         stiffness=st_arr[:, 1],
