@@ -5,13 +5,17 @@ the same stamps and their overlap is an intersection of integer indices. Decimat
 source (1 kHz -> 100 Hz) first runs a linear-phase Kaiser FIR low-pass chunk by chunk
 (overlap-save; only the last taps-1 inputs are kept), and each output is given the stamp of the
 input at the filter's centre, so the filter adds no delay (zero phase, like filtfilt, but
-streaming). Only the decimated stream is kept in memory.
+streaming). Only the decimated stream is kept: in memory, or (`GridStore` with a spill file)
+appended to a file in blocks and read back range by range, so memory does not grow with the file.
 """
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
+from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +62,119 @@ def _convolve_valid(x: F64, taps: F64) -> F64:
     return np.asarray(full[len(taps) - 1 : n], dtype=np.float64)
 
 
+class GridStore:
+    """One resampled stream: runs of consecutive grid indices and their values (rows, width).
+
+    Values stay in memory by default; with `spill` (a file path) they are appended to that file
+    block by block and `take` reads a row range back, so memory does not grow with the stream.
+    Grid indices are kept as runs (first index, rows, first row), a few per stream.
+    """
+
+    def __init__(self, width: int, spill: Path | None = None) -> None:
+        self.width = width
+        self.runs: list[list[int]] = []  # [first grid index, rows, first row]
+        self.rows = 0
+        self._chunks: list[F64] = []
+        self._values: F64 | None = None
+        self._spill = spill
+        self._fh: BinaryIO | None = None if spill is None else spill.open("wb")
+
+    def append(self, k: I64, values: F64) -> None:
+        """Add rows (n, width) at strictly increasing grid indices k (n,) after all others."""
+        if len(k) == 0:
+            return
+        breaks = (np.flatnonzero(np.diff(k) != 1) + 1).tolist()
+        for a, b in itertools.pairwise([0, *breaks, len(k)]):
+            k0 = int(k[a])
+            last = self.runs[-1] if self.runs else None
+            if last is not None and last[0] + last[1] == k0:
+                last[1] += b - a
+            else:
+                self.runs.append([k0, b - a, self.rows])
+            self.rows += b - a
+        v = np.ascontiguousarray(values, dtype=np.float64)
+        if self._fh is not None:
+            self._fh.write(v.tobytes())
+        else:
+            self._chunks.append(v)
+
+    def close(self) -> None:
+        """Finish appending (flush the spill file, or join the in-memory blocks)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        elif self._spill is None and self._values is None:
+            self._values = (
+                np.concatenate(self._chunks)
+                if self._chunks
+                else np.empty((0, self.width), np.float64)
+            )
+            self._chunks = []
+
+    def k(self) -> I64:
+        """All grid indices (rows,) int64."""
+        if not self.runs:
+            return np.empty(0, np.int64)
+        return np.concatenate([np.arange(k0, k0 + n, dtype=np.int64) for k0, n, _ in self.runs])
+
+    def values(self) -> F64:
+        """All values (rows, width); the whole stream, so only for a store kept in memory."""
+        self.close()
+        if self._values is None:
+            return self.take(self.runs[0][0], self.rows) if self.runs else self._empty()
+        return self._values
+
+    def _empty(self) -> F64:
+        return np.empty((0, self.width), np.float64)
+
+    def take(self, k0: int, n: int) -> F64:
+        """Values (n, width) at grid indices k0 .. k0 + n - 1, which must lie in one run."""
+        self.close()
+        if n == 0:
+            return self._empty()
+        i = bisect.bisect_right([r[0] for r in self.runs], k0) - 1
+        if i < 0 or k0 + n > self.runs[i][0] + self.runs[i][1]:
+            raise ValueError(f"grid indices {k0}..{k0 + n - 1} are not one run of the stream")
+        row = self.runs[i][2] + (k0 - self.runs[i][0])
+        if self._values is not None:
+            return self._values[row : row + n]
+        assert self._spill is not None
+        flat = np.fromfile(
+            self._spill, dtype=np.float64, count=n * self.width, offset=row * self.width * 8
+        )
+        return flat.reshape(n, self.width)
+
+
+def intersect_runs(stores: list[GridStore]) -> list[tuple[int, int]]:
+    """[first, stop) grid-index ranges present in every store: the topics' common grid as runs.
+
+    Equal to `contiguous_runs(common_grid(...))` in grid indices, without materialising them.
+    """
+    if not stores:
+        return []
+    common = [(k0, k0 + n) for k0, n, _ in stores[0].runs]
+    for store in stores[1:]:
+        other = [(k0, k0 + n) for k0, n, _ in store.runs]
+        out: list[tuple[int, int]] = []
+        i = j = 0
+        while i < len(common) and j < len(other):
+            lo, hi = max(common[i][0], other[j][0]), min(common[i][1], other[j][1])
+            if lo < hi:
+                out.append((lo, hi))
+            if common[i][1] < other[j][1]:
+                i += 1
+            else:
+                j += 1
+        common = out
+    merged: list[tuple[int, int]] = []
+    for lo, hi in common:  # maximal runs never touch, but merge to be sure
+        if merged and merged[-1][1] == lo:
+            merged[-1] = (merged[-1][0], hi)
+        else:
+            merged.append((lo, hi))
+    return merged
+
+
 class StreamResampler:
     """Resample one stream of pieces onto the grid k * period_ns, segment by segment.
 
@@ -68,14 +185,21 @@ class StreamResampler:
     one grid index is left between two segments, so even a gap shorter than the period splits.
     """
 
-    def __init__(self, period_ns: int, width: int, taps: F64 | None, *, hold: bool = False) -> None:
+    def __init__(
+        self,
+        period_ns: int,
+        width: int,
+        taps: F64 | None,
+        *,
+        hold: bool = False,
+        store: GridStore | None = None,
+    ) -> None:
         self.period_ns = period_ns
         self.width = width
         self.taps = None if hold else taps
         self.hold = hold  # zero-order hold (integer codes such as the controller mode)
         self._half = 0 if taps is None else (len(taps) - 1) // 2
-        self._out_k: list[I64] = []
-        self._out_v: list[F64] = []
+        self.store = store if store is not None else GridStore(width)  # the resampled output
         self._active = False
         self._emitted_k: int | None = None  # last grid index given out, over all segments
 
@@ -159,19 +283,22 @@ class StreamResampler:
                 out = np.empty((len(k), self.width), np.float64)
                 for j in range(self.width):
                     out[:, j] = np.interp(tq, tx, yy[:, j])
-            self._out_k.append(k)
-            self._out_v.append(out)
+            self.store.append(k, out)
             self._next_k = last_k + 1
             self._emitted_k = last_k
         self._anchor_t = int(t_ns[-1])
         self._anchor_v = y[-1].copy()
 
+    def finish(self) -> GridStore:
+        """Flush the last segment and close the store of everything resampled."""
+        self.end_segment()
+        self.store.close()
+        return self.store
+
     def result(self) -> tuple[I64, F64]:
         """Grid indices (M,) int64 and values (M, width) of everything resampled so far."""
-        self.end_segment()
-        if not self._out_k:
-            return np.empty(0, np.int64), np.empty((0, self.width), np.float64)
-        return np.concatenate(self._out_k), np.concatenate(self._out_v)
+        store = self.finish()
+        return store.k(), store.values()
 
 
 def common_grid(grids: list[I64]) -> I64:
@@ -207,4 +334,12 @@ def take_on_grid(k_stream: I64, values: F64, k: I64) -> F64:
     return np.asarray(values[np.searchsorted(k_stream, k)], dtype=np.float64)
 
 
-__all__ = ["StreamResampler", "common_grid", "contiguous_runs", "design_anti_alias", "take_on_grid"]
+__all__ = [
+    "GridStore",
+    "StreamResampler",
+    "common_grid",
+    "contiguous_runs",
+    "design_anti_alias",
+    "intersect_runs",
+    "take_on_grid",
+]

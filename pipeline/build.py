@@ -2,10 +2,11 @@
 
 Each source file is ingested (in a worker process when jobs > 1) into canonical episode Parquet
 files under the cache folder, keyed by sha256(ingest version, recipe.ingest_hash, source sha256):
-a re-run with unchanged inputs only re-hashes the sources. A cache entry is written into a
-temporary folder and renamed, and the dataset itself is written by `write_window_dataset`
-(temporary folder + rename), so a killed run leaves neither a complete-looking cache entry nor a
-complete-looking dataset.
+a re-run with unchanged inputs only re-hashes the sources. Ingest streams (`ingest_to_canonical`:
+spilled 100 Hz streams, segments written in blocks), so its memory is flat in the file's size.
+A cache entry is written into a temporary folder and renamed, and the dataset itself is written
+by `write_window_dataset` (temporary folder + rename), so a killed run leaves neither a
+complete-looking cache entry nor a complete-looking dataset.
 """
 
 from __future__ import annotations
@@ -26,9 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.canonical import read_canonical, write_canonical
+from pipeline.canonical import read_canonical
 from pipeline.episode import EpisodeLog
-from pipeline.ingest import INGEST_VERSION, ingest_file, min_segment_samples, source_sha256
+from pipeline.ingest import (
+    INGEST_VERSION,
+    ingest_to_canonical,
+    min_segment_samples,
+    source_sha256,
+)
 from pipeline.recipe import Recipe, find_repo_root, load_recipe
 from pipeline.window_dataset import write_window_dataset
 
@@ -92,16 +98,13 @@ def ingest_cached(source: str, recipe: Recipe, cache_dir: str) -> SourceResult:
         return SourceResult(
             source, digest, key, True, tuple(data["segment_files"]), data["quality"]
         )
-    result = ingest_file(src, recipe, sha256=digest)
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{key}.tmp-{os.getpid()}-", dir=entry.parent))
     try:
         tmp.chmod(0o755)  # mkdtemp makes 0700; a shared cache is for all to read
-        files = []
-        for i, seg in enumerate(result.segments):
-            name = f"segment{i:03d}.parquet"
-            write_canonical(tmp / name, seg)
-            files.append(name)
+        # streamed: spilled 100 Hz streams, segments written in blocks (memory flat in size)
+        result = ingest_to_canonical(src, recipe, tmp, sha256=digest)
+        files = [f.name for f in result.files]
         data = {
             "source": source,
             "sha256": digest,

@@ -1,13 +1,18 @@
 """Canonical episodes as Parquet (DESIGN.md contract 2): channel columns, label and event on a
 uniform grid, with schema metadata (source file and its sha256, rate, recipe hash, frames,
-units, events, the episode's metadata). Written atomically (in memory, then temp + rename).
+units, events, the episode's metadata). Written atomically (temp + rename): whole
+(`write_canonical`) or block by block as row groups (`CanonicalWriter`), so that a long episode
+never has to be in memory at once.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
+import os
+import tempfile
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -26,11 +31,10 @@ def _arrow() -> tuple[Any, Any]:
     return importlib.import_module("pyarrow"), importlib.import_module("pyarrow.parquet")
 
 
-def write_canonical(path: str | Path, episode: EpisodeLog) -> Path:
-    """Write a canonical episode as Parquet with schema metadata; atomic (temp + rename)."""
-    pa, pq = _arrow()
-    out = Path(path)
-    episode.validate(str(out))  # unknown columns would otherwise be left out silently
+def _table(episode: EpisodeLog, where: str) -> Any:
+    """The episode as a pyarrow Table with the canonical schema metadata."""
+    pa, _ = _arrow()
+    episode.validate(where)  # unknown columns would otherwise be left out silently
     names = [c for c in CHANNELS_BY_NAME if c in episode.columns]
     table = pa.table(
         {
@@ -52,11 +56,77 @@ def write_canonical(path: str | Path, episode: EpisodeLog) -> Path:
         "events": [e.to_json() for e in episode.events],
         "metadata": episode.metadata,
     }
-    table = table.replace_schema_metadata({CANONICAL_KEY: json.dumps(meta, default=str)})
+    return table.replace_schema_metadata({CANONICAL_KEY: json.dumps(meta, default=str)})
+
+
+def write_canonical(path: str | Path, episode: EpisodeLog) -> Path:
+    """Write a canonical episode as Parquet with schema metadata; atomic (temp + rename)."""
+    pa, pq = _arrow()
+    out = Path(path)
+    table = _table(episode, str(out))
     sink = pa.BufferOutputStream()  # one episode is a few MB: write in memory, then atomically
     pq.write_table(table, sink)
     atomic_write_bytes(out, sink.getvalue().to_pybytes())
     return out
+
+
+class CanonicalWriter:
+    """Write one canonical episode block by block (one Parquet row group each); atomic.
+
+    Every block is an EpisodeLog of consecutive samples carrying the whole episode's events and
+    metadata (the schema metadata, identical for all blocks). The file is written under a
+    temporary name and renamed into place by `close`; leaving the `with` block by an exception
+    removes it.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
+        self._writer: Any = None
+        self.rows = 0
+
+    def write(self, block: EpisodeLog) -> None:
+        """Append a block of samples (after all earlier blocks' stamps)."""
+        _, pq = _arrow()
+        table = _table(block, f"{self.path} rows {self.rows}..")
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(str(self._tmp), table.schema)
+        self._writer.write_table(table)
+        self.rows += len(block)
+
+    def close(self) -> Path:
+        """Finish the file and rename it into place."""
+        if self._writer is None:
+            raise SchemaError(f"{self.path}: episode has no samples")
+        self._writer.close()
+        with self._tmp.open("rb+") as fh:
+            os.fsync(fh.fileno())
+        self._tmp.chmod(0o644)
+        self._tmp.replace(self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the unfinished file."""
+        if self._writer is not None:
+            self._writer.close()
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> CanonicalWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def _canonical_meta(path: Path) -> dict[str, Any] | None:
@@ -100,4 +170,11 @@ def read_canonical(path: str | Path) -> EpisodeLog:
     return episode
 
 
-__all__ = ["CANONICAL_FORMAT", "CANONICAL_KEY", "is_canonical", "read_canonical", "write_canonical"]
+__all__ = [
+    "CANONICAL_FORMAT",
+    "CANONICAL_KEY",
+    "CanonicalWriter",
+    "is_canonical",
+    "read_canonical",
+    "write_canonical",
+]

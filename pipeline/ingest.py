@@ -3,10 +3,12 @@
 Each topic the recipe maps is streamed chunk by chunk through `StreamGuard` (validation and
 counts), orientation normalisation (quaternion sign continuity, Euler angles to quaternions) and
 `StreamResampler` (anti-alias FIR + interpolation onto the grid k * period). Only the decimated
-streams are kept. The streams meet on their common grid indices; runs of consecutive indices
-are the episode's segments (a gap in any topic splits it). Per segment, signals in the world
-frame are rotated into the tool frame with the pose, and the velocity is differentiated from the
-pose when no twist is mapped.
+streams are kept: in memory (`ingest_file`) or spilled to files (`ingest_to_canonical`, what the
+dataset build uses, so its memory does not grow with the file). The streams meet on their
+common grid indices; runs of consecutive indices are the episode's segments (a gap in any topic
+splits it). Per segment, signals in the world frame are rotated into the tool frame with the
+pose, and the velocity is differentiated from the pose when no twist is mapped;
+`ingest_to_canonical` does this block by block and writes each segment as Parquet row groups.
 
 Canonical episodes are stored as Parquet (DESIGN.md contract 2) by `pipeline.canonical`
 (re-exported here).
@@ -17,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,13 +30,13 @@ from numpy.typing import NDArray
 
 from forcewatch.files import sha256_file
 from pipeline.align import (
+    GridStore,
     StreamResampler,
-    common_grid,
-    contiguous_runs,
     design_anti_alias,
-    take_on_grid,
+    intersect_runs,
 )
 from pipeline.canonical import (
+    CanonicalWriter,
     is_canonical,
     read_canonical,
     write_canonical,
@@ -54,6 +57,7 @@ from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, l
 
 INGEST_VERSION = "2"  # bump when the output of ingest changes for the same inputs
 QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
+BLOCK_ROWS = 8192  # grid samples per block (row group) of `ingest_to_canonical`: ~1.5 MB
 RATE_PROBE_SAMPLES = 256  # samples seen before the source rate is estimated for the filter
 KIND_WIDTHS = {"vector": 3, "linear": 1, "hold": 1}  # orientation kinds: 4 (quaternion)
 SUFFIX_FORMATS = {
@@ -77,6 +81,7 @@ class IngestResult:
     sha256: str
     segments: list[EpisodeLog]
     quality: dict[str, Any] = field(default_factory=dict)
+    files: list[Path] = field(default_factory=list)  # canonical Parquet, `ingest_to_canonical`
 
 
 def source_sha256(path: Path) -> str:
@@ -186,9 +191,17 @@ def _median_rate(pieces: list[Piece]) -> float | None:
 
 
 def _stream_group(
-    reader: LogReader, source: str, group: _Group, recipe: Recipe, chunk_size: int
-) -> tuple[I64, F64, StreamCounts, float | None]:
-    """Read, validate and resample one group: (grid k (M,), values (M, width), counts, rate)."""
+    reader: LogReader,
+    source: str,
+    group: _Group,
+    recipe: Recipe,
+    chunk_size: int,
+    spill: Path | None,
+) -> tuple[GridStore, StreamCounts, float | None]:
+    """Read, validate and resample one group: (grid store (M, width), counts, source rate).
+
+    spill: file the resampled values go to (None: kept in memory).
+    """
     guard = StreamGuard(source, group.topic, group.fields, recipe.quality)
     orient = _Orientation(group)
     width = sum(group.widths())
@@ -212,7 +225,8 @@ def _stream_group(
             if source_hz is None
             else design_anti_alias(source_hz, recipe.rate_hz, recipe.anti_alias)
         )
-        return StreamResampler(recipe.period_ns, width, taps, hold=group.hold)
+        store = GridStore(width, spill)
+        return StreamResampler(recipe.period_ns, width, taps, hold=group.hold, store=store)
 
     def take(pieces: list[Piece]) -> None:
         nonlocal resampler, probed
@@ -236,8 +250,7 @@ def _stream_group(
     if resampler is None:
         resampler = start()
         feed(probe)
-    k, v = resampler.result()
-    return k, v, guard.counts, source_hz
+    return resampler.finish(), guard.counts, source_hz
 
 
 # ---- events and metadata --------------------------------------------------------------------
@@ -364,19 +377,85 @@ def min_segment_samples(recipe: Recipe) -> int:
     return n
 
 
-def ingest_file(
+@dataclass
+class _Plan:
+    """What ingest knows once every topic is streamed: stores, kept runs, events, counts."""
+
+    src: Path
+    digest: str
+    recipe: Recipe
+    streams: dict[str, tuple[_Group, GridStore]]
+    kept: list[tuple[int, int]]  # [first, stop) grid indices of the segments kept
+    events: list[Event]
+    meta: dict[str, Any]
+    quality: dict[str, Any]
+
+    def segment_head(self, i: int) -> tuple[list[Event], dict[str, Any]]:
+        """Events overlapping segment i and its episode metadata."""
+        P = self.recipe.period_ns
+        a, b = self.kept[i]
+        events = [e for e in self.events if e.end_ns > a * P and e.start_ns < b * P]
+        name = self.src.stem if len(self.kept) == 1 else f"{self.src.stem}#{i}"
+        meta = {
+            **self.meta,
+            "name": name,
+            "source": str(self.src),
+            "sha256": self.digest,
+            "segment": i,
+            "segments": len(self.kept),
+            "rate_hz": self.recipe.rate_hz,
+            "recipe_hash": self.recipe.ingest_hash,
+        }
+        return events, meta
+
+    def blocks(self, i: int, block_rows: int | None) -> Iterator[EpisodeLog]:
+        """Segment i as consecutive EpisodeLog blocks of block_rows samples (None: one block).
+
+        With a pose-derived velocity each block is computed with `savgol_window` samples of
+        context on both sides (the Savitzky-Golay derivative is not pointwise) and the
+        quaternion signs continue the previous block's, so blocks join into the whole segment.
+        """
+        recipe, P = self.recipe, self.recipe.period_ns
+        a, b = self.kept[i]
+        events, meta = self.segment_head(i)
+        step = b - a if block_rows is None else max(1, block_rows)
+        ctx = recipe.velocity.savgol_window if recipe.velocity_source() == "pose" else 0
+        carry: F64 | None = None  # last quaternion of the previous block
+        for k0 in range(a, b, step):
+            k1 = min(b, k0 + step)
+            e0, e1 = max(a, k0 - ctx), min(b, k1 + ctx)
+            blocks: dict[str, F64] = {}
+            for group, store in self.streams.values():
+                values = store.take(e0, e1 - e0)
+                col = 0
+                for name, w in zip(group.channels, group.widths(), strict=True):
+                    blocks[name] = values[:, col : col + w]
+                    col += w
+            columns = _segment_columns(recipe, blocks)
+            if ctx or k1 - k0 != e1 - e0:
+                columns = {n: c[k0 - e0 : k1 - e0] for n, c in columns.items()}
+            if "quat.w" in columns:
+                if carry is not None:
+                    first = np.array([columns[n][0] for n in QUAT_NAMES])
+                    if float(first @ carry) < 0:  # continue the sign of the previous block
+                        columns.update({n: -columns[n] for n in QUAT_NAMES})
+                carry = np.array([columns[n][-1] for n in QUAT_NAMES])
+            t_ns = (np.arange(k0, k1, dtype=np.int64) * P).astype(np.int64)
+            block = EpisodeLog(t_ns=t_ns, columns=columns, events=events, metadata=meta)
+            block.validate(f"{self.src} segment {i}")
+            yield block
+
+
+def _plan(
     path: str | Path,
     recipe: Recipe,
     *,
-    rate_hz: float | None = None,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
-    sha256: str | None = None,
-) -> IngestResult:
-    """Turn one source log into canonical segments at the recipe's (or the given) rate.
-
-    Raises a PipelineError naming the file, topic/field and reason for bad input; recoverable
-    oddities are counted in `IngestResult.quality`.
-    """
+    rate_hz: float | None,
+    chunk_size: int,
+    sha256: str | None,
+    spill_dir: Path | None,
+) -> _Plan:
+    """Stream every topic of one source into grid stores and work out the segments."""
     if rate_hz is not None:
         recipe = recipe.with_rate(rate_hz)
     src = Path(path)
@@ -385,17 +464,18 @@ def ingest_file(
     _check_format(src, recipe)
     digest = sha256 or source_sha256(src)
     reader = open_log(src)
-    streams: dict[str, tuple[_Group, I64, F64]] = {}
+    streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}
-    for group in _groups(recipe):
-        k, v, counts, source_hz = _stream_group(reader, str(src), group, recipe, chunk_size)
+    for j, group in enumerate(_groups(recipe)):
+        spill = None if spill_dir is None else spill_dir / f"stream{j:02d}.f64"
+        store, counts, source_hz = _stream_group(reader, str(src), group, recipe, chunk_size, spill)
         check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
-        streams[group.label] = (group, k, v)
+        streams[group.label] = (group, store)
         per_topic[group.label] = counts
         source_rates[group.label] = source_hz
-    common = common_grid([k for _, k, _ in streams.values()])
-    if len(common) == 0:
+    runs = intersect_runs([store for _, store in streams.values()])
+    if not runs:
         spans = ", ".join(f"{lbl} {c.first_ns}..{c.last_ns} ns" for lbl, c in per_topic.items())
         raise SchemaError(f"{src}: the topics do not overlap in time ({spans})")
 
@@ -409,7 +489,6 @@ def ingest_file(
     meta = _source_metadata(reader)
 
     min_len = min_segment_samples(recipe)
-    runs = contiguous_runs(common)
     kept = [(a, b) for a, b in runs if b - a >= min_len]
     short = [(a, b) for a, b in runs if b - a < min_len]
     if not kept:
@@ -418,39 +497,7 @@ def ingest_file(
             f"{recipe.rate_hz:g} Hz (longest {max(b - a for a, b in runs)})"
         )
     P = recipe.period_ns
-    segments: list[EpisodeLog] = []
-    for i, (a, b) in enumerate(kept):
-        k = common[a:b]
-        blocks: dict[str, F64] = {}
-        for group, ks, vs in streams.values():
-            values = take_on_grid(ks, vs, k)
-            col = 0
-            for name, w in zip(group.channels, group.widths(), strict=True):
-                blocks[name] = values[:, col : col + w]
-                col += w
-        t_ns = (k * P).astype(np.int64)
-        end_ns = int(t_ns[-1]) + P
-        seg_events = [e for e in events if e.end_ns > int(t_ns[0]) and e.start_ns < end_ns]
-        name = src.stem if len(kept) == 1 else f"{src.stem}#{i}"
-        segments.append(
-            EpisodeLog(
-                t_ns=t_ns,
-                columns=_segment_columns(recipe, blocks),
-                events=seg_events,
-                metadata={
-                    **meta,
-                    "name": name,
-                    "source": str(src),
-                    "sha256": digest,
-                    "segment": i,
-                    "segments": len(kept),
-                    "rate_hz": recipe.rate_hz,
-                    "recipe_hash": recipe.ingest_hash,
-                },
-            )
-        )
-        segments[-1].validate(f"{src} segment {i}")
-    kept_spans = [(int(s.t_ns[0]), int(s.t_ns[-1]) + P) for s in segments]
+    kept_spans = [(a * P, b * P) for a, b in kept]
     outside = [e for e in events if not any(e.end_ns > a and e.start_ns < b for a, b in kept_spans)]
     quality = {
         "topics": {
@@ -458,7 +505,7 @@ def ingest_file(
                 **c.to_json(),
                 "source_rate_hz": source_rates[lbl],
                 # resampled samples of this topic; those outside the common grid are left out
-                "grid_samples": len(streams[lbl][1]),
+                "grid_samples": streams[lbl][1].rows,
             }
             for lbl, c in per_topic.items()
         },
@@ -469,9 +516,68 @@ def ingest_file(
         "events": len(events),
         "events_outside_segments": len(outside),  # no kept segment overlaps them
         "events_topic_absent": not events_found,
-        "grid_samples": len(common),
+        "grid_samples": int(sum(b - a for a, b in runs)),
     }
-    return IngestResult(src, digest, segments, quality)
+    return _Plan(src, digest, recipe, streams, kept, events, meta, quality)
+
+
+def ingest_file(
+    path: str | Path,
+    recipe: Recipe,
+    *,
+    rate_hz: float | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    sha256: str | None = None,
+) -> IngestResult:
+    """Turn one source log into canonical segments at the recipe's (or the given) rate.
+
+    The segments are held in memory (about 65 MB per GB of 1 kHz MCAP); `ingest_to_canonical`
+    writes them to Parquet instead, with memory that does not grow with the file.
+    Raises a PipelineError naming the file, topic/field and reason for bad input; recoverable
+    oddities are counted in `IngestResult.quality`.
+    """
+    plan = _plan(
+        path, recipe, rate_hz=rate_hz, chunk_size=chunk_size, sha256=sha256, spill_dir=None
+    )
+    segments = [next(plan.blocks(i, None)) for i in range(len(plan.kept))]
+    return IngestResult(plan.src, plan.digest, segments, plan.quality)
+
+
+def ingest_to_canonical(
+    path: str | Path,
+    recipe: Recipe,
+    out_dir: str | Path,
+    *,
+    rate_hz: float | None = None,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    sha256: str | None = None,
+    block_rows: int = BLOCK_ROWS,
+) -> IngestResult:
+    """Ingest one source log into canonical Parquet files `out_dir/segment<i>.parquet`.
+
+    Same content as `ingest_file`, but memory stays flat in the file's size: the resampled
+    streams are spilled to a temporary folder in `out_dir` (removed before returning) and each
+    segment is written in blocks of `block_rows` samples (Parquet row groups). The result's
+    `segments` is empty; `files` names the written files.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".spill-", dir=out) as spill:
+        plan = _plan(
+            path,
+            recipe,
+            rate_hz=rate_hz,
+            chunk_size=chunk_size,
+            sha256=sha256,
+            spill_dir=Path(spill),
+        )
+        files = []
+        for i in range(len(plan.kept)):
+            with CanonicalWriter(out / f"segment{i:03d}.parquet") as writer:
+                for block in plan.blocks(i, block_rows):
+                    writer.write(block)
+            files.append(writer.path)
+    return IngestResult(plan.src, plan.digest, [], plan.quality, files)
 
 
 def read_episode(
@@ -512,6 +618,7 @@ __all__ = [
     "INGEST_VERSION",
     "IngestResult",
     "ingest_file",
+    "ingest_to_canonical",
     "is_canonical",
     "min_segment_samples",
     "read_canonical",

@@ -17,7 +17,7 @@ from pipeline.canonical import CANONICAL_KEY, is_canonical, read_canonical, writ
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import PipelineError, ReaderError, RecipeError, SchemaError
 from pipeline.frames import quat_from_euler_xyz, quat_to_matrix
-from pipeline.ingest import ingest_file, read_episode
+from pipeline.ingest import ingest_file, ingest_to_canonical, read_episode
 from pipeline.recipe import Recipe, load_recipe
 from pipeline.schema import FORCE_NAMES, VELOCITY_NAMES
 from tests.synthetic import writers
@@ -605,3 +605,97 @@ def test_real_bags_give_clear_errors(sim_recipe: Recipe) -> None:
     )
     with pytest.raises(ReaderError, match=r"empty file \(0 bytes\): .*empty-file\.bag"):
         ingest_file(REALDATA / "ros1" / "empty-file.bag", recipe)
+
+
+# ---- streamed ingest (spilled streams, segments written in blocks) ---------------------------
+
+
+def _pose_recipe(recipe: Recipe) -> Recipe:
+    channels = {k: v for k, v in recipe.channels.items() if k not in ("lin_vel", "ang_vel")}
+    velocity = dataclasses.replace(recipe.velocity, source="pose")
+    return dataclasses.replace(recipe, channels=channels, velocity=velocity)
+
+
+def _world_recipe(recipe: Recipe) -> Recipe:
+    channels = {
+        k: (dataclasses.replace(v, frame="world") if k in ("lin_vel", "ang_vel", "force") else v)
+        for k, v in recipe.channels.items()
+    }
+    return dataclasses.replace(recipe, channels=channels)
+
+
+@pytest.mark.parametrize("case", ["twist", "pose_velocity", "world_frame", "gap_table"])
+def test_streamed_ingest_writes_the_same_canonical_episodes(
+    case: str, episode: EpisodeLog, sim_recipe: Recipe, tmp_path: Path
+) -> None:
+    if case == "gap_table":
+        t, cols = smooth_table(3000)
+        cols["label"][1500:1700] = 1.0
+        keep = (np.arange(3000) < 1200) | (np.arange(3000) >= 1400)  # 200 ms hole: 2 segments
+        path = write_table(tmp_path / "gap.csv", t[keep], {k: v[keep] for k, v in cols.items()})
+        recipe = table_recipe(tmp_path)
+    else:
+        path = writers.write_mcap_ros2(tmp_path / "ep.mcap", episode)
+        patch = {"twist": lambda r: r, "pose_velocity": _pose_recipe, "world_frame": _world_recipe}
+        recipe = patch[case](sim_recipe)
+    whole = ingest_file(path, recipe)
+    out = tmp_path / "out"
+    streamed = ingest_to_canonical(path, recipe, out, block_rows=37)  # blocks cut everywhere
+    assert streamed.segments == [] and streamed.quality == whole.quality
+    assert sorted(p.name for p in out.iterdir()) == [p.name for p in streamed.files]  # no spill
+    assert len(streamed.files) == len(whole.segments) == (2 if case == "gap_table" else 1)
+    for file, seg in zip(streamed.files, whole.segments, strict=True):
+        back = read_canonical(file)
+        np.testing.assert_array_equal(back.t_ns, seg.t_ns)
+        assert set(back.columns) == set(seg.columns)
+        for name in seg.columns:  # within rounding of the block-wise Savitzky-Golay sums
+            np.testing.assert_allclose(back.columns[name], seg.columns[name], rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(back.labels(), seg.labels())
+        assert back.events == seg.events and back.metadata == seg.metadata
+    assert any(len(s.events) for s in whole.segments) or case == "gap_table"
+
+
+def test_streamed_ingest_memory_does_not_grow_with_the_stream(tmp_path: Path) -> None:
+    import tracemalloc
+
+    recipe = table_recipe(tmp_path).with_rate(1000.0)  # no decimation: a long grid stream
+    peaks: dict[tuple[str, int], int] = {}
+    grid: dict[int, int] = {}
+    for n in (10_000, 40_000):
+        path = write_table(tmp_path / f"t{n}.csv", *smooth_table(n))
+        ingest_to_canonical(path, recipe, tmp_path / f"warm{n}", block_rows=1000)  # imports
+        for how in ("whole", "streamed"):
+            tracemalloc.start()
+            if how == "whole":
+                result = ingest_file(path, recipe, chunk_size=2000)
+            else:
+                out = tmp_path / f"out{n}"
+                result = ingest_to_canonical(path, recipe, out, chunk_size=2000, block_rows=1000)
+            peaks[how, n] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+        grid[n] = int(result.quality["grid_samples"])
+    assert grid[40_000] - grid[10_000] > 29_000
+    more_stream = (grid[40_000] - grid[10_000]) * 9 * 8  # bytes of float64 channels, 9 columns
+    assert peaks["whole", 40_000] - peaks["whole", 10_000] > more_stream  # held: it can fail
+    assert peaks["streamed", 40_000] - peaks["streamed", 10_000] < 0.1 * more_stream
+
+
+def test_a_spilled_grid_store_keeps_runs_and_reads_ranges_back(tmp_path: Path) -> None:
+    from pipeline.align import GridStore, intersect_runs
+
+    rng = np.random.default_rng(0)
+    spilled, kept = GridStore(3, tmp_path / "s.f64"), GridStore(3)
+    rows = rng.normal(size=(40, 3))
+    for store in (spilled, kept):
+        store.append(np.arange(100, 120), rows[:20])
+        store.append(np.arange(122, 142), rows[20:])  # a hole at 120, 121: a second run
+        store.close()
+    assert spilled.runs == [[100, 20, 0], [122, 20, 20]]
+    assert (tmp_path / "s.f64").stat().st_size == 40 * 3 * 8
+    np.testing.assert_array_equal(spilled.take(125, 10), rows[23:33])
+    np.testing.assert_array_equal(kept.take(125, 10), rows[23:33])
+    with pytest.raises(ValueError, match="not one run"):
+        spilled.take(115, 10)
+    other = GridStore(1)
+    other.append(np.arange(110, 130), np.zeros((20, 1)))
+    assert intersect_runs([spilled, other]) == [(110, 120), (122, 130)]
