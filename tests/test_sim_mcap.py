@@ -141,7 +141,7 @@ def test_collect_verb_reports_bad_input_on_one_line(tmp_path: Path) -> None:
     res = CliRunner().invoke(
         app, ["plot", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "p.png")]
     )
-    assert res.exit_code == 1 and "no such episode file" in res.output
+    assert res.exit_code == 1 and res.output.startswith("error: file not found: ")
 
 
 def test_collect_refuses_to_replace_a_foreign_folder(tmp_path: Path) -> None:
