@@ -60,7 +60,8 @@ EPISODES_TRAIN := build/episodes/train/manifest.json
 EPISODES_EVAL := build/episodes/eval/manifest.json
 SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py))
 COLLECT_DURATION ?= 12
-TRAIN_EPISODES ?= 24
+# 48 train episodes of 12 s = 9.6 min of 100 Hz data (24 gave a too narrow spread on val).
+TRAIN_EPISODES ?= 48
 EVAL_EPISODES ?= 24
 
 $(EPISODES_TRAIN): $(STAMP) $(SIM_SOURCES)
