@@ -15,7 +15,7 @@ def test_default_config_loads_with_its_values() -> None:
     cfg = load_config(DEFAULT_CONFIG)
     assert cfg.model.covariance == "diag" and 32 <= cfg.model.hidden_size <= 64
     assert 3 <= cfg.model.num_components <= 5 and cfg.data.batch_size == 256
-    assert cfg.data.num_workers == 0 and cfg.trainer.max_time == "00:00:03:00"
+    assert cfg.data.num_workers == 0 and cfg.trainer.max_time == "00:00:08:00"
     assert cfg.trainer.strategy == "auto" and cfg.trainer.num_nodes == 1
 
 
