@@ -14,15 +14,13 @@ stiffness scale and abnormal score on /controller/state.
 
 from __future__ import annotations
 
-import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 import forcewatch
-from export.bundle import sha256_file
 from export.errors import ExportError
+from forcewatch.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.episode import EpisodeLog
 
 MANIFEST_NAME = "manifest.json"
@@ -89,14 +87,8 @@ class EpisodeRecording:
             "episodes": self.entries,
             "failed": self.failed,
         }
-        tmp = self.partial / f".{MANIFEST_NAME}.tmp{os.getpid()}"
-        tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-        tmp.replace(self.partial / MANIFEST_NAME)
-        old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
-        if self.out.exists():
-            self.out.replace(old)
-        self.partial.replace(self.out)
-        shutil.rmtree(old, ignore_errors=True)
+        atomic_write_json(self.partial / MANIFEST_NAME, manifest)
+        replace_dir(self.partial, self.out)
         return self.out / MANIFEST_NAME
 
     def abort(self) -> None:

@@ -8,9 +8,7 @@ so a folder with a manifest is complete. Episode names are `<scenario>_s<seed>`.
 
 from __future__ import annotations
 
-import json
 import multiprocessing
-import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -20,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import forcewatch
-from forcewatch.files import sha256_file
+from forcewatch.files import atomic_write_json, replace_dir, sha256_file
 from sim_collect.detection import Detector
 from sim_collect.errors import SimError
 
@@ -94,10 +92,8 @@ def write_manifest(out_dir: Path, entries: list[dict[str, Any]], info: dict[str,
         **info,
         "episodes": sorted(entries, key=lambda e: str(e["file"])),
     }
-    tmp = out_dir / f".{MANIFEST_NAME}.tmp{os.getpid()}"
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     final = out_dir / MANIFEST_NAME
-    tmp.replace(final)
+    atomic_write_json(final, manifest)
     return final
 
 
@@ -160,13 +156,7 @@ def collect(
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
-    old = out_dir.parent / f".{out_dir.name}.old"
-    if old.exists():
-        shutil.rmtree(old)
-    if out_dir.exists():
-        out_dir.replace(old)
-    partial.replace(out_dir)
-    shutil.rmtree(old, ignore_errors=True)
+    replace_dir(partial, out_dir)
     return out_dir / MANIFEST_NAME
 
 

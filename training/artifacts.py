@@ -9,14 +9,13 @@ from __future__ import annotations
 import json
 import platform
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
-from forcewatch.files import atomic_write_json, sha256_file
+from forcewatch.files import atomic_write_json, sha256_file, staging_dir
 from training.config import ModelConfig
 from training.errors import ArtifactError
 from training.model import ForceMDN
@@ -46,7 +45,7 @@ def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path
     if member_dir.exists():
         raise ArtifactError(f"{member_dir}: member folder already exists; not overwriting it")
     member_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{member_dir.name}.tmp-", dir=member_dir.parent))
+    tmp = staging_dir(member_dir)
     try:
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": MODEL_FORMAT})
@@ -58,7 +57,6 @@ def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path
         }
         atomic_write_json(tmp / CARD_FILE, full)
         (tmp / WEIGHTS_FILE).chmod(0o644)
-        tmp.chmod(0o755)  # mkdtemp makes 0700
         tmp.rename(member_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
