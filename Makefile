@@ -12,7 +12,7 @@ JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 .PHONY: help setup test lint bench clean
 
 # `make help` lists these first, in pipeline order, then any other documented target.
-HELP_ORDER := all test setup collect dataset train export calibrate demo adapt plot-sim dataset-kuka bench lint clean help
+HELP_ORDER := all test setup collect dataset train export calibrate evaluate demo adapt plot-sim dataset-kuka bench lint clean help
 
 help: ## List the targets a newcomer would type
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' -v order="$(HELP_ORDER)" \
@@ -58,11 +58,19 @@ dataset-kuka: $(STAMP) ## Build build/datasets/kuka_iiwa from the real KUKA CSV 
 .PHONY: collect plot-sim
 EPISODES_TRAIN := build/episodes/train/manifest.json
 EPISODES_EVAL := build/episodes/eval/manifest.json
+EPISODES_CAL := build/episodes/calibration/manifest.json
+EPISODES_TEST := build/episodes/test/manifest.json
 SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py))
 COLLECT_DURATION ?= 12
 # 48 train episodes of 12 s = 9.6 min of 100 Hz data (24 gave a too narrow spread on val).
 TRAIN_EPISODES ?= 48
 EVAL_EPISODES ?= 24
+# Calibration: 22 cycles of the 11 scenarios = 154 normal episodes (30.8 min, all seven normal
+# scenarios) + 88 event episodes. Test (forcewatch evaluate): 15 of every scenario on other seeds
+# = 105 normal episodes (21 min) + 60 events. Both about 2 min of simulation on 2 cores.
+CAL_EPISODES ?= 242
+TEST_EPISODES ?= 165
+TEST_SEED ?= 0
 
 $(EPISODES_TRAIN): $(STAMP) $(SIM_SOURCES)
 	$(FW) collect --suite train --episodes $(TRAIN_EPISODES) --seed 0 --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/train
@@ -70,7 +78,13 @@ $(EPISODES_TRAIN): $(STAMP) $(SIM_SOURCES)
 $(EPISODES_EVAL): $(STAMP) $(SIM_SOURCES)
 	$(FW) collect --suite eval --episodes $(EVAL_EPISODES) --seed 0 --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/eval
 
-collect: $(EPISODES_TRAIN) $(EPISODES_EVAL) ## Simulate the train and eval suites into build/episodes/ (MCAP + manifest)
+$(EPISODES_CAL): $(STAMP) $(SIM_SOURCES)
+	$(FW) collect --suite calibration --episodes $(CAL_EPISODES) --seed 0 --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/calibration
+
+$(EPISODES_TEST): $(STAMP) $(SIM_SOURCES)
+	$(FW) collect --suite test --episodes $(TEST_EPISODES) --seed $(TEST_SEED) --duration $(COLLECT_DURATION) --jobs $(JOBS) --out build/episodes/test
+
+collect: $(EPISODES_TRAIN) $(EPISODES_EVAL) $(EPISODES_CAL) $(EPISODES_TEST) ## Simulate the train, eval, calibration and test suites into build/episodes/ (MCAP + manifest)
 
 build/reports/sim/episodes.png: $(EPISODES_EVAL)
 	$(FW) plot build/episodes/eval/flat_s1000003.mcap build/episodes/eval/collision_s1000004.mcap build/episodes/eval/dragging_s1000006.mcap --out $@
@@ -84,29 +98,36 @@ plot-sim: build/reports/sim/episodes.png build/reports/sim/closed_loop.png ## Pl
 
 
 # --- export, calibration and closed loop (export/): export, calibrate, demo, all ------------
-.PHONY: export calibrate demo all
+.PHONY: export calibrate evaluate demo all
 MIXTURE_SIM := build/models/sim/mixture.json
 BUNDLE_SIM := build/bundles/sim/bundle.json
 CALIBRATION_SIM := build/bundles/sim/calibration.json
 DEMO_SIM := build/reports/demo/summary.json
+EVALUATE_SIM := build/reports/evaluate/sim.json
+EVALUATE_SIM2 := build/reports/evaluate/sim2.json
 EXPORT_SOURCES := $(wildcard export/*.py)
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim
 
-$(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_EVAL)
-	$(FW) calibrate build/bundles/sim --normal build/episodes/eval --events build/episodes/eval --reports build/reports/calibration
+$(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL)
+	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration
+
+$(EVALUATE_SIM): $(CALIBRATION_SIM) $(EPISODES_TEST)
+	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS)
 
 $(DEMO_SIM): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/demo
 
 export: $(BUNDLE_SIM) ## Export build/models/sim/mixture.json as a detector bundle build/bundles/sim
 
-calibrate: $(CALIBRATION_SIM) ## Calibrate the bundle's threshold on build/episodes/eval (plots in build/reports/calibration)
+calibrate: $(CALIBRATION_SIM) ## Calibrate the bundle's threshold on build/episodes/calibration (plots in build/reports/calibration)
+
+evaluate: $(EVALUATE_SIM) ## Judge the bundle on the unseen build/episodes/test beside the baselines (build/reports/evaluate/sim.json)
 
 demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in build/reports/demo)
 
-all: $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> demo -> adapt, then print a summary
+all: $(EVALUATE_SIM) $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> evaluate -> demo -> adapt, then print a summary
 	@$(BIN)/python -m export.report build/bundles/sim build/reports/demo
 
 
@@ -158,8 +179,11 @@ $(MIXTURE_SIM2): $(MIXTURE_SIM) $(DATASET_STUCK) $(TRAIN_CONFIG)
 $(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM2) --out build/bundles/sim2 --data build/datasets/sim
 
-$(CALIBRATION_SIM2): $(BUNDLE_SIM2) $(EPISODES_EVAL)
-	$(FW) calibrate build/bundles/sim2 --normal build/episodes/eval --events build/episodes/eval --reports build/reports/adapt/calibration
+$(CALIBRATION_SIM2): $(BUNDLE_SIM2) $(EPISODES_CAL)
+	$(FW) calibrate build/bundles/sim2 --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/adapt/calibration
+
+$(EVALUATE_SIM2): $(CALIBRATION_SIM2) $(EPISODES_TEST)
+	$(FW) evaluate build/bundles/sim2 build/episodes/test --json $@ --jobs $(JOBS)
 
 $(ADAPT_EVAL1): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/adapt/eval_sim $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
@@ -175,4 +199,4 @@ adapt: $(ADAPT_REPORT) ## Stuck closed-loop episodes of bundle 1 train member 2 
 
 # Measured: `make adapt` after `make demo` took 149 s on 2 cores (268 s with other jobs running);
 # `make all` (about 200 s before) stays far below 20 min, so it includes the loop.
-all: $(ADAPT_REPORT)
+all: $(ADAPT_REPORT) $(EVALUATE_SIM2)

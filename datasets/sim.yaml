@@ -48,3 +48,6 @@ extras:
   target_force.z: {topic: /controller/state, field: target_force, stamp: log}
   stiffness_scale: {topic: /controller/state, field: stiffness_scale, stamp: log}
   mode: {topic: /controller/state, field: mode, stamp: log}
+# The commanded target force is known to the controller ahead of the force: it conditions the
+# model (velocity + command in; training's data.use_command: false ablates it).
+command: [target_force.z]

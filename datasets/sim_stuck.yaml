@@ -50,3 +50,5 @@ extras:
   target_force.z: {topic: /controller/state, field: target_force, stamp: log}
   stiffness_scale: {topic: /controller/state, field: stiffness_scale, stamp: log}
   mode: {topic: /controller/state, field: mode, stamp: log}
+# Same conditioning input as sim.yaml: a member added to its mixture must read the same channels.
+command: [target_force.z]

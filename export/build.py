@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import platform
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,10 +45,17 @@ VALIDATION_SPLITS = ("val", "test", "train")
 
 
 def validation_windows(
-    data_dir: Path, limit: int = MAX_PARITY_WINDOWS
-) -> tuple[NDArray[np.float32], NDArray[np.float32], str]:
-    """Up to `limit` windows (evenly spaced) of the dataset's val split (else test, train)."""
+    data_dir: Path, limit: int = MAX_PARITY_WINDOWS, command_names: Sequence[str] = ()
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32] | None, str]:
+    """Up to `limit` windows (evenly spaced) of the dataset's val split (else test, train):
+    (velocity (W, L, 6), force (W, L, D), command (W, L, C) or None when command_names is
+    empty, description). DatasetError when the dataset lacks the command channels."""
     ds = WindowDataset.open(data_dir)
+    if command_names and ds.command_names != tuple(command_names):
+        raise DatasetError(
+            f"{data_dir}: the mixture is conditioned on command {list(command_names)}, "
+            f"the dataset has command {list(ds.command_names)}"
+        )
     for name in VALIDATION_SPLITS:
         if name in ds.split_names:
             split = ds.split(name)
@@ -56,8 +64,9 @@ def validation_windows(
                     np.linspace(0, len(split) - 1, min(limit, len(split))).astype(np.int64)
                 )
                 v, f = split.batch(idx)
+                c = split.command_batch(idx) if command_names else None
                 whole = "all" if idx.size == len(split) else f"{idx.size} evenly spaced of"
-                return v, f, f"{data_dir}:{name} ({whole} {len(split)} windows)"
+                return v, f, c, f"{data_dir}:{name} ({whole} {len(split)} windows)"
     raise DatasetError(f"{data_dir}: no split with at least 8 windows for the parity check")
 
 
@@ -75,27 +84,36 @@ def bundle_manifest(
     parity: dict[str, Any],
     files: dict[str, str],
 ) -> dict[str, Any]:
-    """The bundle.json object (DESIGN.md contract 5)."""
+    """The bundle.json object (DESIGN.md contract 5); `inputs.command` only with a command."""
     L, C, D, M = spec.L, len(spec.input_names), len(spec.target_names), len(spec.members)
+    inputs: dict[str, Any] = {
+        "velocity": {
+            "shape": ["B", L, C],
+            "dtype": "float32",
+            "frame": "tool",
+            "channels": spec.channels(spec.input_names),
+        },
+        "force": {
+            "shape": ["B", L, D],
+            "dtype": "float32",
+            "frame": "tool",
+            "channels": spec.channels(spec.target_names),
+        },
+    }
+    if spec.command_names:
+        inputs["command"] = {
+            "shape": ["B", L, len(spec.command_names)],
+            "dtype": "float32",
+            "frame": "tool",
+            "description": "conditioning input known ahead of the force (raw units)",
+            "channels": spec.channels(spec.command_names),
+        }
     return {
         "format": "forcewatch-detector-bundle",
         "format_version": FORMAT_VERSION,
         "L": L,
         "rate_hz": spec.rate_hz,
-        "inputs": {
-            "velocity": {
-                "shape": ["B", L, C],
-                "dtype": "float32",
-                "frame": "tool",
-                "channels": spec.channels(spec.input_names),
-            },
-            "force": {
-                "shape": ["B", L, D],
-                "dtype": "float32",
-                "frame": "tool",
-                "channels": spec.channels(spec.target_names),
-            },
-        },
+        "inputs": inputs,
         "outputs": {
             "score": {
                 "shape": ["B"],
@@ -134,26 +152,28 @@ def export_bundle(
 
     Parity runs on the validation windows of `data_dir` (default: the first member's training
     dataset when it is on disk); without a dataset it runs on windows drawn from the first
-    member's normalisation statistics and says so in bundle.json.
+    member's normalisation statistics and says so in bundle.json. Members conditioned on
+    command channels give the graph a third input, `command` [B, L, C].
     """
     mix_path = Path(mixture_path)
     out = Path(out_dir)
     scorer, spec, mixture = load_scorer(mix_path)
     L, C, D = spec.L, len(spec.input_names), len(spec.target_names)
+    K = len(spec.command_names)
     ds_path = _dataset_of(spec, Path(data_dir) if data_dir is not None else None)
+    val_c: NDArray[np.float32] | None
     if ds_path is not None:
-        val_v, val_f, source = validation_windows(ds_path)
+        val_v, val_f, val_c, source = validation_windows(ds_path, command_names=spec.command_names)
     else:
         norm = mixture.cards[0]["normalization"]
         rng = np.random.default_rng(0)
-        val_v = (
-            np.asarray(norm["input_mean"])
-            + np.asarray(norm["input_std"]) * rng.standard_normal((256, L, C))
-        ).astype(np.float32)
-        val_f = (
-            np.asarray(norm["target_mean"])
-            + np.asarray(norm["target_std"]) * rng.standard_normal((256, L, D))
-        ).astype(np.float32)
+
+        def draw(key: str, n: int) -> NDArray[np.float32]:
+            mean, std = np.asarray(norm[f"{key}_mean"]), np.asarray(norm[f"{key}_std"])
+            return (mean + std * rng.standard_normal((256, L, n))).astype(np.float32)
+
+        val_v, val_f = draw("input", C), draw("target", D)
+        val_c = draw("command", K) if K else None
         source = "synthetic windows from the first member's normalisation (no dataset found)"
     metadata = {
         "forcewatch.version": forcewatch.__version__,
@@ -163,6 +183,11 @@ def export_bundle(
         "forcewatch.target_channels": json.dumps(spec.channels(spec.target_names)),
         "forcewatch.units": json.dumps(
             {"velocity": "m/s, rad/s", "force": "N", "score": "nat", "mean": "N", "std": "N"}
+            | (
+                {"command": ", ".join(c["unit"] for c in spec.channels(spec.command_names))}
+                if K
+                else {}
+            )
         ),
         "forcewatch.members": json.dumps(
             [
@@ -174,16 +199,31 @@ def export_bundle(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = staging_dir(out)
     try:
+        if K:
+            metadata["forcewatch.command_channels"] = json.dumps(spec.channels(spec.command_names))
         facts = export_onnx(
-            scorer, tmp / ONNX_FILE, L=L, n_inputs=C, n_targets=D, metadata=metadata
+            scorer,
+            tmp / ONNX_FILE,
+            L=L,
+            n_inputs=C,
+            n_targets=D,
+            metadata=metadata,
+            n_commands=K,
         )
         score_facts = extract_score_graph(
             tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE, SCORE_OUTPUT_NAMES
         )
         facts["score_graph"] = {"file": SCORE_ONNX_FILE, **score_facts}
-        export_torchscript(scorer, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D)
+        export_torchscript(
+            scorer, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D, n_commands=K
+        )
         parity = check_parity(
-            scorer, [tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE], tmp / TORCHSCRIPT_FILE, val_v, val_f
+            scorer,
+            [tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE],
+            tmp / TORCHSCRIPT_FILE,
+            val_v,
+            val_f,
+            val_c,
         )
         parity["validation_source"] = source
         files = {

@@ -7,7 +7,8 @@ A bundle is a folder (DESIGN.md contract 5)::
     detector_score.onnx the same mixture with only score and member_scores, which the runtime
                         runs every tick (ONNX Runtime runs all nodes whatever is fetched)
     bundle.json         input/output names and shapes, L, rate, channels, units, members, and the
-                        sha256 of every other file of the bundle
+                        sha256 of every other file of the bundle; `inputs.command.channels`
+                        names the conditioning input when the graph has one
     calibration.json    reference, threshold and integration rule (added by `calibrate`)
 
 Every file is written to a temporary name and renamed into place.
@@ -33,8 +34,14 @@ TORCHSCRIPT_FILE = "detector.pt"
 SCORE_ONNX_FILE = "detector_score.onnx"
 CALIBRATION_FILE = "calibration.json"
 INPUT_NAMES = ("velocity", "force")
+COMMAND_INPUT = "command"  # the optional conditioning input [B, L, C], after INPUT_NAMES
 OUTPUT_NAMES = ("score", "member_scores", "mean", "std")
 SCORE_OUTPUT_NAMES = ("score", "member_scores")
+
+
+def input_names_for(n_commands: int) -> tuple[str, ...]:
+    """Graph input names: velocity, force, and command when there are n_commands > 0."""
+    return (*INPUT_NAMES, COMMAND_INPUT) if n_commands > 0 else INPUT_NAMES
 
 
 def read_json(path: Path, what: str) -> dict[str, Any]:
@@ -52,7 +59,10 @@ def read_json(path: Path, what: str) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class BundleInfo:
-    """What bundle.json says: window length L, dataset rate [Hz], channels, members, file hashes."""
+    """What bundle.json says: window length L, dataset rate [Hz], channels, members, file hashes.
+
+    command_names: channels of the graph's `command` input [B, L, C] (empty when it has none).
+    """
 
     root: Path
     L: int
@@ -62,6 +72,12 @@ class BundleInfo:
     members: tuple[dict[str, Any], ...]
     files: dict[str, str]
     raw: dict[str, Any]
+    command_names: tuple[str, ...] = ()
+
+    @property
+    def graph_inputs(self) -> tuple[str, ...]:
+        """Names of the graph's inputs: velocity, force (and command)."""
+        return input_names_for(len(self.command_names))
 
     @property
     def onnx_path(self) -> Path:
@@ -126,6 +142,9 @@ def load_bundle(root: Path | str, *, verify: bool = True) -> BundleInfo:
             members=tuple(dict(m) for m in raw["members"]),
             files=files,
             raw=raw,
+            command_names=tuple(
+                str(c["name"]) for c in raw["inputs"].get("command", {}).get("channels", [])
+            ),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise BundleError(f"{path}: malformed bundle manifest (bad or missing {exc})") from exc

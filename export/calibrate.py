@@ -66,10 +66,31 @@ class ScoredEpisode:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
+def command_samples(
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str
+) -> NDArray[np.float64] | None:
+    """(N, C) command samples the bundle's `command` input needs (None for a velocity-only
+    bundle); CalibrationError naming the episode and the channel when one is missing."""
+    names = list(runtime.bundle.command_names)
+    if not names:
+        return None
+    for channel in names:
+        if channel not in episode.columns:
+            raise CalibrationError(
+                f"episode {name!r} has no channel {channel!r}, which the bundle's command "
+                "input needs (map it in the recipe's extras)"
+            )
+    return episode.stack(names)
+
+
 def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:
-    """Feed every sample of `episode` to `runtime` and record each model tick's score."""
+    """Feed every sample of `episode` to `runtime` and record each model tick's score.
+
+    A bundle with a command input is fed the episode's command channels (e.g. target_force.z).
+    """
     vel = episode.stack(list(runtime.bundle.input_names))
     force = episode.stack(list(runtime.bundle.target_names))
+    command = command_samples(runtime, episode, name)
     t_ns = np.asarray(episode.t_ns, dtype=np.int64)
     runtime.reset()
     ticks: list[int] = []
@@ -77,7 +98,9 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
     faults: list[bool] = []
     last_ticks = 0
     for i in range(t_ns.shape[0]):
-        det = runtime.update(int(t_ns[i]), vel[i], force[i])
+        det = runtime.update(
+            int(t_ns[i]), vel[i], force[i], None if command is None else command[i]
+        )
         if runtime.ticks != last_ticks:  # a window was scored (or its scoring faulted)
             last_ticks = runtime.ticks
             ticks.append(int(runtime.last_tick_ns or t_ns[i]))
@@ -267,8 +290,13 @@ def calibrate_scored(
     normal: Sequence[ScoredEpisode],
     events: Sequence[ScoredEpisode],
     settings: CalibrationSettings,
+    provenance: dict[str, Any] | None = None,
 ) -> Calibration:
-    """Choose the calibration, evaluate it, write calibration.json into the bundle."""
+    """Choose the calibration, evaluate it, write calibration.json into the bundle.
+
+    provenance: extra `method` entries, e.g. the calibration files (`normal_files`) that
+    `forcewatch evaluate` sets its baselines' thresholds on.
+    """
     if not events:
         raise CalibrationError("no event episodes to measure detection on")
     if not any(ep.events for ep in events):
@@ -287,6 +315,7 @@ def calibrate_scored(
             **chosen.method,
             "normal": [e.name for e in normal],
             "events": [e.name for e in events],
+            **(provenance or {}),
         },
         figures=figures,
     )

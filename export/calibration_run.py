@@ -18,6 +18,7 @@ from export.calibrate import (
     CalibrationSettings,
     ScoredEpisode,
     calibrate_scored,
+    command_samples,
     flags_of,
     score_episode,
 )
@@ -51,11 +52,12 @@ def read_for_runtime(path: Path, recipe: str | Path, rate_hz: float | None) -> E
 
 
 def episode_windows(
-    runtime: DetectorRuntime, episode: EpisodeLog
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str = "episode"
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """(tick times [s] (K,), period-averaged force (K, D), decimated windows' outputs) for plots.
 
-    Windows are those the runtime scores: the last L period averages at every tick.
+    Windows are those the runtime scores: the last L period averages at every tick (of the
+    command channels too, for a bundle with a command input; CalibrationError if missing).
     """
     from numpy.lib.stride_tricks import sliding_window_view
 
@@ -68,13 +70,16 @@ def episode_windows(
     _, f = decimate(
         episode.t_ns, episode.stack(list(runtime.bundle.target_names)), runtime.period_ns
     )
+    command = command_samples(runtime, episode, name)
+    c = None if command is None else decimate(episode.t_ns, command, runtime.period_ns)[1]
     L = runtime.L
     if stamps.shape[0] < L:
         empty = np.zeros((0, f.shape[1]))
         return np.zeros(0), empty, np.zeros((0, 2, f.shape[1]))
     vw = np.moveaxis(sliding_window_view(v, L, axis=0), -1, 1)
     fw = np.moveaxis(sliding_window_view(f, L, axis=0), -1, 1)
-    out = runtime.score_windows(vw, fw)
+    cw = None if c is None else np.moveaxis(sliding_window_view(c, L, axis=0), -1, 1)
+    out = runtime.score_windows(vw, fw, cw)
     pred = np.stack([out["mean"][:, -1, :], out["std"][:, -1, :]], axis=1).astype(np.float64)
     return (stamps[L - 1 :] - t0) / 1e9, f[L - 1 :], pred
 
@@ -90,7 +95,7 @@ def write_plots(
 
     paths: list[Path] = []
     for log, scored in episodes:
-        t_s, force, pred = episode_windows(runtime, log)
+        t_s, force, pred = episode_windows(runtime, log, scored.name)
         if t_s.size == 0:
             continue
         paths.append(
@@ -155,7 +160,12 @@ def calibrate_bundle(
         raise CalibrationError(
             f"{normal}: none of the {len(normal_paths)} episodes is free of abnormal events"
         )
-    cal = calibrate_scored(root, info.rate_hz, normal_set, event_set, settings)
+    provenance = {
+        "normal_files": [str(p) for p in normal_paths if not scored[p].events],
+        "event_files": [str(p) for p in event_paths if scored[p].events],
+        "recipe": str(recipe),
+    }
+    cal = calibrate_scored(root, info.rate_hz, normal_set, event_set, settings, provenance)
     plots: list[Path] = []
     if reports_dir is not None:
         # One normal episode, then one episode per event kind, then more events.

@@ -45,11 +45,16 @@ class RecordingDetector:
         self.scores.clear()
 
     def update(
-        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
     ) -> Detection:
-        """Delegate one sample; record the score when a window was scored."""
+        """Delegate one sample (command (C,) included); record the score when a window was
+        scored."""
         before = self.runtime.ticks
-        det = self.runtime.update(t_ns, velocity_tool, force_tool)
+        det = self.runtime.update(t_ns, velocity_tool, force_tool, command)
         if self.runtime.ticks != before:
             self.tick_ns.append(int(self.runtime.last_tick_ns or t_ns))
             self.scores.append(det.score)

@@ -1,6 +1,7 @@
 """Export a scorer module to ONE ONNX graph and check it (opset, batch axis, GRU attribute).
 
-Inputs `velocity` [B, L, C_in] and `force` [B, L, D] in raw units; outputs `score` [B],
+Inputs `velocity` [B, L, 6], `force` [B, L, D] and, for a scorer conditioned on command
+channels, `command` [B, L, C], all in raw units; outputs `score` [B],
 `member_scores` [B, M], `mean` and `std` [B, L, D]. The dynamo exporter is tried first, the
 legacy TorchScript-based exporter only if it fails. Whatever exported it, every GRU node must
 carry linear_before_reset=1 (what nn.GRU computes): onnxscript 0.5.7-0.7.0 dropped it silently.
@@ -20,7 +21,7 @@ import onnx.utils
 import torch
 from torch import nn
 
-from export.bundle import INPUT_NAMES, OUTPUT_NAMES, atomic_write_bytes
+from export.bundle import INPUT_NAMES, OUTPUT_NAMES, atomic_write_bytes, input_names_for
 from export.errors import ExportError
 
 OPSET = 18
@@ -60,15 +61,18 @@ def check_gru_nodes(model: onnx.ModelProto, source: str) -> int:
 
 
 def check_interface(
-    model: onnx.ModelProto, source: str, output_names: Sequence[str] = OUTPUT_NAMES
+    model: onnx.ModelProto,
+    source: str,
+    output_names: Sequence[str] = OUTPUT_NAMES,
+    input_names: Sequence[str] = INPUT_NAMES,
 ) -> None:
     """ExportError unless inputs/outputs are the contract's names with a symbolic batch axis."""
     ins = [i.name for i in model.graph.input]
     outs = [o.name for o in model.graph.output]
-    if tuple(ins) != INPUT_NAMES or tuple(outs) != tuple(output_names):
+    if tuple(ins) != tuple(input_names) or tuple(outs) != tuple(output_names):
         raise ExportError(
             f"{source}: graph has inputs {ins} and outputs {outs}, "
-            f"expected {list(INPUT_NAMES)} and {list(output_names)}"
+            f"expected {list(input_names)} and {list(output_names)}"
         )
     for value in list(model.graph.input) + list(model.graph.output):
         dims = value.type.tensor_type.shape.dim
@@ -97,11 +101,15 @@ def _quiet() -> Iterator[None]:
 
 def _export_proto(
     scorer: nn.Module,
-    example: tuple[torch.Tensor, torch.Tensor],
+    example: tuple[torch.Tensor, ...],
     tmp: Path,
     output_names: Sequence[str],
 ) -> str:
-    """Write the raw export to `tmp`; return the exporter used ("dynamo" or "legacy")."""
+    """Write the raw export to `tmp`; return the exporter used ("dynamo" or "legacy").
+
+    example: (velocity, force) or (velocity, force, command), batch EXAMPLE_BATCH.
+    """
+    input_names = input_names_for(len(example) - len(INPUT_NAMES))
     batch = torch.export.Dim("batch", min=1, max=65536)
     try:
         with _quiet():
@@ -111,15 +119,15 @@ def _export_proto(
                 str(tmp),
                 dynamo=True,
                 opset_version=OPSET,
-                input_names=list(INPUT_NAMES),
+                input_names=list(input_names),
                 output_names=list(output_names),
-                dynamic_shapes=({0: batch}, {0: batch}),
+                dynamic_shapes=tuple({0: batch} for _ in example),
                 external_data=False,
                 verbose=False,
             )
         return "dynamo"
     except Exception as dynamo_exc:
-        axes = {n: {0: "batch"} for n in (*INPUT_NAMES, *output_names)}
+        axes = {n: {0: "batch"} for n in (*input_names, *output_names)}
         try:
             with _quiet():
                 torch.onnx.export(
@@ -128,7 +136,7 @@ def _export_proto(
                     str(tmp),
                     dynamo=False,
                     opset_version=OPSET,
-                    input_names=list(INPUT_NAMES),
+                    input_names=list(input_names),
                     output_names=list(output_names),
                     dynamic_axes=axes,
                 )
@@ -141,6 +149,14 @@ def _export_proto(
         return "legacy"
 
 
+def example_inputs(
+    gen: torch.Generator, L: int, n_inputs: int, n_targets: int, n_commands: int = 0
+) -> tuple[torch.Tensor, ...]:
+    """Random (velocity (2, L, n_inputs), force (2, L, n_targets)[, command (2, L, C)])."""
+    shapes = [n_inputs, n_targets] + ([n_commands] if n_commands > 0 else [])
+    return tuple(torch.randn(EXAMPLE_BATCH, L, n, generator=gen) for n in shapes)
+
+
 def export_onnx(
     scorer: nn.Module,
     path: Path,
@@ -150,14 +166,16 @@ def export_onnx(
     n_targets: int,
     metadata: Mapping[str, str],
     output_names: Sequence[str] = OUTPUT_NAMES,
+    n_commands: int = 0,
 ) -> dict[str, object]:
-    """Export `scorer` to `path` (atomically) and check it; return facts for bundle.json."""
+    """Export `scorer` to `path` (atomically) and check it; return facts for bundle.json.
+
+    n_commands: C > 0 adds the graph input `command` [B, L, C] (the scorer's third argument).
+    """
     scorer.eval()
     gen = torch.Generator().manual_seed(0)
-    example = (
-        torch.randn(EXAMPLE_BATCH, L, n_inputs, generator=gen),
-        torch.randn(EXAMPLE_BATCH, L, n_targets, generator=gen),
-    )
+    example = example_inputs(gen, L, n_inputs, n_targets, n_commands)
+    input_names = input_names_for(n_commands)
     tmp = path.with_name(f".{path.name}.raw")
     try:
         with torch.no_grad():
@@ -166,7 +184,7 @@ def export_onnx(
     finally:
         tmp.unlink(missing_ok=True)
     gru_nodes = check_gru_nodes(model, path.name)
-    check_interface(model, path.name, output_names)
+    check_interface(model, path.name, output_names, input_names)
     del model.metadata_props[:]
     for key, value in sorted(metadata.items()):
         model.metadata_props.add(key=key, value=value)
@@ -194,7 +212,10 @@ def extract_score_graph(
     of the outputs it does not fetch (ONNX Runtime runs every node whatever is fetched).
     """
     full = onnx.load(str(full_path))
-    sub = onnx.utils.Extractor(full).extract_model(list(INPUT_NAMES), list(output_names))
+    input_names = [i.name for i in full.graph.input]
+    if tuple(input_names) not in (INPUT_NAMES, input_names_for(1)):
+        raise ExportError(f"{full_path.name}: unexpected graph inputs {input_names}")
+    sub = onnx.utils.Extractor(full).extract_model(input_names, list(output_names))
     sub.ir_version = full.ir_version
     del sub.opset_import[:]
     sub.opset_import.extend(full.opset_import)
@@ -202,7 +223,7 @@ def extract_score_graph(
         sub.metadata_props.add(key=prop.key, value=prop.value)
     sub.producer_name = full.producer_name
     gru_nodes = check_gru_nodes(sub, path.name)
-    check_interface(sub, path.name, output_names)
+    check_interface(sub, path.name, output_names, input_names)
     try:
         onnx.checker.check_model(sub, full_check=True)
     except onnx.checker.ValidationError as exc:

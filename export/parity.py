@@ -4,7 +4,8 @@ ONNX Runtime and TorchScript must give the PyTorch score within `atol` (nats) on
 and 8, and the same above/below-threshold decision on every window of a validation set (at the
 1 % and 50 % quantiles of PyTorch's scores, which put many windows near the threshold) except
 numerical ties: windows whose PyTorch score is within `atol` of the threshold are counted and
-reported, as float rounding alone may put them on either side.
+reported, as float rounding alone may put them on either side. A graph with a `command` input
+is fed the same command windows as the PyTorch scorer.
 """
 
 from __future__ import annotations
@@ -32,40 +33,50 @@ def _torch_scores(
     module: nn.Module | torch.jit.ScriptModule,
     velocity: NDArray[np.float32],
     force: NDArray[np.float32],
+    command: NDArray[np.float32] | None = None,
     batch: int = 512,
 ) -> NDArray[np.float64]:
     out = []
     with torch.no_grad():
         for i in range(0, velocity.shape[0], batch):
-            res = module(
-                torch.from_numpy(np.ascontiguousarray(velocity[i : i + batch])),
-                torch.from_numpy(np.ascontiguousarray(force[i : i + batch])),
-            )
+            args = [
+                torch.from_numpy(np.ascontiguousarray(a[i : i + batch]))
+                for a in (velocity, force, command)
+                if a is not None
+            ]
+            res = module(*args)
             out.append(res[0].double().numpy())
     return np.concatenate(out) if out else np.zeros(0)
 
 
 def _ort_scores(
-    session: Any, velocity: NDArray[np.float32], force: NDArray[np.float32], batch: int = 512
+    session: Any,
+    velocity: NDArray[np.float32],
+    force: NDArray[np.float32],
+    command: NDArray[np.float32] | None = None,
+    batch: int = 512,
 ) -> NDArray[np.float64]:
     out = []
     for i in range(0, velocity.shape[0], batch):
-        res = session.run(
-            ["score"],
-            {
-                "velocity": np.ascontiguousarray(velocity[i : i + batch]),
-                "force": np.ascontiguousarray(force[i : i + batch]),
-            },
-        )
+        feed = {
+            "velocity": np.ascontiguousarray(velocity[i : i + batch]),
+            "force": np.ascontiguousarray(force[i : i + batch]),
+        }
+        if command is not None:
+            feed["command"] = np.ascontiguousarray(command[i : i + batch])
+        res = session.run(["score"], feed)
         out.append(np.asarray(res[0], dtype=np.float64))
     return np.concatenate(out) if out else np.zeros(0)
 
 
-Scorer = Callable[[NDArray[np.float32], NDArray[np.float32]], NDArray[np.float64]]
+Scorer = Callable[
+    [NDArray[np.float32], NDArray[np.float32], NDArray[np.float32] | None], NDArray[np.float64]
+]
 
 
 def scorers_of(onnx_paths: Sequence[Path], torchscript_path: Path) -> dict[str, Scorer]:
-    """Score functions (W, L, C), (W, L, D) -> (W,) of each exported file, keyed by file name."""
+    """Score functions (W, L, 6), (W, L, D), command (W, L, C) or None -> (W,) of each exported
+    file, keyed by file name."""
     out: dict[str, Scorer] = {}
     for path in onnx_paths:
         out[path.name] = functools.partial(_ort_scores, open_session(path))
@@ -80,19 +91,27 @@ def check_parity(
     torchscript_path: Path,
     velocity: NDArray[np.float32],
     force: NDArray[np.float32],
+    command: NDArray[np.float32] | None = None,
     *,
     atol: float = ATOL,
 ) -> dict[str, Any]:
-    """Compare each exported file with `scorer` on windows velocity (W, L, C), force (W, L, D).
+    """Compare each exported file with `scorer` on windows velocity (W, L, 6), force (W, L, D)
+    and, for a graph with a `command` input, command (W, L, C) [raw units].
 
     Needs W >= 8. Returns the figures for bundle.json; raises ExportError on any violation.
     """
     velocity = np.ascontiguousarray(velocity, dtype=np.float32)
     force = np.ascontiguousarray(force, dtype=np.float32)
+    if command is not None:
+        command = np.ascontiguousarray(command, dtype=np.float32)
+        if command.shape[:2] != velocity.shape[:2]:
+            raise ExportError(
+                f"parity: command windows {command.shape} do not match velocity {velocity.shape}"
+            )
     if velocity.shape[0] < max(BATCHES):
         raise ExportError(f"parity needs at least {max(BATCHES)} windows, got {velocity.shape[0]}")
     scorer.eval()
-    ref_all = _torch_scores(scorer, velocity, force)
+    ref_all = _torch_scores(scorer, velocity, force, command)
     report: dict[str, Any] = {
         "atol": atol,
         "validation_windows": int(ref_all.shape[0]),
@@ -101,7 +120,7 @@ def check_parity(
     for name, fn in scorers_of(onnx_paths, torchscript_path).items():
         entry: dict[str, Any] = {"batches": {}}
         for b in BATCHES:
-            got = fn(velocity[:b], force[:b])
+            got = fn(velocity[:b], force[:b], None if command is None else command[:b])
             if got.shape != (b,):
                 raise ExportError(f"{name}: batch {b} gave a score of shape {got.shape}")
             diff = float(np.abs(got - ref_all[:b]).max())
@@ -110,7 +129,7 @@ def check_parity(
                 raise ExportError(
                     f"{name}: score parity failed on batch {b} ({diff:.3g} nats > atol {atol})"
                 )
-        got_all = fn(velocity, force)
+        got_all = fn(velocity, force, command)
         entry["validation_max_abs_diff"] = float(np.abs(got_all - ref_all).max())
         entry["decisions"] = []
         for q in DECISION_QUANTILES:

@@ -1,8 +1,8 @@
 """The short summary `make all` ends with: calibration figures, demo outcomes, plot paths.
 
 Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json,
-the demo's summary.json and, when present, `make adapt`'s build/reports/adapt/comparison.json
-(no torch, no simulation).
+the demo's summary.json and, when present, `make evaluate`'s build/reports/evaluate/*.json and
+`make adapt`'s build/reports/adapt/comparison.json (no torch, no simulation).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ def _fmt(value: Any, spec: str = ".0f", unit: str = "") -> str:
 
 
 ADAPT_COMPARISON = Path("build/reports/adapt/comparison.json")
+EVALUATE_DIR = Path("build/reports/evaluate")
 
 
 def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARISON) -> list[str]:
@@ -63,6 +64,13 @@ def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARI
     )
     plots += sorted(demo_dir.glob("*.png"))
     lines += [f"plot {p}" for p in plots]
+    for name in ("sim", "sim2"):
+        evaluated = EVALUATE_DIR / f"{name}.json"
+        if evaluated.is_file():
+            from export.evaluate import format_tables
+
+            lines.append(f"evaluate build/bundles/{name} on unseen episodes ({evaluated}):")
+            lines += format_tables(json.loads(evaluated.read_text()))
     if adapt_file.is_file():
         from export.adapt import report_lines
 

@@ -8,6 +8,8 @@ the grid k * P (a simple anti-alias filter before decimation, aligned with the p
 zero-phase resampling); when a period is complete (the first sample of the next one arrives) its
 average enters the last-L history, the window is scored once and the abnormal score advances by
 the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
+A bundle whose graph has a `command` input (bundle.json `inputs.command`) needs the controller's
+command (C,) with every sample, averaged like velocity and force; without it the sample faults.
 """
 
 from __future__ import annotations
@@ -101,14 +103,24 @@ class DetectorRuntime:
         self.L = self.bundle.L
         self.n_inputs = len(self.bundle.input_names)
         self.n_targets = len(self.bundle.target_names)
+        self.n_commands = len(self.bundle.command_names)
         self.period_ns = round(1e9 / self.bundle.rate_hz)
         self._half_ns = self.period_ns // 2
         self.session = open_session(self.bundle.runtime_onnx_path)
+        graph_inputs = tuple(i.name for i in self.session.get_inputs())
+        if graph_inputs != self.bundle.graph_inputs:
+            raise BundleError(
+                f"{self.bundle.runtime_onnx_path}: graph inputs {list(graph_inputs)} are not "
+                f"{list(self.bundle.graph_inputs)} named in bundle.json"
+            )
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
         self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
         self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
+        self._cmd = np.zeros((1, self.L, self.n_commands), dtype=np.float32)
         self._feed = {"velocity": self._vel, "force": self._force}
+        if self.n_commands:
+            self._feed["command"] = self._cmd
         self._warm_up()
         self.reset()
 
@@ -125,6 +137,7 @@ class DetectorRuntime:
         self._bin: int | None = None
         self._v_sum = np.zeros(self.n_inputs, dtype=np.float64)
         self._f_sum = np.zeros(self.n_targets, dtype=np.float64)
+        self._c_sum = np.zeros(self.n_commands, dtype=np.float64)
         self._count = 0
         self._filled = 0
         self._last_t_ns: int | None = None
@@ -142,9 +155,15 @@ class DetectorRuntime:
         return Detection(score=math.nan, abnormal_score=self._integrator.value, abnormal=True)
 
     def update(
-        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
     ) -> Detection:
-        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame."""
+        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame;
+        command (C,) in raw units (e.g. target_force.z [N]) when the bundle has a command input
+        (missing, wrongly shaped or non-finite: a fault); ignored by a velocity-only bundle."""
         v = np.asarray(velocity_tool, dtype=np.float64).reshape(-1)
         f = np.asarray(force_tool, dtype=np.float64).reshape(-1)
         if v.shape[0] != self.n_inputs or f.shape[0] != self.n_targets:
@@ -154,6 +173,16 @@ class DetectorRuntime:
             )
         if not (np.isfinite(v).all() and np.isfinite(f).all()):
             return self._fault("non-finite input sample")
+        c = self._c_sum  # unused placeholder (0,) for a velocity-only bundle
+        if self.n_commands:
+            if command is None:
+                names = list(self.bundle.command_names)
+                return self._fault(f"no command sample; the bundle needs {names}")
+            c = np.asarray(command, dtype=np.float64).reshape(-1)
+            if c.shape[0] != self.n_commands:
+                return self._fault(f"command shape ({c.shape[0]},) is not ({self.n_commands},)")
+            if not np.isfinite(c).all():
+                return self._fault("non-finite command sample")
         t = int(t_ns)
         if self._last_t_ns is not None:
             if t <= self._last_t_ns:
@@ -166,6 +195,7 @@ class DetectorRuntime:
                 self._count = 0
                 self._v_sum[:] = 0.0
                 self._f_sum[:] = 0.0
+                self._c_sum[:] = 0.0
                 self._refill_abnormal = True
                 self.faults += 1
                 self.last_fault = f"no sample for {(t - self._last_t_ns) / 1e6:.1f} ms"
@@ -175,28 +205,41 @@ class DetectorRuntime:
             self._push(
                 self._v_sum / self._count,
                 self._f_sum / self._count,
+                self._c_sum / self._count,
                 self._bin * self.period_ns,
                 t,
             )
             self._count = 0
             self._v_sum[:] = 0.0
             self._f_sum[:] = 0.0
+            self._c_sum[:] = 0.0
         self._bin = b
         self._v_sum += v
         self._f_sum += f
+        if self.n_commands:
+            self._c_sum += c
         self._count += 1
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)
         return self._last
 
     def _push(
-        self, v_mean: NDArray[np.float64], f_mean: NDArray[np.float64], grid_ns: int, now_ns: int
+        self,
+        v_mean: NDArray[np.float64],
+        f_mean: NDArray[np.float64],
+        c_mean: NDArray[np.float64],
+        grid_ns: int,
+        now_ns: int,
     ) -> None:
-        """Append one period's averages (grid time grid_ns) and score the window when full."""
+        """Append one period's averages (velocity (6,), force (D,), command (C,), grid time
+        grid_ns) and score the window when full."""
         self._vel[0, :-1] = self._vel[0, 1:]
         self._force[0, :-1] = self._force[0, 1:]
         self._vel[0, -1] = v_mean
         self._force[0, -1] = f_mean
+        if self.n_commands:
+            self._cmd[0, :-1] = self._cmd[0, 1:]
+            self._cmd[0, -1] = c_mean
         self._filled = min(self._filled + 1, self.L)
         if self._filled < self.L:
             return
@@ -218,9 +261,22 @@ class DetectorRuntime:
         )
 
     def score_windows(
-        self, velocity: NDArray[Any], force: NDArray[Any], batch: int = 512
+        self,
+        velocity: NDArray[Any],
+        force: NDArray[Any],
+        command: NDArray[Any] | None = None,
+        batch: int = 512,
     ) -> dict[str, NDArray[np.float32]]:
-        """All outputs for windows velocity (W, L, 6), force (W, L, D) in raw units, batched."""
+        """All outputs for windows velocity (W, L, 6), force (W, L, D) and, for a bundle with a
+        command input, command (W, L, C), in raw units, batched (BundleError if it is missing)."""
+        if self.n_commands:
+            expected = (velocity.shape[0], self.L, self.n_commands)
+            if command is None or tuple(command.shape) != expected:
+                got = None if command is None else tuple(command.shape)
+                raise BundleError(
+                    f"{self.bundle.root}: the bundle needs command windows {expected} "
+                    f"({list(self.bundle.command_names)}), got {got}"
+                )
         if self._full_session is None:
             self._full_session = open_session(self.bundle.onnx_path)
         session = self._full_session
@@ -229,13 +285,13 @@ class DetectorRuntime:
         if velocity.shape[0] == 0:
             return {n: np.zeros((0,), np.float32) for n in names}
         for i in range(0, velocity.shape[0], batch):
-            res = session.run(
-                names,
-                {
-                    "velocity": np.ascontiguousarray(velocity[i : i + batch], dtype=np.float32),
-                    "force": np.ascontiguousarray(force[i : i + batch], dtype=np.float32),
-                },
-            )
+            feed = {
+                "velocity": np.ascontiguousarray(velocity[i : i + batch], dtype=np.float32),
+                "force": np.ascontiguousarray(force[i : i + batch], dtype=np.float32),
+            }
+            if self.n_commands and command is not None:
+                feed["command"] = np.ascontiguousarray(command[i : i + batch], dtype=np.float32)
+            res = session.run(names, feed)
             for n, r in zip(names, res, strict=True):
                 outs[n].append(np.asarray(r))
         return {n: np.concatenate(v) for n, v in outs.items()}

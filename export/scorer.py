@@ -32,22 +32,27 @@ class ScoreOnly(nn.Module):
         super().__init__()
         self.mixture = mixture
 
-    def forward(self, velocity: Tensor, force: Tensor) -> tuple[Tensor, Tensor]:
-        """(score (B,), member_scores (B, M)) for raw velocity (B, L, C), force (B, L, D)."""
-        member_scores = self.mixture.member_step_log_probs(velocity, force).sum(dim=1)
+    def forward(
+        self, velocity: Tensor, force: Tensor, command: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """(score (B,), member_scores (B, M)) for raw velocity (B, L, 6), force (B, L, D) and
+        command (B, L, C) when the members have command channels."""
+        member_scores = self.mixture.member_step_log_probs(velocity, force, command).sum(dim=1)
         log_w: Tensor = self.mixture.log_weights
         return torch.logsumexp(member_scores + log_w, dim=-1), member_scores
 
 
 @dataclass(frozen=True)
 class ScorerSpec:
-    """What the graph expects: window length L, dataset rate [Hz], channels, members."""
+    """What the graph expects: window length L, dataset rate [Hz], channels, members;
+    command_names: channels of the `command` input (empty when the graph has none)."""
 
     L: int
     rate_hz: float
     input_names: tuple[str, ...]
     target_names: tuple[str, ...]
     members: tuple[dict[str, Any], ...]
+    command_names: tuple[str, ...] = ()
 
     def channels(self, names: Sequence[str]) -> list[dict[str, str]]:
         """[{name, unit, frame}] of channels from pipeline.schema."""
@@ -90,11 +95,13 @@ def spec_of(mixture: Mixture) -> ScorerSpec:
     rates: set[float] = set()
     inputs: set[tuple[str, ...]] = set()
     targets: set[tuple[str, ...]] = set()
+    commands: set[tuple[str, ...]] = set()
     members: list[dict[str, Any]] = []
     for entry, card in zip(mixture.entries, mixture.cards, strict=True):
         rates.add(_rate_hz(card, entry.data, f"{where} member {entry.path}"))
         inputs.add(_names(card["inputs"], where))
         targets.add(_names(card["targets"], where))
+        commands.add(_names(card.get("commands") or [], where))
         members.append(
             {
                 "path": entry.path,
@@ -108,6 +115,8 @@ def spec_of(mixture: Mixture) -> ScorerSpec:
         raise ExportError(
             f"{where}: members disagree on dataset rate or channels (rates {sorted(rates)})"
         )
+    if len(commands) > 1:
+        raise ExportError(f"{where}: members disagree on command channels {sorted(commands)}")
     total = sum(float(m["weight"]) for m in members)
     for m in members:
         m["weight"] = m["weight"] / total
@@ -117,6 +126,7 @@ def spec_of(mixture: Mixture) -> ScorerSpec:
         input_names=inputs.pop(),
         target_names=targets.pop(),
         members=tuple(members),
+        command_names=commands.pop(),
     )
 
 

@@ -10,19 +10,19 @@ import torch
 from torch import nn
 
 from export.bundle import atomic_write_bytes
-from export.onnx_export import EXAMPLE_BATCH
+from export.onnx_export import example_inputs
 
 
 def export_torchscript(
-    scorer: nn.Module, path: Path, *, L: int, n_inputs: int, n_targets: int
+    scorer: nn.Module, path: Path, *, L: int, n_inputs: int, n_targets: int, n_commands: int = 0
 ) -> None:
-    """Trace `scorer` with a batch of 2 and write the TorchScript archive atomically."""
+    """Trace `scorer` with a batch of 2 and write the TorchScript archive atomically.
+
+    n_commands: C > 0 traces it with a third input, command (B, L, C).
+    """
     scorer.eval()
     gen = torch.Generator().manual_seed(1)
-    example = (
-        torch.randn(EXAMPLE_BATCH, L, n_inputs, generator=gen),
-        torch.randn(EXAMPLE_BATCH, L, n_targets, generator=gen),
-    )
+    example = example_inputs(gen, L, n_inputs, n_targets, n_commands)
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(  # type: ignore[no-untyped-call]

@@ -339,6 +339,7 @@ def build_dataset(
         stride=rec.window.stride,
         rate_hz=rec.rate_hz,
         provenance=provenance,
+        command_names=rec.command,
     )
     info = json.loads((out / "info.json").read_text())
     return BuildSummary(

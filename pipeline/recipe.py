@@ -159,6 +159,7 @@ class Recipe:
     events: EventSpec | None = None
     description: str = ""
     extras: dict[str, ChannelSpec] = field(default_factory=dict)
+    command: tuple[str, ...] = ()  # extras that become the model's conditioning input
 
     @property
     def period_ns(self) -> int:
@@ -175,6 +176,8 @@ class Recipe:
         """Every setting as plain JSON (without the recipe's own path)."""
         data = asdict(self)
         data.pop("path")
+        if not data["command"]:  # absent when none, so recipes without it keep their hash
+            data.pop("command")
         return cast(dict[str, Any], json.loads(json.dumps(data, default=str)))
 
     @property
@@ -185,13 +188,15 @@ class Recipe:
 
     @property
     def ingest_hash(self) -> str:
-        """sha256 of the settings that decide a canonical episode (not sources, split, stride).
+        """sha256 of the settings that decide a canonical episode (not sources, split, stride,
+        command).
 
         Caches of ingested files are keyed by it, so editing the split reuses them.
         """
         data = self.to_json()
         for key in ("name", "description", "sources", "split"):
             data.pop(key)
+        data.pop("command", None)  # chooses dataset arrays from ingested extras
         data["window"].pop("stride")
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
@@ -391,6 +396,7 @@ class _Parser:
                 "channels",
                 "events",
                 "extras",
+                "command",
             },
         )
         for key in ("sources", "channels"):
@@ -409,6 +415,7 @@ class _Parser:
         channels = {name: self.channel(name, v) for name, v in channels_raw.items()}
         extras_raw = self.mapping(top.get("extras") or {}, "extras", set(EXTRA_CHANNELS))
         extras = {name: self.extra(name, v) for name, v in extras_raw.items()}
+        command = self.command(top.get("command"), extras)
         window = self.window(top.get("window", {}))
         split = self.split(top.get("split", {}))
         quality = self.quality(top.get("quality", {}))
@@ -445,9 +452,24 @@ class _Parser:
             anti_alias=anti_alias,
             events=events,
             extras=extras,
+            command=command,
         )
         self.check(recipe)
         return recipe
+
+    def command(self, value: Any, extras: dict[str, ChannelSpec]) -> tuple[str, ...]:
+        """Names of mapped extras that form the conditioning input (empty when none)."""
+        if value is None:
+            return ()
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise self.fail("command", f"must be a list of extras channel names, got {value!r}")
+        for name in value:
+            if name not in extras:
+                mapped = ", ".join(sorted(extras)) or "none"
+                raise self.fail("command", f"{name!r} is not mapped in extras (mapped: {mapped})")
+        if len(set(value)) != len(value):
+            raise self.fail("command", f"lists a channel twice: {value!r}")
+        return tuple(value)
 
     def window(self, value: Any) -> WindowSpec:
         d = self.mapping(value, "window", {"L", "stride"})

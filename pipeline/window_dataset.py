@@ -7,9 +7,14 @@ A dataset is a folder::
                             statistics (training split only), provenance
     <split>/inputs.npy      (T, C_in) float32   raw velocity samples [m/s, rad/s], tool frame
     <split>/targets.npy     (T, D) float32      raw force samples [N], tool frame
+    <split>/commands.npy    (T, C) float32      raw conditioning input (e.g. target_force.z
+                                                [N]); only when info.json lists "commands"
     <split>/labels.npy      (T,) int8           0 normal, 1 abnormal
     <split>/episodes.npy    (E + 1,) int64      sample offsets of the episodes in the arrays
     <split>/windows.npy     (W,) int64          start sample of each window
+
+info.json's optional "commands" lists the conditioning channels (names, units, frames) and the
+normalisation then holds command_mean/command_std; a dataset without the key has no command.
 
 A window never crosses an episode boundary; its label is the label of its last sample (the
 sample a detector scores when it has just received it). Everything is written into a temporary
@@ -24,7 +29,7 @@ import os
 import shutil
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +45,7 @@ from pipeline.schema import CHANNELS_BY_NAME, FORCE_NAMES, VELOCITY_NAMES
 FORMAT_VERSION = 1
 INFO_FILE = "info.json"
 SPLIT_FILES = ("inputs.npy", "targets.npy", "labels.npy", "episodes.npy", "windows.npy")
+COMMANDS_FILE = "commands.npy"
 KNOWN_INFO_KEYS = frozenset(
     {
         "format_version",
@@ -48,6 +54,7 @@ KNOWN_INFO_KEYS = frozenset(
         "rate_hz",
         "inputs",
         "targets",
+        "commands",
         "splits",
         "normalization",
         "provenance",
@@ -58,33 +65,53 @@ KNOWN_INFO_KEYS = frozenset(
 MIN_STD = 1e-6
 
 
+def _no_channels() -> NDArray[np.float64]:
+    return np.zeros(0, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class Normalization:
-    """Per-channel mean and std of inputs (C_in,) and targets (D,), from the training split."""
+    """Per-channel mean and std of inputs (C_in,), targets (D,) and commands (C,) (C may be 0),
+    from the training split."""
 
     input_mean: NDArray[np.float64]
     input_std: NDArray[np.float64]
     target_mean: NDArray[np.float64]
     target_std: NDArray[np.float64]
+    command_mean: NDArray[np.float64] = field(default_factory=_no_channels)
+    command_std: NDArray[np.float64] = field(default_factory=_no_channels)
 
     def to_json(self) -> dict[str, list[float]]:
-        """Plain lists for JSON."""
-        return {
+        """Plain lists for JSON (command_mean/command_std only when there is a command)."""
+        out = {
             "input_mean": [float(v) for v in self.input_mean],
             "input_std": [float(v) for v in self.input_std],
             "target_mean": [float(v) for v in self.target_mean],
             "target_std": [float(v) for v in self.target_std],
         }
+        if self.command_mean.size:
+            out["command_mean"] = [float(v) for v in self.command_mean]
+            out["command_std"] = [float(v) for v in self.command_std]
+        return out
 
     @staticmethod
     def from_json(data: Mapping[str, Sequence[float]]) -> Normalization:
-        """Inverse of `to_json`."""
+        """Inverse of `to_json`; no command_mean/command_std keys read as no command."""
         return Normalization(
             input_mean=np.asarray(data["input_mean"], dtype=np.float64),
             input_std=np.asarray(data["input_std"], dtype=np.float64),
             target_mean=np.asarray(data["target_mean"], dtype=np.float64),
             target_std=np.asarray(data["target_std"], dtype=np.float64),
+            command_mean=np.asarray(data.get("command_mean", []), dtype=np.float64),
+            command_std=np.asarray(data.get("command_std", []), dtype=np.float64),
         )
+
+
+def _mean_std(samples: NDArray[np.float32]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-channel mean and std (C,) of samples (T, C); a std below MIN_STD becomes 1."""
+    x = samples.astype(np.float64)
+    std = x.std(axis=0)
+    return x.mean(axis=0), np.where(std < MIN_STD, 1.0, std)
 
 
 def _window_view(
@@ -111,7 +138,9 @@ class WindowSplit:
     """One split of a window dataset; arrays are memory-mapped, windows are strided views.
 
     inputs: (T, C_in) float32 raw velocity samples; targets: (T, D) float32 raw forces;
-    labels: (T,) int8; episode_offsets: (E + 1,) int64; window_starts: (W,) int64.
+    labels: (T,) int8; episode_offsets: (E + 1,) int64; window_starts: (W,) int64;
+    commands: (T, C) float32 raw conditioning samples, None when the dataset has no command;
+    command_names: their channel names (empty when none).
     """
 
     name: str
@@ -121,6 +150,8 @@ class WindowSplit:
     labels: NDArray[np.int8]
     episode_offsets: NDArray[np.int64]
     window_starts: NDArray[np.int64]
+    commands: NDArray[np.float32] | None = None
+    command_names: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return int(self.window_starts.shape[0])
@@ -148,6 +179,18 @@ class WindowSplit:
             _window_view(self.inputs, starts, self.L).copy(),
             _window_view(self.targets, starts, self.L).copy(),
         )
+
+    def command_windows(self) -> NDArray[np.float32] | None:
+        """Command windows (W, L, C) in raw units (a view like `windows`), None without one."""
+        if self.commands is None:
+            return None
+        return _window_view(self.commands, self.window_starts, self.L)
+
+    def command_batch(self, indices: NDArray[np.int64]) -> NDArray[np.float32] | None:
+        """Command windows `indices` (B,) as a (B, L, C) copy, None without a command."""
+        if self.commands is None:
+            return None
+        return _window_view(self.commands, self.window_starts[indices], self.L).copy()
 
     def window_labels(self) -> NDArray[np.int8]:
         """(W,) label of each window's last sample."""
@@ -179,6 +222,21 @@ def _channel_json(names: Sequence[str]) -> list[dict[str, str]]:
     return out
 
 
+def _stack_command(
+    episode: EpisodeLog, names: Sequence[str], out: Path, split: str
+) -> NDArray[np.float32]:
+    """(N, C) float32 command samples of an episode; DatasetError naming a missing channel."""
+    if not names:
+        return np.zeros((len(episode), 0), dtype=np.float32)
+    missing = [n for n in names if n not in episode.columns]
+    if missing:
+        label = episode.metadata.get("name", "?")
+        raise DatasetError(
+            f"{out}: split {split!r} episode {label!r} has no command channel {missing[0]!r}"
+        )
+    return episode.stack(list(names)).astype(np.float32)
+
+
 def _save_npy(path: Path, array: NDArray[Any]) -> None:
     with path.open("wb") as fh:
         np.save(fh, np.ascontiguousarray(array))
@@ -197,11 +255,14 @@ def write_window_dataset(
     target_names: Sequence[str] = FORCE_NAMES,
     provenance: Mapping[str, Any] | None = None,
     episode_names: Mapping[str, Sequence[str]] | None = None,
+    command_names: Sequence[str] = (),
 ) -> Path:
     """Write episodes (uniform at `rate_hz`) as a window dataset at `out_dir`; return its path.
 
-    Normalisation statistics come from the "train" split only (a DatasetError if it is missing
-    or holds no samples). An existing dataset at `out_dir` is replaced atomically.
+    command_names: channels of the conditioning input (e.g. target_force.z), written to
+    `<split>/commands.npy` (T, C) in raw units; none by default. Normalisation statistics come
+    from the "train" split only (a DatasetError if it is missing or holds no samples). An
+    existing dataset at `out_dir` is replaced atomically.
     """
     out = Path(out_dir)
     if L < 1 or stride < 1:
@@ -210,6 +271,9 @@ def write_window_dataset(
         raise DatasetError(f"{out}: the 'train' split has no episodes; normalisation needs it")
     inputs_meta = _channel_json(input_names)
     targets_meta = _channel_json(target_names)
+    commands_meta = _channel_json(command_names)
+    if len(set(command_names)) != len(command_names):
+        raise DatasetError(f"{out}: command channels {list(command_names)} repeat a name")
     tmp = staging_dir(out)
     try:
         split_info: dict[str, Any] = {}
@@ -219,9 +283,10 @@ def write_window_dataset(
             split_dir.mkdir()
             ins = [ep.stack(list(input_names)).astype(np.float32) for ep in episodes]
             tgs = [ep.stack(list(target_names)).astype(np.float32) for ep in episodes]
+            cms = [_stack_command(ep, command_names, out, split_name) for ep in episodes]
             labs = [ep.labels() for ep in episodes]
-            for k, (ep, xi, yi) in enumerate(zip(episodes, ins, tgs, strict=True)):
-                for arr, names in ((xi, input_names), (yi, target_names)):
+            for k, (ep, xi, yi, ci) in enumerate(zip(episodes, ins, tgs, cms, strict=True)):
+                for arr, names in ((xi, input_names), (yi, target_names), (ci, command_names)):
                     bad = ~np.isfinite(arr)
                     if bad.any():
                         row, col = (int(v) for v in np.argwhere(bad)[0])
@@ -234,22 +299,20 @@ def write_window_dataset(
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             x = np.concatenate(ins) if ins else np.zeros((0, len(input_names)), np.float32)
             y = np.concatenate(tgs) if tgs else np.zeros((0, len(target_names)), np.float32)
+            c = np.concatenate(cms) if cms else np.zeros((0, len(command_names)), np.float32)
             lab = np.concatenate(labs) if labs else np.zeros(0, np.int8)
             starts = window_starts_for(offsets, L, stride)
             if split_name == "train":
                 if x.shape[0] == 0:
                     raise DatasetError(f"{out}: the 'train' split has no samples")
-                xs, ys = x.astype(np.float64), y.astype(np.float64)
-                in_std, tg_std = xs.std(axis=0), ys.std(axis=0)
-                norm = Normalization(
-                    input_mean=xs.mean(axis=0),
-                    input_std=np.where(in_std < MIN_STD, 1.0, in_std),
-                    target_mean=ys.mean(axis=0),
-                    target_std=np.where(tg_std < MIN_STD, 1.0, tg_std),
-                )
+                (in_mean, in_std), (tg_mean, tg_std) = _mean_std(x), _mean_std(y)
+                cm_mean, cm_std = _mean_std(c) if command_names else (_no_channels(),) * 2
+                norm = Normalization(in_mean, in_std, tg_mean, tg_std, cm_mean, cm_std)
             split_arrays: tuple[NDArray[Any], ...] = (x, y, lab, offsets, starts)
             for fname, arr in zip(SPLIT_FILES, split_arrays, strict=True):
                 _save_npy(split_dir / fname, arr)
+            if command_names:
+                _save_npy(split_dir / COMMANDS_FILE, c)
             win_labels = lab[starts + L - 1] if starts.size else np.zeros(0, np.int8)
             names = (
                 list(episode_names[split_name])
@@ -273,6 +336,7 @@ def write_window_dataset(
             "rate_hz": float(rate_hz),
             "inputs": inputs_meta,
             "targets": targets_meta,
+            **({"commands": commands_meta} if command_names else {}),
             "splits": split_info,
             "normalization": norm.to_json(),
             "provenance": dict(provenance or {}),
@@ -299,7 +363,13 @@ class WindowDataset:
         self.rate_hz = float(info["rate_hz"])
         self.input_names: tuple[str, ...] = tuple(c["name"] for c in info["inputs"])
         self.target_names: tuple[str, ...] = tuple(c["name"] for c in info["targets"])
+        self.command_names: tuple[str, ...] = tuple(c["name"] for c in info.get("commands", []))
         self.normalization = Normalization.from_json(info["normalization"])
+        if self.normalization.command_mean.shape[0] != len(self.command_names):
+            raise DatasetError(
+                f"{root / INFO_FILE}: normalization has {self.normalization.command_mean.shape[0]}"
+                f" command statistics for {len(self.command_names)} command channels"
+            )
 
     @classmethod
     def open(cls, path: Path | str) -> WindowDataset:
@@ -353,4 +423,25 @@ class WindowDataset:
             )
         if x.shape[1] != len(self.input_names) or y.shape[1] != len(self.target_names):
             raise DatasetError(f"{d}: channel count of split {name!r} does not match info.json")
-        return WindowSplit(name, self.L, x, y, lab, np.asarray(offsets), np.asarray(starts))
+        commands: NDArray[np.float32] | None = None
+        if self.command_names:
+            p = d / COMMANDS_FILE
+            if not p.is_file():
+                raise DatasetError(f"{p}: missing file of split {name!r}")
+            commands = np.load(p, mmap_mode="r", allow_pickle=False)
+            if commands.shape != (x.shape[0], len(self.command_names)):
+                raise DatasetError(
+                    f"{p}: shape {commands.shape} does not match {x.shape[0]} samples of "
+                    f"{len(self.command_names)} command channels"
+                )
+        return WindowSplit(
+            name,
+            self.L,
+            x,
+            y,
+            lab,
+            np.asarray(offsets),
+            np.asarray(starts),
+            commands,
+            self.command_names,
+        )

@@ -1,4 +1,5 @@
-"""The detector interface the reference controller consumes (velocity and force in, flag out).
+"""The detector interface the reference controller consumes (velocity, force and the commanded
+target force in, flag out).
 
 `export.runtime` implements it with an ONNX bundle; the controller with `detector=None` keeps
 high stiffness, which is how training data are collected.
@@ -34,7 +35,13 @@ class Detector(Protocol):
         """Forget the history (start of an episode)."""
 
     def update(
-        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
     ) -> Detection:
-        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame."""
+        """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame;
+        command (C,): what the controller commands for this tick (its target force.z [N], as a
+        (1,) array), for detectors conditioned on it; None when unknown."""
         ...

@@ -44,9 +44,14 @@ class ForceLimitDetector:
         self._t_prev: int | None = None
 
     def update(
-        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
     ) -> Detection:
-        """Take one sample; NaN input counts as abnormal (the safe side is soft)."""
+        """Take one sample (command is ignored); NaN input counts as abnormal (the safe side is
+        soft)."""
         f = np.asarray(force_tool, dtype=np.float64)
         dt = 0.0 if self._t_prev is None else (t_ns - self._t_prev) * 1e-9
         self._t_prev = t_ns

@@ -6,9 +6,10 @@ ang_vel.* (tool frame), pos.*, quat.* (tool pose in the world), target_force.z,
 stiffness_scale, mode and abnormal_score (nan without a detector), the scenario's events and
 metadata (scenario, seed, surface, gains, versions, stability figures).
 
-With a detector, `detector.update` gets every sample's tool velocity (6,) and filtered force (3,)
-and its `abnormal` flag drives the mode machine of `sim_collect.gains` (ADAPTIVE while abnormal,
-RECOVERY until the gains are back, then NORMAL); without one the controller stays stiff.
+With a detector, `detector.update` gets every sample's tool velocity (6,), filtered force (3,)
+and, as `command`, the tick's commanded target force.z [N] as a (1,) array; its `abnormal` flag
+drives the mode machine of `sim_collect.gains` (ADAPTIVE while abnormal, RECOVERY until the
+gains are back, then NORMAL); without one the controller stays stiff.
 """
 
 from __future__ import annotations
@@ -140,7 +141,9 @@ class EpisodeSim:
             if mode_code != ADAPTIVE:
                 k += 1
             if detector is not None:
-                det = detector.update(i * 1_000_000, ctl.velocity_tool, ctl.force_tool)
+                det = detector.update(
+                    i * 1_000_000, ctl.velocity_tool, ctl.force_tool, command=np.array([target])
+                )
                 abnormal = bool(det.abnormal)
                 score = float(det.abnormal_score)
             rec[i] = (*ctl.sample, target, sigma, mode_code, score)

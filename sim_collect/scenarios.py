@@ -45,8 +45,18 @@ SUITES: dict[str, tuple[str, ...]] = {
         "convex",
     ),
     "events": EVENT_SCENARIOS,
+    # Threshold calibration: every normal scenario, then every event kind (7 of 11 normal).
+    "calibration": SCENARIOS,
+    # Held-out judging (`forcewatch evaluate`, bench_detection): the same cycle, other seeds.
+    "test": SCENARIOS,
 }
-SUITE_SEED_OFFSET: dict[str, int] = {"train": 0, "eval": 1_000_003, "events": 2_000_003}
+SUITE_SEED_OFFSET: dict[str, int] = {
+    "train": 0,
+    "eval": 1_000_003,
+    "events": 2_000_003,
+    "calibration": 3_000_017,
+    "test": 4_000_037,
+}
 
 OVERRIDE_KEYS: tuple[str, ...] = (
     "surface",

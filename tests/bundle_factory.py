@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +21,19 @@ NORMALIZATION = {
     "target_mean": [0.0, 0.0, 10.0],
     "target_std": [1.0, 1.0, 3.0],
 }
+# Statistics of one command channel (target_force.z [N], a 5-15 N sine).
+COMMAND_NORMALIZATION = {"command_mean": [10.0], "command_std": [3.5]}
 
 
 def card_for(
-    model: ForceMDN, L: int, rate_hz: float, normalization: dict[str, list[float]]
+    model: ForceMDN,
+    L: int,
+    rate_hz: float,
+    normalization: dict[str, list[float]],
+    commands: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """A model.json card as training writes it (architecture, channels, normalisation, L)."""
+    """A model.json card as training writes it (architecture, channels, normalisation, L);
+    commands: the command channels the model is conditioned on (none by default)."""
     return {
         "architecture": {
             "type": "bigru_mdn",
@@ -35,6 +43,7 @@ def card_for(
         },
         "inputs": [{"name": n} for n in VELOCITY_NAMES],
         "targets": [{"name": n} for n in FORCE_NAMES],
+        "commands": [{"name": n, "unit": "N", "frame": "tool"} for n in commands],
         "normalization": normalization,
         "L": L,
         "rate_hz": rate_hz,
@@ -52,18 +61,29 @@ def make_mixture(
     seed: int = 0,
     normalization: dict[str, list[float]] | None = None,
     models: list[ForceMDN] | None = None,
+    commands: Sequence[str] = (),
 ) -> Path:
-    """Write mixture.json with `members` members (deterministic random weights); return it."""
+    """Write mixture.json with `members` members (deterministic random weights); return it.
+
+    commands: command channels every member is conditioned on (input_dim 6 + C); their
+    statistics default to COMMAND_NORMALIZATION (one channel's, repeated).
+    """
     root.mkdir(parents=True, exist_ok=True)
-    norm = normalization or NORMALIZATION
+    norm = dict(normalization or NORMALIZATION)
+    if commands and "command_mean" not in norm:
+        c = len(commands)
+        norm["command_mean"] = COMMAND_NORMALIZATION["command_mean"] * c
+        norm["command_std"] = COMMAND_NORMALIZATION["command_std"] * c
     entries = []
     for i in range(members):
         if models is not None:
             model = models[i]
         else:
             torch.manual_seed(seed + i)
-            model = ForceMDN(ModelConfig(hidden_size=hidden, num_components=components))
-        member_dir = save_member(root / f"member_{i}", model, card_for(model, L, rate_hz, norm))
+            config = ModelConfig(hidden_size=hidden, num_components=components)
+            model = ForceMDN(config, input_dim=len(VELOCITY_NAMES) + len(commands))
+        card = card_for(model, L, rate_hz, norm, commands)
+        member_dir = save_member(root / f"member_{i}", model, card)
         entries.append(entry_for(root, member_dir, {"path": "", "train_windows": 100}, 1.0))
     return write_mixture(root / "mixture.json", entries, "given")
 

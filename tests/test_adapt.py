@@ -162,7 +162,8 @@ def test_add_to_makes_a_two_member_bundle_with_member_1_unchanged(
         app, ["dataset", str(tmp_path / "stuck.yaml"), "--out", str(tmp_path / "ds"), "--jobs", "1"]
     )
     assert res.exit_code == 0, res.output
-    first = make_mixture(tmp_path / "sim")  # member 1: a hand-set member, given weight 1
+    # member 1: a hand-set member, given weight 1, conditioned like sim.yaml's models
+    first = make_mixture(tmp_path / "sim", commands=("target_force.z",))
     second = tmp_path / "sim2"
     shutil.copytree(first.parent, second)
     res = runner.invoke(
@@ -199,6 +200,7 @@ def test_add_to_makes_a_two_member_bundle_with_member_1_unchanged(
     assert [m["path"] for m in bundle["members"]] == ["member_0", "member-001"]
     assert bundle["members"][0]["weights_sha256"] == old["weights_sha256"]
     assert [m["weight"] for m in bundle["members"]] == pytest.approx([0.5, 0.5])
+    assert [c["name"] for c in bundle["inputs"]["command"]["channels"]] == ["target_force.z"]
     # A changed byte in member 1 is caught by the check.
     weights = second / "member_0" / "model.safetensors"
     data = bytearray(weights.read_bytes())

@@ -78,6 +78,10 @@ def test_build_writes_a_window_dataset_with_provenance(sources: Path, tmp_path: 
     np.testing.assert_allclose(
         ds.normalization.input_mean, np.asarray(train.inputs, np.float64).mean(axis=0), rtol=1e-5
     )
+    # sim.yaml's command: the logged target force (10 N in these episodes) in commands.npy.
+    assert ds.command_names == ("target_force.z",) and train.commands is not None
+    assert train.commands.shape == (train.inputs.shape[0], 1)
+    np.testing.assert_allclose(np.asarray(train.commands), 10.0, atol=1e-4)
     abnormal = sum(info["splits"][s]["label_counts"]["abnormal"] for s in names)
     assert abnormal == 2 * 5  # two episodes with a 50 ms spike: 5 windows end inside each
     prov = info["provenance"]

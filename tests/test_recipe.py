@@ -67,9 +67,9 @@ def test_unknown_top_level_key_names_key_and_file(tmp_path: Path) -> None:
     with pytest.raises(RecipeError) as err:
         load_recipe(path)
     assert str(err.value) == (
-        f"{path}: recipe: unknown key 'ratehz' (allowed: anti_alias, channels, description, "
-        "events, extras, format, name, quality, rate_hz, sources, split, stamp, velocity, "
-        "window)"
+        f"{path}: recipe: unknown key 'ratehz' (allowed: anti_alias, channels, command, "
+        "description, events, extras, format, name, quality, rate_hz, sources, split, stamp, "
+        "velocity, window)"
     )
 
 

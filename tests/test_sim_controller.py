@@ -70,21 +70,30 @@ class CountingDetector(ForceLimitDetector):
         super().__init__()
         self.calls = 0
         self.last_t = -1
+        self.commands: list[float] = []
 
     def update(
-        self, t_ns: int, velocity_tool: NDArray[np.float64], force_tool: NDArray[np.float64]
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
     ) -> Detection:
         assert velocity_tool.shape == (6,) and force_tool.shape == (3,)
+        assert command is not None and command.shape == (1,)
         assert t_ns == self.last_t + 1_000_000 or self.last_t < 0
         self.last_t = t_ns
         self.calls += 1
-        return super().update(t_ns, velocity_tool, force_tool)
+        self.commands.append(float(command[0]))
+        return super().update(t_ns, velocity_tool, force_tool, command)
 
 
 def test_detector_drives_soft_mode_and_recovery_when_dragged() -> None:
     detector = CountingDetector()
     ep = run_episode("dragging", 3, 7.0, detector=detector, event_start_s=2.0)
     assert detector.calls == len(ep)
+    # The command is the tick's commanded target force, as logged.
+    np.testing.assert_array_equal(detector.commands, ep.columns["target_force.z"])
     mode, k = ep.columns["mode"], ep.columns["stiffness_scale"]
     t = ep.t_ns / 1e9
     (event,) = ep.events

@@ -10,6 +10,7 @@ from sim_collect.errors import ScenarioError
 from sim_collect.runner import run_episode
 from sim_collect.scenarios import (
     EVENT_SCENARIOS,
+    SCENARIOS,
     SUITES,
     make_scenario,
     suite_episodes,
@@ -87,8 +88,8 @@ def test_bad_scenarios_and_overrides_are_rejected() -> None:
         make_scenario("collision", 0, 1.0)
     with pytest.raises(ScenarioError, match="not inside the episode"):
         make_scenario("dragging", 0, 4.0, event_start_s=5.0)
-    with pytest.raises(ScenarioError, match="suite 'test' is unknown"):
-        suite_episodes("test", 3, 0)
+    with pytest.raises(ScenarioError, match="suite 'holdout' is unknown"):
+        suite_episodes("holdout", 3, 0)
 
 
 def test_suites_keep_events_out_of_training_and_hold_out_eval_seeds() -> None:
@@ -99,6 +100,17 @@ def test_suites_keep_events_out_of_training_and_hold_out_eval_seeds() -> None:
     assert set(SURFACE_KINDS) <= {s for s, _ in train}
     assert not {seed for _, seed in train} & {seed for _, seed in evals}
     assert set(SUITES) >= {"train", "eval"}
+
+
+def test_calibration_and_test_suites_cover_every_scenario_on_disjoint_seeds() -> None:
+    n = 2 * len(SCENARIOS)
+    suites = {name: suite_episodes(name, n, 0) for name in ("train", "eval", "calibration", "test")}
+    for name in ("calibration", "test"):
+        assert {s for s, _ in suites[name]} == set(SCENARIOS)
+    seeds = [{seed for _, seed in eps} for eps in suites.values()]
+    for i, a in enumerate(seeds):
+        for b in seeds[i + 1 :]:
+            assert not a & b
 
 
 def test_logged_quaternions_match_mujoco_and_the_tool_axis() -> None:

@@ -1,7 +1,9 @@
 """Model member artifacts: a folder with model.safetensors and model.json, written atomically.
 
-model.json (the "card") holds the architecture, channel names/units/frames, the dataset's
-normalisation and manifest hash, metrics and versions. Loading never unpickles.
+model.json (the "card") holds the architecture, channel names/units/frames (`inputs`, `targets`
+and `commands`, the conditioning channels; absent or empty when none), the dataset's
+normalisation (with command_mean/command_std when there are commands) and manifest hash, metrics
+and versions. Loading never unpickles.
 """
 
 from __future__ import annotations
@@ -85,6 +87,14 @@ def read_card(member_dir: Path) -> dict[str, Any]:
         if key not in card:
             raise ArtifactError(f"{path}: required key {key!r} is missing")
     return card
+
+
+def command_names_of(card: dict[str, Any]) -> tuple[str, ...]:
+    """The command channels a member is conditioned on (empty for velocity-only members)."""
+    try:
+        return tuple(str(c["name"]) for c in card.get("commands") or [])
+    except (KeyError, TypeError) as exc:
+        raise ArtifactError(f"model card: malformed 'commands' ({exc!r})") from None
 
 
 def model_from_card(card: dict[str, Any]) -> ForceMDN:

@@ -44,6 +44,7 @@ class DataConfig:
     num_workers: int = 0
     window_step: int = 1  # keep every n-th window of the dataset (1 = all)
     normal_only: bool = True  # drop windows holding an abnormal-labelled sample
+    use_command: bool = True  # feed the dataset's command channels (if any); false: velocity only
 
 
 @dataclass(frozen=True)

@@ -25,10 +25,24 @@ if TYPE_CHECKING:
 
 
 def check_finite_split(
-    split: WindowSplit, input_names: Sequence[str], target_names: Sequence[str]
+    split: WindowSplit,
+    input_names: Sequence[str],
+    target_names: Sequence[str],
+    command_names: Sequence[str] = (),
 ) -> None:
-    """Raise DatasetError naming the split, sample, episode and channel of the first NaN/inf."""
-    for arr, names in ((split.inputs, input_names), (split.targets, target_names)):
+    """Raise DatasetError naming the split, sample, episode and channel of the first NaN/inf.
+
+    command_names: also check the split's commands (T, C) when given.
+    """
+    checks: list[tuple[Any, Sequence[str]]] = [
+        (split.inputs, input_names),
+        (split.targets, target_names),
+    ]
+    if command_names:
+        if split.commands is None:
+            raise DatasetError(f"split {split.name!r} has no commands ({list(command_names)})")
+        checks.append((split.commands, command_names))
+    for arr, names in checks:
         values = np.asarray(arr)
         bad = ~np.isfinite(values)
         if bad.any():
@@ -54,9 +68,10 @@ def window_indices(
 
 
 class WindowTensors(Dataset[tuple[Tensor, Tensor]]):
-    """Windows of normalised samples: item i is (velocity (L, C_in), force (L, D)) float32.
+    """Windows of normalised samples: item i is (inputs (L, C_in), force (L, D)) float32.
 
-    inputs (T, C_in), targets (T, D): the split's normalised samples; starts (W,): the first
+    inputs (T, C_in): the split's normalised velocity, then its normalised command channels when
+    the model uses them (C_in = 6 + C); targets (T, D): normalised force; starts (W,): the first
     sample of each selected window. A list of indices gives a whole batch (B, L, .) at once.
     """
 
@@ -87,14 +102,24 @@ def batch_as_is(batch: Any) -> Any:
 
 
 def normalized_windows(
-    split: WindowSplit, norm: Normalization, step: int = 1, normal_only: bool = True
+    split: WindowSplit,
+    norm: Normalization,
+    step: int = 1,
+    normal_only: bool = True,
+    use_command: bool = False,
 ) -> WindowTensors:
     """The selected windows of a split over its normalised float32 samples.
 
     Windows are every step-th one, without those holding an abnormal sample when normal_only.
-    The split must be finite (see `check_finite_split`).
+    use_command: inputs are concat(velocity, command) (T, 6 + C), each normalised. The split
+    must be finite (see `check_finite_split`).
     """
     x = _normalize(np.asarray(split.inputs), norm.input_mean, norm.input_std)
+    if use_command:
+        if split.commands is None:
+            raise DatasetError(f"split {split.name!r} has no commands to condition on")
+        c = _normalize(np.asarray(split.commands), norm.command_mean, norm.command_std)
+        x = np.concatenate([x, c], axis=1)
     y = _normalize(np.asarray(split.targets), norm.target_mean, norm.target_std)
     idx = window_indices(split, step, normal_only)
     starts = idx[:, 0] if len(idx) else np.empty(0, np.int64)
@@ -121,9 +146,14 @@ class WindowDataModule(pl.LightningDataModule):
         self.val_data: WindowTensors | None = None
 
     @property
+    def command_names(self) -> tuple[str, ...]:
+        """The dataset's command channels when `use_command`, else none."""
+        return self.dataset.command_names if self.config.use_command else ()
+
+    @property
     def input_dim(self) -> int:
-        """Number of velocity channels C_in."""
-        return len(self.dataset.input_names)
+        """Number of model input channels: velocity (6) plus command channels C."""
+        return len(self.dataset.input_names) + len(self.command_names)
 
     @property
     def target_dim(self) -> int:
@@ -143,14 +173,25 @@ class WindowDataModule(pl.LightningDataModule):
         norm = self.dataset.normalization
         train = self.dataset.split(self.config.train_split)
         val = self.dataset.split(self.config.val_split)
+        commands = self.command_names
         for s in (train, val):
-            check_finite_split(s, self.dataset.input_names, self.dataset.target_names)
-        stats = np.concatenate([norm.input_mean, norm.input_std, norm.target_mean, norm.target_std])
+            check_finite_split(s, self.dataset.input_names, self.dataset.target_names, commands)
+        stats = np.concatenate(
+            [
+                norm.input_mean,
+                norm.input_std,
+                norm.target_mean,
+                norm.target_std,
+                norm.command_mean,
+                norm.command_std,
+            ]
+        )
         if not np.isfinite(stats).all():
             raise DatasetError(f"{self.dataset.root}: normalization in info.json is not finite")
         c = self.config
-        self.train_data = normalized_windows(train, norm, c.window_step, c.normal_only)
-        self.val_data = normalized_windows(val, norm, c.window_step, c.normal_only)
+        use = bool(commands)
+        self.train_data = normalized_windows(train, norm, c.window_step, c.normal_only, use)
+        self.val_data = normalized_windows(val, norm, c.window_step, c.normal_only, use)
         for part, data in ((train, self.train_data), (val, self.val_data)):
             if len(data) == 0:
                 what = "normal windows" if c.normal_only else "windows"

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from training.errors import TrainingError
 from training.scorer import MemberScorer, MixtureScorer
 
 if TYPE_CHECKING:
@@ -50,8 +51,19 @@ def evaluate_split(
     """Per-member and mixture figures on a split's windows (raw units).
 
     windows: (W, L) sample indices of the windows to score (default: all windows of the split).
+    Members conditioned on command channels read the split's commands (T, C), which must hold
+    the same channels.
     """
     mixture = MixtureScorer(list(members), weights).eval()
+    commands = None
+    if mixture.command_names:
+        if split.commands is None or split.command_names != mixture.command_names:
+            raise TrainingError(
+                f"split {split.name!r}: members are conditioned on "
+                f"{list(mixture.command_names)}, the split has commands "
+                f"{list(split.command_names)}"
+            )
+        commands = np.asarray(split.commands)
     n_m, d = len(members), len(target_names)
     if windows is None:
         windows = np.asarray(split.window_starts)[:, None] + np.arange(split.L)[None, :]
@@ -63,12 +75,17 @@ def evaluate_split(
         idx = windows[lo : lo + batch_size]
         v = torch.from_numpy(np.ascontiguousarray(inputs[idx], dtype=np.float32))
         f = torch.from_numpy(np.ascontiguousarray(targets[idx], dtype=np.float32))
-        score, member_scores, mean, std = mixture(v, f)
+        c = (
+            None
+            if commands is None
+            else torch.from_numpy(np.ascontiguousarray(commands[idx], dtype=np.float32))
+        )
+        score, member_scores, mean, std = mixture(v, f, c)
         nll_mix -= float(score.double().sum())
         inside_mix += ((f - mean).abs() <= 3 * std).sum(dim=(0, 1)).double().numpy()
         nll_members -= member_scores.double().sum(dim=0).numpy()
         for i, m in enumerate(members):
-            mm, ms = m.mean_and_std(v)
+            mm, ms = m.mean_and_std(v, c)
             inside_members[i] += ((f - mm).abs() <= 3 * ms).sum(dim=(0, 1)).double().numpy()
     n = len(windows)
     return {

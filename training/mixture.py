@@ -15,6 +15,7 @@ from forcewatch.files import atomic_write_json, sha256_file
 from training.artifacts import (
     CARD_FILE,
     WEIGHTS_FILE,
+    command_names_of,
     load_member,
     versions,
 )
@@ -142,7 +143,7 @@ class Mixture:
     def member_scorers(self) -> list[MemberScorer]:
         """One raw-unit scorer per member."""
         return [
-            MemberScorer(m, c["normalization"])
+            MemberScorer(m, c["normalization"], command_names_of(c))
             for m, c in zip(self.models, self.cards, strict=True)
         ]
 
@@ -200,4 +201,12 @@ def load_mixture(path: Path | str) -> Mixture:
     }
     if len(dims) > 1:
         raise ArtifactError(f"{p}: members disagree on channels or window length {sorted(dims)}")
+    commands = [command_names_of(c) for c in cards]
+    for i, names in enumerate(commands[1:], start=1):
+        if names != commands[0]:
+            raise ArtifactError(
+                f"{p}: members must share their command channels: member 0 "
+                f"({entries[0].path}) has {list(commands[0])}, member {i} "
+                f"({entries[i].path}) has {list(names)}"
+            )
     return Mixture(p, weighting, entries, models, cards)

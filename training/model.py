@@ -1,4 +1,5 @@
-"""Bi-GRU mixture density network: normalised velocity windows in, per-step force mixtures out."""
+"""Bi-GRU mixture density network: normalised velocity (and command) windows in, per-step force
+mixtures out."""
 
 from __future__ import annotations
 
@@ -10,7 +11,10 @@ from training.density import MixtureParams
 
 
 class ForceMDN(nn.Module):
-    """Bidirectional GRU over (B, L, input_dim) velocity with a K-component MDN head per step.
+    """Bidirectional GRU over (B, L, input_dim) inputs with a K-component MDN head per step.
+
+    The inputs are the normalised velocity (6 channels), followed by the normalised command
+    channels (C, e.g. target_force.z) when the model is conditioned on them: input_dim = 6 + C.
 
     The head predicts, per step and component, a weight logit, a mean (D,), D positive scales
     s_i = softplus(.) + scale_floor (so U_ii = 1 / s_i and no component std falls below the
@@ -45,7 +49,7 @@ class ForceMDN(nn.Module):
         self.register_buffer("eye", torch.eye(d), persistent=False)
 
     def forward(self, velocity: Tensor) -> MixtureParams:
-        """Mixture parameters for every step of velocity (B, L, input_dim), normalised units."""
+        """Mixture parameters for every step of inputs (B, L, input_dim), normalised units."""
         features, _ = self.gru(velocity)  # (B, L, 2H)
         out = self.head(features)
         k, d = self.config.num_components, self.target_dim

@@ -45,7 +45,7 @@ class ForceMDNModule(pl.LightningModule):
         self.weight_decay = weight_decay
 
     def forward(self, velocity: Tensor) -> Any:
-        """Mixture parameters for normalised velocity windows (B, L, C_in)."""
+        """Mixture parameters for normalised input windows (B, L, 6 + C): velocity, command."""
         return self.model(velocity)
 
     def training_step(self, batch: tuple[Tensor, Tensor], batch_idx: int) -> Tensor:

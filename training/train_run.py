@@ -27,7 +27,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from forcewatch.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.window_dataset import INFO_FILE, WindowDataset
-from training.artifacts import read_card, save_member, versions
+from training.artifacts import command_names_of, read_card, save_member, versions
 from training.config import TrainConfig
 from training.data import WindowDataModule, window_indices
 from training.errors import ArtifactError, TrainingError
@@ -161,10 +161,14 @@ def train_member(
         state = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
         module.load_state_dict(state["state_dict"])
     model = module.model.cpu().eval()
-    norm = dataset.info["normalization"]
+    commands = dm.command_names
+    norm = dict(dataset.info["normalization"])
+    if not commands:  # velocity only (no command, or use_command: false)
+        norm.pop("command_mean", None)
+        norm.pop("command_std", None)
     val = dataset.split(config.data.val_split)
     member_eval = evaluate_split(
-        [MemberScorer(model, norm)],
+        [MemberScorer(model, norm, commands)],
         [1.0],
         val,
         dataset.target_names,
@@ -190,6 +194,7 @@ def train_member(
         "stride": dataset.stride,
         "inputs": dataset.info["inputs"],
         "targets": dataset.info["targets"],
+        "commands": dataset.info.get("commands", []) if commands else [],
         "normalization": norm,
         "dataset": {
             **data,
@@ -266,8 +271,9 @@ def _next_member_name(mixture_dir: Path, entries: list[MemberEntry]) -> str:
     return f"member-{i:03d}"
 
 
-def _check_same_channels(member_dir: Path, dataset: WindowDataset) -> None:
-    """A new member must read and predict the same channels with the same L as the mixture."""
+def _check_same_channels(member_dir: Path, dataset: WindowDataset, use_command: bool) -> None:
+    """A new member must read and predict the same channels with the same L as the mixture,
+    and be conditioned on the same command channels (none, or the same list)."""
     card = read_card(member_dir)
     have = (
         tuple(c["name"] for c in card["inputs"]),
@@ -278,6 +284,13 @@ def _check_same_channels(member_dir: Path, dataset: WindowDataset) -> None:
     if have != new:
         raise ArtifactError(
             f"{dataset.root}: channels/L {new} differ from the mixture's members {have}"
+        )
+    have_cmd = command_names_of(card)
+    new_cmd = dataset.command_names if use_command else ()
+    if have_cmd != new_cmd:
+        raise ArtifactError(
+            f"{dataset.root}: the new member would be conditioned on command {list(new_cmd)}, "
+            f"the mixture's members on {list(have_cmd)} (data.use_command: {use_command})"
         )
 
 
@@ -297,7 +310,9 @@ def add_member(
         )
     for entry in entries:
         verify_entry(mixture_dir, entry)
-    _check_same_channels(mixture_dir / entries[0].path, WindowDataset.open(data_dir))
+    _check_same_channels(
+        mixture_dir / entries[0].path, WindowDataset.open(data_dir), config.data.use_command
+    )
     name = _next_member_name(mixture_dir, entries)
     log_dir = mixture_dir / "logs" / name
     if launcher_is_rank_zero():

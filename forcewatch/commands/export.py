@@ -32,6 +32,10 @@ def export(
             f"exporter: {facts['exporter']} (opset {facts['opset']}, "
             f"{facts['gru_nodes']} GRU nodes with linear_before_reset=1)"
         )
+        command = manifest["inputs"].get("command")
+        if command is not None:
+            names = ", ".join(c["name"] for c in command["channels"])
+            typer.echo(f"inputs: velocity, force and command ({names})")
         for name, entry in parity["files"].items():
             worst = max(b["max_abs_diff"] for b in entry["batches"].values())
             typer.echo(

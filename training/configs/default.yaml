@@ -14,6 +14,7 @@ data:
   num_workers: 0       # windows are in memory; workers only slow small CPU models down
   window_step: 1
   normal_only: true    # train and validate on windows without abnormal-labelled samples
+  use_command: true    # condition on the dataset's command channels (target_force.z) if it has them
 optim:
   lr: 0.001
   weight_decay: 0.0001  # with scale_floor 0.15: latency chosen on eval-suite seeds 5000/6000

@@ -1,0 +1,432 @@
+"""Judge a calibrated bundle on held-out episodes beside baselines set on its calibration data.
+
+`evaluate_bundle` feeds every episode sample by sample (at its recorded rate, as the controller
+does) to the bundle's `DetectorRuntime` under the bundle's own calibration.json, and computes the
+baselines of `export.baselines` on the same samples. Baseline thresholds are chosen on the
+bundle's calibration episodes (the normal files calibration.json records, or ones given) at the
+bundle's per-episode false-alarm target. Nothing is written into the bundle.
+
+Judging rules (`detector_report`), per detector:
+- An abnormal event is detected when the flag is on at some tick in [start, end + grace); its
+  latency runs from the ground-truth start to the first such tick.
+- A false alarm is a rising edge of the flag in an episode without abnormal events
+  (`normal.false_alarms`); its rate per hour has a one-sided 95 % Poisson upper bound.
+- `outside_event_alarms`: rising edges in event episodes outside every [start, end + grace).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from export.baselines import (
+    IsolationForestBaseline,
+    Stream,
+    Threshold,
+    calibrate_threshold,
+    force_rate_stream,
+    or_stream,
+    residual_stream,
+    window_features,
+)
+from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
+from export.errors import CalibrationError
+from export.runtime import DetectorRuntime
+from export.threshold import Calibration
+from forcewatch.files import sha256_file
+
+GRACE_S = 0.5
+FAST_MS = 70.0
+BUNDLE = "bundle"
+BASELINES = ("force_rate", "residual", "residual_or_rate", "isolation_forest")
+FloatArray = NDArray[np.float64]
+EventSpan = tuple[str, float, float]
+
+
+def poisson_upper95(count: int, hours: float) -> float | None:
+    """One-sided 95 % upper bound of a Poisson rate per hour after `count` events in `hours`."""
+    if hours <= 0:
+        return None
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(0.95, 2 * (count + 1)) / 2.0) / hours
+
+
+def match_events(
+    tick_s: FloatArray, flag: NDArray[np.bool_], events: Sequence[EventSpan], grace_s: float
+) -> tuple[list[dict[str, Any]], int]:
+    """(per-event {kind, start_s, end_s, detected, latency_ms}, rising edges outside events).
+
+    tick_s (K,) [s] and flag (K,) are one detector's output on one episode; events hold
+    (kind, start_s, end_s) of its abnormal events.
+    """
+    inside = np.zeros(flag.shape[0], dtype=bool)
+    rows: list[dict[str, Any]] = []
+    for kind, start, end in events:
+        span = (tick_s >= start) & (tick_s < end + grace_s)
+        inside |= span
+        hits = np.flatnonzero(span & flag)
+        latency = 1000.0 * float(tick_s[hits[0]] - start) if hits.size else None
+        rows.append(
+            {
+                "kind": kind,
+                "start_s": float(start),
+                "end_s": float(end),
+                "detected": latency is not None,
+                "latency_ms": latency,
+            }
+        )
+    edges = rising_edges(flag)
+    outside = int(np.sum(~inside[edges])) if edges.size else 0
+    return rows, outside
+
+
+@dataclass(frozen=True)
+class FlaggedEpisode:
+    """One detector's flag on one episode: tick_s (K,) [s from first sample], flag (K,) bool."""
+
+    name: str
+    scenario: str
+    duration_s: float
+    events: list[EventSpan]
+    tick_s: FloatArray
+    flag: NDArray[np.bool_]
+
+
+def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S) -> dict[str, Any]:
+    """The REPORT of one detector over episodes (module docstring), with per-kind summaries."""
+    events: list[dict[str, Any]] = []
+    outside = 0
+    normal_n, normal_alarms, normal_s = 0, 0, 0.0
+    per_scenario: dict[str, dict[str, Any]] = {}
+    for ep in episodes:
+        if ep.events:
+            rows, out = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
+            events += [{"episode": ep.name, "scenario": ep.scenario, **r} for r in rows]
+            outside += out
+            continue
+        alarms = int(rising_edges(ep.flag).size)
+        normal_n += 1
+        normal_alarms += alarms
+        normal_s += ep.duration_s
+        row = per_scenario.setdefault(
+            ep.scenario or "normal", {"episodes": 0, "minutes": 0.0, "false_alarms": 0}
+        )
+        row["episodes"] += 1
+        row["minutes"] += ep.duration_s / 60.0
+        row["false_alarms"] += alarms
+    hours = normal_s / 3600.0
+    per_kind: dict[str, dict[str, Any]] = {}
+    for kind in sorted({e["kind"] for e in events}):
+        per_kind[kind] = latency_summary([e for e in events if e["kind"] == kind])
+    return {
+        "events": events,
+        "normal": {
+            "episodes": normal_n,
+            "minutes": normal_s / 60.0,
+            "false_alarms": normal_alarms,
+            "per_hour": normal_alarms / hours if hours > 0 else None,
+            "per_hour_upper95": poisson_upper95(normal_alarms, hours),
+        },
+        "outside_event_alarms": outside,
+        "summary": latency_summary(events),
+        "per_kind": per_kind,
+        "per_scenario": per_scenario,
+    }
+
+
+def latency_summary(events: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """{n, detected, median_latency_ms, within_70ms} over event rows (within: of all events)."""
+    lat = [float(e["latency_ms"]) for e in events if e["latency_ms"] is not None]
+    return {
+        "n": len(events),
+        "detected": len(lat),
+        "median_latency_ms": float(np.median(lat)) if lat else None,
+        "within_70ms": sum(1 for x in lat if x <= FAST_MS),
+    }
+
+
+# --- scoring files (worker side) ------------------------------------------------------------
+
+
+@dataclass
+class EpisodeScores:
+    """Everything evaluate needs of one file: the bundle's ticks and the baselines' streams."""
+
+    path: str
+    name: str
+    sha256: str
+    scenario: str
+    duration_s: float
+    events: list[EventSpan]
+    bundle: ScoredEpisode
+    streams: dict[str, Stream] = field(default_factory=dict)
+    if_ticks: FloatArray = field(default_factory=lambda: np.zeros(0))
+    if_features: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(bundle_dir: str, recipe: str, rate_hz: float | None) -> None:
+    cal = Calibration.load(Path(bundle_dir) / "calibration.json")
+    _WORKER["runtime"] = DetectorRuntime(bundle_dir, calibration=cal)
+    _WORKER["recipe"] = recipe
+    _WORKER["rate_hz"] = rate_hz
+
+
+def _score_path(path: str) -> EpisodeScores:
+    from export.calibration_run import read_for_runtime
+
+    runtime: DetectorRuntime = _WORKER["runtime"]
+    p = Path(path)
+    log = read_for_runtime(p, _WORKER["recipe"], _WORKER["rate_hz"])
+    scored = score_episode(runtime, log, p.stem)
+    streams = {"force_rate": force_rate_stream(log)}
+    res = residual_stream(log)
+    if res is not None:
+        streams["residual"] = res
+    ticks, feats = window_features(log, runtime.bundle.rate_hz, runtime.L)
+    return EpisodeScores(
+        path=path,
+        name=p.stem,
+        sha256=sha256_file(p),
+        scenario=str(log.metadata.get("scenario", "")),
+        duration_s=scored.duration_s,
+        events=list(scored.events),
+        bundle=scored,
+        streams=streams,
+        if_ticks=ticks,
+        if_features=feats,
+    )
+
+
+def score_files(
+    bundle_dir: Path,
+    paths: Sequence[Path],
+    recipe: Path,
+    rate_hz: float | None,
+    jobs: int = 1,
+    on_done: Callable[[EpisodeScores, int, int], None] | None = None,
+) -> list[EpisodeScores]:
+    """Score every file with the bundle and the baselines, in `jobs` processes; input order."""
+    args = (str(bundle_dir), str(recipe), rate_hz)
+    names = [str(p) for p in paths]
+    out: list[EpisodeScores] = []
+    if jobs <= 1 or len(names) <= 1:
+        _init_worker(*args)
+        for n in names:
+            out.append(_score_path(n))
+            if on_done is not None:
+                on_done(out[-1], len(out), len(names))
+        return out
+    ctx = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(
+        max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=args
+    ) as pool:
+        for res in pool.map(_score_path, names, chunksize=1):
+            out.append(res)
+            if on_done is not None:
+                on_done(res, len(out), len(names))
+    return out
+
+
+# --- putting it together --------------------------------------------------------------------
+
+
+def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> FlaggedEpisode:
+    return FlaggedEpisode(ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag)
+
+
+def judge(
+    calibration: Calibration,
+    evaluated: Sequence[EpisodeScores],
+    calibration_normal: Sequence[EpisodeScores],
+    *,
+    grace_s: float = GRACE_S,
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """(reports by detector name, baseline thresholds by name) for the evaluated episodes.
+
+    Baseline thresholds use the calibration's per-episode alpha and margin on the normal
+    calibration episodes' statistics; a baseline the episodes cannot feed is left out.
+    """
+    method = calibration.method
+    alpha = float(method.get("alpha_episode_target", 0.01))
+    margin = float(method.get("margin", 0.25))
+    reports: dict[str, dict[str, Any]] = {}
+    flagged = []
+    for ep in evaluated:
+        _, flag = flags_of(ep.bundle, calibration.rule, calibration.threshold)
+        flagged.append(_flagged(ep, ep.bundle.tick_s, flag))
+    reports[BUNDLE] = detector_report(flagged, grace_s)
+    thresholds: dict[str, Threshold] = {}
+    streams: dict[str, list[Stream]] = {}
+    for name in ("force_rate", "residual"):
+        if all(name in ep.streams for ep in [*evaluated, *calibration_normal]):
+            thresholds[name] = calibrate_threshold(
+                [ep.streams[name].s for ep in calibration_normal], alpha, margin
+            )
+            streams[name] = [ep.streams[name] for ep in evaluated]
+    if "force_rate" in thresholds and "residual" in thresholds:
+        parts = ("residual", "force_rate")
+        cuts = [thresholds[p].value for p in parts]
+        cal_or = [or_stream([ep.streams[p] for p in parts], cuts) for ep in calibration_normal]
+        thresholds["residual_or_rate"] = calibrate_threshold([s.s for s in cal_or], alpha, margin)
+        streams["residual_or_rate"] = [
+            or_stream([ep.streams[p] for p in parts], cuts) for ep in evaluated
+        ]
+    if IsolationForestBaseline.available():
+        forest = IsolationForestBaseline()
+        forest.fit([ep.if_features for ep in calibration_normal])
+        cal_if = [forest.stream(ep.if_ticks, ep.if_features) for ep in calibration_normal]
+        thresholds["isolation_forest"] = calibrate_threshold([s.s for s in cal_if], alpha, margin)
+        streams["isolation_forest"] = [
+            forest.stream(ep.if_ticks, ep.if_features) for ep in evaluated
+        ]
+    for name in BASELINES:
+        if name not in streams:
+            continue
+        cut = thresholds[name].value
+        reports[name] = detector_report(
+            [
+                _flagged(ep, st.tick_s, st.s >= cut)
+                for ep, st in zip(evaluated, streams[name], strict=True)
+            ],
+            grace_s,
+        )
+    return reports, {k: v.to_json() for k, v in thresholds.items()}
+
+
+def calibration_files(calibration: Calibration, bundle_dir: Path) -> list[Path]:
+    """The normal calibration files calibration.json records; CalibrationError when none."""
+    files = calibration.method.get("normal_files")
+    if not files:
+        raise CalibrationError(
+            f"{bundle_dir / 'calibration.json'}: records no calibration episode files "
+            "(recalibrate with this version, or pass --calibration-episodes)"
+        )
+    return [Path(f) for f in files]
+
+
+def load_calibration(bundle_dir: Path) -> Calibration:
+    """The bundle's calibration (verifying the bundle); CalibrationError when uncalibrated."""
+    from export.bundle import load_bundle
+
+    info = load_bundle(bundle_dir)
+    if not info.is_calibrated:
+        raise CalibrationError(
+            f"{bundle_dir}: bundle is not calibrated (run `forcewatch calibrate`)"
+        )
+    return Calibration.load(info.calibration_path)
+
+
+def evaluate_bundle(
+    bundle_dir: Path,
+    paths: Sequence[Path],
+    *,
+    recipe: Path,
+    calibration_paths: Sequence[Path] | None = None,
+    rate_hz: float | None = 1000.0,
+    jobs: int = 1,
+    grace_s: float = GRACE_S,
+    on_done: Callable[[EpisodeScores, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The evaluate JSON: {bundle, detectors: {NAME: REPORT}, thresholds, episodes, ...}."""
+    calibration = load_calibration(bundle_dir)
+    cal_paths = list(calibration_paths or calibration_files(calibration, bundle_dir))
+    missing = [p for p in cal_paths if not p.is_file()]
+    if missing:
+        raise CalibrationError(
+            f"{missing[0]}: calibration episode not found ({len(missing)} of {len(cal_paths)} "
+            "missing; pass --calibration-episodes)"
+        )
+    everything = list(dict.fromkeys([*paths, *cal_paths]))
+    scores = score_files(bundle_dir, everything, recipe, rate_hz, jobs, on_done)
+    by_path = {Path(s.path): s for s in scores}
+    evaluated = [by_path[p] for p in paths]
+    cal_normal = [by_path[p] for p in cal_paths if not by_path[p].events]
+    if not cal_normal:
+        raise CalibrationError("none of the calibration episodes is free of abnormal events")
+    cal_hashes = {by_path[p].sha256 for p in cal_paths}
+    overlap = [s.path for s in evaluated if s.sha256 in cal_hashes]
+    reports, thresholds = judge(calibration, evaluated, cal_normal, grace_s=grace_s)
+    return {
+        "bundle": str(bundle_dir),
+        "detectors": reports,
+        "thresholds": thresholds,
+        "calibration": {
+            "threshold": calibration.threshold,
+            "score_reference": calibration.rule.score_reference,
+            "normal_episodes": len(cal_normal),
+            "alpha_episode_target": calibration.method.get("alpha_episode_target"),
+        },
+        "episodes": [
+            {"path": s.path, "scenario": s.scenario, "events": len(s.events)} for s in evaluated
+        ],
+        "overlap_with_calibration": overlap,
+        "grace_s": grace_s,
+    }
+
+
+def format_tables(result: dict[str, Any]) -> list[str]:
+    """Plain-text tables: summary per detector, events per kind, false alarms per scenario."""
+    dets: dict[str, dict[str, Any]] = result["detectors"]
+    lines = [
+        "detector            detected  median ms  within 70 ms  normal alarms  /h (up95)   outside"
+    ]
+    for name, rep in dets.items():
+        s, n = rep["summary"], rep["normal"]
+        med = "-" if s["median_latency_ms"] is None else f"{s['median_latency_ms']:.0f}"
+        per_h = "-" if n["per_hour"] is None else f"{n['per_hour']:.1f}"
+        up = "-" if n["per_hour_upper95"] is None else f"{n['per_hour_upper95']:.1f}"
+        lines.append(
+            f"{name:<19} {s['detected']:>3}/{s['n']:<5} {med:>9}  {s['within_70ms']:>5}/{s['n']:<6}"
+            f" {n['false_alarms']:>6} in {n['minutes']:.0f} min  {per_h:>5} ({up})"
+            f" {rep['outside_event_alarms']:>5}"
+        )
+    kinds = sorted({k for rep in dets.values() for k in rep["per_kind"]})
+    if kinds:
+        lines.append("")
+        lines.append("event kind      " + "".join(f"{n:>20}" for n in dets))
+        for kind in kinds:
+            cells = []
+            for rep in dets.values():
+                k = rep["per_kind"].get(kind)
+                if k is None:
+                    cells.append(f"{'-':>20}")
+                    continue
+                med = "-" if k["median_latency_ms"] is None else f"{k['median_latency_ms']:.0f} ms"
+                cells.append(f"{k['detected']}/{k['n']} {med:>7} f{k['within_70ms']:<3}".rjust(20))
+            lines.append(f"{kind:<16}" + "".join(cells))
+    scen = sorted({s for rep in dets.values() for s in rep["per_scenario"]})
+    if scen:
+        lines.append("")
+        lines.append("normal scenario (min)" + "".join(f"{n:>18}" for n in dets))
+        for sc in scen:
+            first = next(
+                rep["per_scenario"][sc] for rep in dets.values() if sc in rep["per_scenario"]
+            )
+            cells = [
+                f"{rep['per_scenario'].get(sc, {}).get('false_alarms', '-'):>18}"
+                for rep in dets.values()
+            ]
+            lines.append(f"{sc:<15} {first['minutes']:>5.1f}" + "".join(cells))
+    return lines
+
+
+__all__ = [
+    "FlaggedEpisode",
+    "detector_report",
+    "evaluate_bundle",
+    "format_tables",
+    "judge",
+    "match_events",
+    "poisson_upper95",
+]

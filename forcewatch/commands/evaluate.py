@@ -1,0 +1,98 @@
+"""`forcewatch evaluate`: judge a calibrated bundle on held-out episodes beside simple baselines."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from forcewatch.commands._common import user_errors
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def evaluate(
+    bundle: Annotated[Path, typer.Argument(help="Calibrated bundle folder.")],
+    paths: Annotated[
+        list[str],
+        typer.Argument(help="Episode files, folders or globs to score (never tuned on)."),
+    ],
+    recipe: Annotated[
+        Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
+    ] = REPO / "datasets" / "sim.yaml",
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the full report as JSON here.")
+    ] = None,
+    calibration_episodes: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Normal episodes to set the baselines' thresholds on (default: the files "
+            "the bundle's calibration.json records)."
+        ),
+    ] = None,
+    rate_hz: Annotated[
+        float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
+    ] = 1000.0,
+    jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
+) -> None:
+    """Score episodes with the deployed runtime and baselines; print tables per event kind."""
+    with user_errors():
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        from export.calibration_run import resolve_episodes
+        from export.evaluate import (
+            EpisodeScores,
+            evaluate_bundle,
+            format_tables,
+            load_calibration,
+        )
+        from forcewatch.files import atomic_write_json
+
+        load_calibration(bundle)  # fail before any work on an uncalibrated bundle
+        files = list(dict.fromkeys(p for spec in paths for p in resolve_episodes(spec)))
+        cal = (
+            None
+            if not calibration_episodes
+            else list(dict.fromkeys(p for s in calibration_episodes for p in resolve_episodes(s)))
+        )
+        workers = jobs or os.cpu_count() or 1
+        with Progress(
+            TextColumn("evaluate"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.description}"),
+        ) as bar:
+            task = bar.add_task("", total=None)
+
+            def done(ep: EpisodeScores, n_done: int, total: int) -> None:
+                bar.update(task, completed=n_done, total=total, description=ep.name)
+
+            result = evaluate_bundle(
+                bundle,
+                files,
+                recipe=recipe,
+                calibration_paths=cal,
+                rate_hz=rate_hz,
+                jobs=workers,
+                on_done=done,
+            )
+        for line in format_tables(result):
+            typer.echo(line)
+        if result["overlap_with_calibration"]:
+            typer.echo(
+                f"warning: {len(result['overlap_with_calibration'])} evaluated episodes are "
+                "calibration episodes too; these figures are not on unseen data",
+                err=True,
+            )
+        if "isolation_forest" not in result["detectors"]:
+            typer.echo("note: isolation_forest skipped (pip install '.[baselines]')")
+        if json_out is not None:
+            atomic_write_json(json_out, result)
+            typer.echo(f"wrote {json_out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the `evaluate` verb."""
+    app.command("evaluate")(evaluate)

@@ -1,0 +1,258 @@
+"""`forcewatch evaluate`: event matching, false-alarm counting, baselines and the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from export.baselines import (
+    calibrate_threshold,
+    causal_mean,
+    force_rate_stream,
+    held_min,
+    residual_stream,
+)
+from export.evaluate import FlaggedEpisode, detector_report, match_events, poisson_upper95
+from forcewatch.cli import build_app
+from pipeline.episode import EpisodeLog
+from pipeline.ingest import write_canonical
+from tests.bundle_factory import OracleScorer, make_module_bundle
+from tests.synthetic.generator import Anomaly, make_episode
+
+REPO = Path(__file__).resolve().parents[1]
+T = np.arange(0, 10.0, 0.01)  # 100 Hz ticks over 10 s
+
+
+def _flag(*spans: tuple[float, float]) -> np.ndarray:
+    f = np.zeros(T.shape[0], dtype=bool)
+    for a, b in spans:
+        f[np.logical_and(a - 1e-9 <= T, b - 1e-9 > T)] = True
+    return f
+
+
+def test_match_events_latency_grace_and_outside_alarms() -> None:
+    events = [("collision", 2.0, 3.0), ("dragging", 6.0, 7.0)]
+    # On at 2.05 s (50 ms late), again at 3.4 s (inside the 0.5 s grace: no outside alarm),
+    # off during the second event, on at 8.0 s (an alarm outside every event).
+    rows, outside = match_events(T, _flag((2.05, 2.5), (3.4, 3.45), (8.0, 8.2)), events, 0.5)
+    assert rows[0]["detected"] and rows[0]["latency_ms"] == pytest.approx(50.0, abs=1e-6)
+    assert not rows[1]["detected"] and rows[1]["latency_ms"] is None
+    assert outside == 1
+    # Flagged only within the grace after the end: detected, latency from the start.
+    rows, outside = match_events(T, _flag((3.3, 3.4)), events[:1], 0.5)
+    assert rows[0]["detected"] and rows[0]["latency_ms"] == pytest.approx(1300.0, abs=1e-6)
+    assert outside == 0
+    # After the grace: a miss, and the edge counts as outside.
+    rows, outside = match_events(T, _flag((3.6, 3.7)), events[:1], 0.5)
+    assert not rows[0]["detected"] and outside == 1
+    # Already on when the event starts: latency 0, and the edge before it is outside.
+    rows, outside = match_events(T, _flag((1.5, 2.5)), events[:1], 0.5)
+    assert rows[0]["latency_ms"] == 0.0 and outside == 1
+
+
+def test_detector_report_counts_rising_edges_on_normal_episodes() -> None:
+    normal = [
+        FlaggedEpisode("n0", "flat", 10.0, [], T, _flag((0.0, 0.2), (5.0, 5.1), (5.2, 5.3))),
+        FlaggedEpisode("n1", "slope", 10.0, [], T, _flag()),
+        FlaggedEpisode("n2", "slope", 10.0, [], T, _flag((9.0, 10.0))),
+    ]
+    ev = FlaggedEpisode("e0", "collision", 10.0, [("collision", 4.0, 5.0)], T, _flag((4.03, 4.5)))
+    rep = detector_report([*normal, ev])
+    n = rep["normal"]
+    assert n["episodes"] == 3 and n["minutes"] == pytest.approx(0.5)
+    # An alarm already on at the first tick is a rising edge too.
+    assert n["false_alarms"] == 4
+    assert n["per_hour"] == pytest.approx(4 / (30 / 3600))
+    assert n["per_hour_upper95"] > n["per_hour"]
+    assert rep["per_scenario"]["flat"]["false_alarms"] == 3
+    assert rep["per_scenario"]["slope"] == {
+        "episodes": 2,
+        "minutes": pytest.approx(1 / 3),
+        "false_alarms": 1,
+    }
+    assert rep["outside_event_alarms"] == 0
+    ((row,),) = [rep["events"]]
+    assert row["episode"] == "e0" and row["latency_ms"] == pytest.approx(30.0, abs=1e-6)
+    assert rep["summary"] == {
+        "n": 1,
+        "detected": 1,
+        "median_latency_ms": pytest.approx(30.0),
+        "within_70ms": 1,
+    }
+
+
+def test_poisson_upper_bound_known_values() -> None:
+    # Zero events in one hour: -ln(0.05) = 2.996 per hour; one event: 4.744.
+    assert poisson_upper95(0, 1.0) == pytest.approx(2.9957, abs=1e-3)
+    assert poisson_upper95(1, 2.0) == pytest.approx(4.7439 / 2.0, abs=1e-3)
+    assert poisson_upper95(3, 0.0) is None
+
+
+def test_held_min_and_causal_mean() -> None:
+    x = np.array([0.0, 5.0, 5.0, 1.0, 5.0, 5.0, 5.0])
+    assert held_min(x, 3).tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 5.0]
+    assert causal_mean(np.array([1.0, 3.0, 5.0, 7.0]), 2).tolist() == [1.0, 2.0, 4.0, 6.0]
+
+
+def _step_log(step_at_s: float, step_n: float, with_target: bool) -> EpisodeLog:
+    n = 3000
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    fz = np.full(n, 10.0)
+    fz[t_ns >= step_at_s * 1e9] += step_n
+    cols = {"force.x": np.zeros(n), "force.y": np.zeros(n), "force.z": fz}
+    if with_target:
+        cols["target_force.z"] = np.full(n, 10.0)
+    return EpisodeLog(t_ns, cols)
+
+
+def test_force_rate_and_residual_streams_on_a_step() -> None:
+    log = _step_log(1.0, 5.0, with_target=True)
+    rate = force_rate_stream(log)
+    # A 5 N step is 500 N/s over the 10 ms lag, held for 10 samples from 1.000 s to 1.010 s.
+    above = np.flatnonzero(rate.s >= 400.0)
+    assert rate.tick_s[above[0]] == pytest.approx(1.009, abs=1e-9)
+    assert rate.tick_s[above[-1]] == pytest.approx(1.009, abs=1e-9)
+    res = residual_stream(log)
+    assert res is not None
+    first = np.flatnonzero(res.s >= 4.9)[0]
+    assert res.tick_s[first] == pytest.approx(1.018, abs=1e-9)  # 10 ms mean, 10 ms hold
+    assert residual_stream(_step_log(1.0, 5.0, with_target=False)) is None
+
+
+def test_baseline_threshold_is_the_conformal_quantile_with_margin() -> None:
+    streams = [np.array([0.0, float(m), 1.0]) for m in range(1, 21)]
+    thr = calibrate_threshold(streams, alpha=0.1, margin=0.25)
+    # ceil(21 * 0.9) = 19th smallest maximum = 19.
+    assert thr.conformal_q == 19.0 and thr.value == pytest.approx(23.75)
+    few = calibrate_threshold(streams[:3], alpha=0.1, margin=0.0)
+    assert few.conformal_q == 3.0 and few.alpha_guaranteed == pytest.approx(0.25)
+
+
+# --- the CLI on synthetic logs with known answers ----------------------------------------
+
+
+def _with_target(ep: EpisodeLog) -> EpisodeLog:
+    """Add the commanded force: the generator's noise-free, undisturbed force.z."""
+    ep.columns["target_force.z"] = 10.0 - 200.0 * ep.columns["lin_vel.z"]
+    return ep
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("evaluate")
+    bundle = make_module_bundle(root / "bundle", OracleScorer())
+    cal = root / "calibration"
+    cal.mkdir()
+    for seed in range(6):
+        ep = _with_target(make_episode(seed, 6.0))
+        ep.metadata.update(rate_hz=1000.0, scenario="flat")
+        write_canonical(cal / f"flat_{seed}.parquet", ep)
+    ep = _with_target(make_episode(90, 6.0, anomalies=[Anomaly("force_step", 3.0)]))
+    write_canonical(cal / "step_event.parquet", ep)
+    res = CliRunner().invoke(
+        build_app(),
+        [
+            "calibrate",
+            str(bundle),
+            "--normal",
+            str(cal),
+            "--events",
+            str(cal),
+            "--recipe",
+            str(REPO / "datasets" / "sim.yaml"),
+            "--reports",
+            str(root / "r"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    return bundle, root
+
+
+def test_cli_evaluate_reports_bundle_and_baselines(
+    calibrated: tuple[Path, Path], tmp_path: Path
+) -> None:
+    bundle, _ = calibrated
+    before = {f.name: f.read_bytes() for f in bundle.iterdir()}
+    held = tmp_path / "held"
+    held.mkdir()
+    for seed in range(100, 103):
+        ep = _with_target(make_episode(seed, 6.0))
+        ep.metadata.update(rate_hz=1000.0, scenario="slope")
+        write_canonical(held / f"slope_{seed}.parquet", ep)
+    onsets = {"force_step": 3.0, "contact_loss": 2.5, "spike": 4.0}
+    for i, (kind, onset) in enumerate(onsets.items()):
+        ep = _with_target(make_episode(200 + i, 6.0, anomalies=[Anomaly(kind, onset)]))
+        ep.metadata.update(rate_hz=1000.0, scenario=kind)
+        write_canonical(held / f"{kind}.parquet", ep)
+    out = tmp_path / "report.json"
+    res = CliRunner().invoke(
+        build_app(),
+        [
+            "evaluate",
+            str(bundle),
+            str(held),
+            "--json",
+            str(out),
+            "--jobs",
+            "1",
+            "--recipe",
+            str(REPO / "datasets" / "sim.yaml"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["bundle"] == str(bundle) and data["overlap_with_calibration"] == []
+    dets = data["detectors"]
+    assert {"bundle", "force_rate", "residual", "residual_or_rate", "isolation_forest"} <= set(dets)
+    learned = dets["bundle"]
+    assert learned["normal"]["episodes"] == 3 and learned["normal"]["false_alarms"] == 0
+    assert learned["normal"]["minutes"] == pytest.approx(0.3, abs=0.01)
+    assert learned["outside_event_alarms"] == 0
+    kinds = {e["kind"]: e for e in learned["events"]}
+    assert set(kinds) == set(onsets)
+    for kind, e in kinds.items():
+        assert e["detected"], e
+        assert 0.0 <= e["latency_ms"] <= 60.0, e
+        assert e["start_s"] == pytest.approx(onsets[kind], abs=2e-3)
+    # The residual against the commanded force sees the 8 N step and the loss of contact.
+    res_events = {e["kind"]: e for e in dets["residual"]["events"]}
+    assert res_events["force_step"]["detected"] and res_events["contact_loss"]["detected"]
+    for name in ("force_rate", "residual", "isolation_forest"):
+        assert math.isfinite(data["thresholds"][name]["threshold"])
+    assert "force_step" in res.output and "slope" in res.output
+    # evaluate never changes the bundle.
+    assert {f.name: f.read_bytes() for f in bundle.iterdir()} == before
+
+
+def test_cli_evaluate_warns_when_episodes_were_calibration_episodes(
+    calibrated: tuple[Path, Path],
+) -> None:
+    bundle, root = calibrated
+    res = CliRunner().invoke(
+        build_app(),
+        [
+            "evaluate",
+            str(bundle),
+            str(root / "calibration" / "flat_0.parquet"),
+            "--jobs",
+            "1",
+            "--recipe",
+            str(REPO / "datasets" / "sim.yaml"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert "calibration episodes too" in res.output
+
+
+def test_cli_evaluate_uncalibrated_bundle_fails_in_one_line(tmp_path: Path) -> None:
+    bundle = make_module_bundle(tmp_path / "b", OracleScorer())
+    ep = make_episode(1, 3.0)
+    write_canonical(tmp_path / "e.parquet", ep)
+    res = CliRunner().invoke(build_app(), ["evaluate", str(bundle), str(tmp_path / "e.parquet")])
+    assert res.exit_code == 1
+    assert res.output.strip().count("\n") == 0 and "not calibrated" in res.output
