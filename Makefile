@@ -104,6 +104,8 @@ BUNDLE_SIM := build/bundles/sim/bundle.json
 CALIBRATION_SIM := build/bundles/sim/calibration.json
 DEMO_SIM := build/reports/demo/summary.json
 EVALUATE_SIM := build/reports/evaluate/sim.json
+# Decoded 1 kHz episodes kept between calibrate/evaluate runs on the same files.
+FEED_CACHE := build/.cache/feed
 EVALUATE_SIM2 := build/reports/evaluate/sim2.json
 EXPORT_SOURCES := $(wildcard export/*.py)
 
@@ -111,10 +113,10 @@ $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim
 
 $(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL)
-	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration
+	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration --cache $(FEED_CACHE)
 
 $(EVALUATE_SIM): $(CALIBRATION_SIM) $(EPISODES_TEST)
-	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS)
+	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
 
 $(DEMO_SIM): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/demo
@@ -180,10 +182,10 @@ $(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM2) --out build/bundles/sim2 --data build/datasets/sim
 
 $(CALIBRATION_SIM2): $(BUNDLE_SIM2) $(EPISODES_CAL)
-	$(FW) calibrate build/bundles/sim2 --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/adapt/calibration
+	$(FW) calibrate build/bundles/sim2 --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/adapt/calibration --cache $(FEED_CACHE)
 
 $(EVALUATE_SIM2): $(CALIBRATION_SIM2) $(EPISODES_TEST)
-	$(FW) evaluate build/bundles/sim2 build/episodes/test --json $@ --jobs $(JOBS)
+	$(FW) evaluate build/bundles/sim2 build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
 
 $(ADAPT_EVAL1): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/adapt/eval_sim $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)

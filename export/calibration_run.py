@@ -7,8 +7,9 @@ calibration with `export.calibrate`, writes it into the bundle and draws Fig. 6/
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,35 +21,74 @@ from export.calibrate import (
     calibrate_scored,
     command_samples,
     flags_of,
-    score_episode,
 )
 from export.errors import CalibrationError
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration
 from pipeline.episode import EpisodeLog
 
-EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3")
+if TYPE_CHECKING:
+    from export.evaluate import EpisodeScores
+
+EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3", ".csv")
 
 
 def resolve_episodes(spec: str | Path) -> list[Path]:
-    """Episode files of a folder (its *.mcap / *.parquet), a glob, or a single file."""
+    """Episode files of a folder (its episode files), a glob (absolute or relative), or a file."""
+    import glob
+
     path = Path(spec)
     if path.is_dir():
         found = sorted(p for p in path.iterdir() if p.suffix in EPISODE_SUFFIXES)
     elif path.is_file():
         found = [path]
     else:
-        found = sorted(p for p in Path().glob(str(spec)) if p.suffix in EPISODE_SUFFIXES)
+        found = sorted(
+            Path(p)
+            # glob.glob, not Path().glob: Path.glob refuses absolute patterns.
+            for p in glob.glob(str(spec), recursive=True)  # noqa: PTH207
+            if Path(p).suffix in EPISODE_SUFFIXES
+        )
     if not found:
-        raise CalibrationError(f"{spec}: no episode files (*.mcap, *.parquet) found")
+        kinds = ", ".join(f"*{s}" for s in EPISODE_SUFFIXES)
+        raise CalibrationError(f"{spec}: no episode files ({kinds}) found")
     return found
 
 
-def read_for_runtime(path: Path, recipe: str | Path, rate_hz: float | None) -> EpisodeLog:
-    """An episode at the rate the runtime is fed (its recorded 1 kHz by default)."""
-    from pipeline.ingest import read_episode
+def feed_cache_key(path: Path, recipe: str | Path, rate_hz: float | None) -> str:
+    """Cache name of a source read for the runtime: ingest version, recipe, rate, source sha256."""
+    import hashlib
 
-    return read_episode(path, recipe, rate_hz=None if path.suffix == ".parquet" else rate_hz)
+    from pipeline.ingest import INGEST_VERSION, source_sha256
+    from pipeline.recipe import load_recipe
+
+    rec = load_recipe(recipe)
+    text = f"{INGEST_VERSION}:{rec.ingest_hash}:{rate_hz}:{source_sha256(path)}"
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def read_for_runtime(
+    path: Path, recipe: str | Path, rate_hz: float | None, cache_dir: Path | None = None
+) -> EpisodeLog:
+    """An episode at the rate the runtime is fed (its recorded 1 kHz by default).
+
+    With cache_dir, the ingested episode is kept there as canonical Parquet named by
+    `feed_cache_key`, so calibrating and evaluating several bundles on the same files decodes
+    each file once (MCAP decoding at 1 kHz costs about 1 s per 12 s episode).
+    """
+    from pipeline.ingest import read_episode, write_canonical
+
+    if path.suffix == ".parquet":
+        return read_episode(path, recipe, rate_hz=None)
+    if cache_dir is None:
+        return read_episode(path, recipe, rate_hz=rate_hz)
+    entry = Path(cache_dir) / f"{feed_cache_key(path, recipe, rate_hz)}.parquet"
+    if entry.is_file():
+        return read_episode(entry, recipe, rate_hz=None)
+    episode = read_episode(path, recipe, rate_hz=rate_hz)
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    write_canonical(entry, episode)
+    return episode
 
 
 def episode_windows(
@@ -136,6 +176,9 @@ def calibrate_bundle(
     reports_dir: Path | None = None,
     rate_hz: float | None = 1000.0,
     max_plots: int = 5,
+    cache_dir: Path | None = None,
+    jobs: int = 1,
+    on_done: Callable[[EpisodeScores, int, int], None] | None = None,
 ) -> tuple[Calibration, list[Path]]:
     """Calibrate a bundle on episode files; return the calibration and the plots written.
 
@@ -149,11 +192,15 @@ def calibrate_bundle(
         root, calibration=Calibration.uncalibrated(info.rate_hz, settings.stale_periods)
     )
     normal_paths, event_paths = resolve_episodes(normal), resolve_episodes(events)
-    logs: dict[Path, EpisodeLog] = {}
-    scored: dict[Path, ScoredEpisode] = {}
-    for path in dict.fromkeys([*normal_paths, *event_paths]):
-        logs[path] = read_for_runtime(path, recipe, rate_hz)
-        scored[path] = score_episode(runtime, logs[path], path.stem)
+    from export.evaluate import score_files
+
+    unique = list(dict.fromkeys([*normal_paths, *event_paths]))
+    scored: dict[Path, ScoredEpisode] = {
+        Path(r.path): r.bundle
+        for r in score_files(
+            root, unique, Path(recipe), rate_hz, jobs, on_done, cache_dir, baselines=False
+        )
+    }
     normal_set = [scored[p] for p in normal_paths if not scored[p].events]
     event_set = [scored[p] for p in event_paths if scored[p].events]
     if not normal_set:
@@ -176,5 +223,11 @@ def calibrate_bundle(
             kinds.setdefault(scored[p].events[0][0], p)
         rest = [p for p in with_events if p not in kinds.values()]
         chosen += [*kinds.values(), *rest][: max(max_plots - 1, 0)]
-        plots = write_plots(runtime, cal, [(logs[p], scored[p]) for p in chosen], reports_dir)
+        logs = [read_for_runtime(p, recipe, rate_hz, cache_dir) for p in chosen]
+        plots = write_plots(
+            runtime,
+            cal,
+            [(log, scored[p]) for log, p in zip(logs, chosen, strict=True)],
+            reports_dir,
+        )
     return cal, plots

@@ -175,11 +175,20 @@ class EpisodeScores:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(bundle_dir: str, recipe: str, rate_hz: float | None) -> None:
-    cal = Calibration.load(Path(bundle_dir) / "calibration.json")
+def _init_worker(
+    bundle_dir: str, recipe: str, rate_hz: float | None, cache_dir: str | None, baselines: bool
+) -> None:
+    if baselines:  # judging: the bundle as deployed, under its calibration
+        cal = Calibration.load(Path(bundle_dir) / "calibration.json")
+    else:  # calibrating: scores only
+        from export.bundle import load_bundle
+
+        cal = Calibration.uncalibrated(load_bundle(bundle_dir).rate_hz)
     _WORKER["runtime"] = DetectorRuntime(bundle_dir, calibration=cal)
+    _WORKER["baselines"] = baselines
     _WORKER["recipe"] = recipe
     _WORKER["rate_hz"] = rate_hz
+    _WORKER["cache_dir"] = None if cache_dir is None else Path(cache_dir)
 
 
 def _score_path(path: str) -> EpisodeScores:
@@ -187,14 +196,9 @@ def _score_path(path: str) -> EpisodeScores:
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
-    log = read_for_runtime(p, _WORKER["recipe"], _WORKER["rate_hz"])
+    log = read_for_runtime(p, _WORKER["recipe"], _WORKER["rate_hz"], _WORKER["cache_dir"])
     scored = score_episode(runtime, log, p.stem)
-    streams = {"force_rate": force_rate_stream(log)}
-    res = residual_stream(log)
-    if res is not None:
-        streams["residual"] = res
-    ticks, feats = window_features(log, runtime.bundle.rate_hz, runtime.L)
-    return EpisodeScores(
+    base = EpisodeScores(
         path=path,
         name=p.stem,
         sha256=sha256_file(p),
@@ -202,10 +206,15 @@ def _score_path(path: str) -> EpisodeScores:
         duration_s=scored.duration_s,
         events=list(scored.events),
         bundle=scored,
-        streams=streams,
-        if_ticks=ticks,
-        if_features=feats,
     )
+    if not _WORKER["baselines"]:
+        return base
+    base.streams = {"force_rate": force_rate_stream(log)}
+    res = residual_stream(log)
+    if res is not None:
+        base.streams["residual"] = res
+    base.if_ticks, base.if_features = window_features(log, runtime.bundle.rate_hz, runtime.L)
+    return base
 
 
 def score_files(
@@ -215,9 +224,15 @@ def score_files(
     rate_hz: float | None,
     jobs: int = 1,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
+    cache_dir: Path | None = None,
+    baselines: bool = True,
 ) -> list[EpisodeScores]:
-    """Score every file with the bundle and the baselines, in `jobs` processes; input order."""
-    args = (str(bundle_dir), str(recipe), rate_hz)
+    """Score every file with the bundle (and the baselines), in `jobs` processes; input order.
+
+    baselines=False: scores only, with the bundle uncalibrated (what calibration needs).
+    """
+    cache = None if cache_dir is None else str(cache_dir)
+    args = (str(bundle_dir), str(recipe), rate_hz, cache, baselines)
     names = [str(p) for p in paths]
     out: list[EpisodeScores] = []
     if jobs <= 1 or len(names) <= 1:
@@ -337,6 +352,7 @@ def evaluate_bundle(
     jobs: int = 1,
     grace_s: float = GRACE_S,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
+    cache_dir: Path | None = None,
 ) -> dict[str, Any]:
     """The evaluate JSON: {bundle, detectors: {NAME: REPORT}, thresholds, episodes, ...}."""
     calibration = load_calibration(bundle_dir)
@@ -348,7 +364,7 @@ def evaluate_bundle(
             "missing; pass --calibration-episodes)"
         )
     everything = list(dict.fromkeys([*paths, *cal_paths]))
-    scores = score_files(bundle_dir, everything, recipe, rate_hz, jobs, on_done)
+    scores = score_files(bundle_dir, everything, recipe, rate_hz, jobs, on_done, cache_dir)
     by_path = {Path(s.path): s for s in scores}
     evaluated = [by_path[p] for p in paths]
     cal_normal = [by_path[p] for p in cal_paths if not by_path[p].events]

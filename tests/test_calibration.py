@@ -193,4 +193,4 @@ def test_cli_calibrate_without_normal_episodes_fails_in_one_line(
         build_app(), ["calibrate", str(bundle), "--normal", str(empty), "--events", str(empty)]
     )
     assert res.exit_code == 1
-    assert "no episode files (*.mcap, *.parquet) found" in res.output
+    assert "no episode files (*.mcap, *.parquet, *.bag, *.db3, *.csv) found" in res.output

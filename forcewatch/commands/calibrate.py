@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -37,29 +38,52 @@ def calibrate(
         Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
     ] = REPO / "datasets" / "sim.yaml",
     rate_hz: Annotated[
-        float, typer.Option(help="Rate at which episodes are fed to the runtime [Hz].")
+        float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
     ] = 1000.0,
+    cache: Annotated[
+        Path | None,
+        typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
+    ] = None,
     reports: Annotated[Path, typer.Option(help="Folder for the calibration plots.")] = Path(
         "build/reports/calibration"
     ),
+    jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
         from export.calibrate import CalibrationSettings
         from export.calibration_run import calibrate_bundle
+        from export.evaluate import EpisodeScores
 
         settings = CalibrationSettings(
             target_far_per_hour=target_far, margin=margin, reference_quantile=reference_quantile
         )
-        cal, plots = calibrate_bundle(
-            bundle,
-            normal,
-            events,
-            recipe=recipe,
-            settings=settings,
-            reports_dir=reports,
-            rate_hz=rate_hz,
+        bar = Progress(
+            TextColumn("calibrate"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.description}"),
         )
+        task = bar.add_task("", total=None)
+
+        def done(ep: EpisodeScores, n_done: int, total: int) -> None:
+            bar.update(task, completed=n_done, total=total, description=ep.name)
+
+        with bar:
+            cal, plots = calibrate_bundle(
+                bundle,
+                normal,
+                events,
+                recipe=recipe,
+                settings=settings,
+                reports_dir=reports,
+                rate_hz=rate_hz,
+                cache_dir=cache,
+                jobs=jobs or os.cpu_count() or 1,
+                on_done=done,
+            )
         fig, meth = cal.figures, cal.method
         lat = fig["detection_latency_ms"]
         typer.echo(

@@ -35,6 +35,10 @@ def evaluate(
     rate_hz: Annotated[
         float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
     ] = 1000.0,
+    cache: Annotated[
+        Path | None,
+        typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
+    ] = None,
     jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
 ) -> None:
     """Score episodes with the deployed runtime and baselines; print tables per event kind."""
@@ -77,6 +81,7 @@ def evaluate(
                 rate_hz=rate_hz,
                 jobs=workers,
                 on_done=done,
+                cache_dir=cache,
             )
         for line in format_tables(result):
             typer.echo(line)
