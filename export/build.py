@@ -83,6 +83,7 @@ def bundle_manifest(
     facts: dict[str, Any],
     parity: dict[str, Any],
     files: dict[str, str],
+    score_steps: int | None = None,
 ) -> dict[str, Any]:
     """The bundle.json object (DESIGN.md contract 5); `inputs.command` only with a command."""
     L, C, D, M = spec.L, len(spec.input_names), len(spec.target_names), len(spec.members)
@@ -120,6 +121,8 @@ def bundle_manifest(
                 "unit": "nat",
                 "description": "log p(force window | velocity window), raw units, "
                 "sum rule over members",
+                "steps": spec.L if score_steps is None else score_steps,
+                "rule": "sum over the newest `steps` steps of the window of log p(force_t)",
             },
             "member_scores": {
                 "shape": ["B", M],
@@ -146,19 +149,26 @@ def bundle_manifest(
 
 
 def export_bundle(
-    mixture_path: Path | str, out_dir: Path | str, *, data_dir: Path | str | None = None
+    mixture_path: Path | str,
+    out_dir: Path | str,
+    *,
+    data_dir: Path | str | None = None,
+    score_steps: int | None = None,
 ) -> dict[str, Any]:
     """Export mixture.json to a bundle folder at `out_dir`; return bundle.json's content.
 
     Parity runs on the validation windows of `data_dir` (default: the first member's training
     dataset when it is on disk); without a dataset it runs on windows drawn from the first
     member's normalisation statistics and says so in bundle.json. Members conditioned on
-    command channels give the graph a third input, `command` [B, L, C].
+    command channels give the graph a third input, `command` [B, L, C]. score_steps: the
+    graph's score sums the log-density of the newest score_steps steps only (None: all L).
     """
     mix_path = Path(mixture_path)
     out = Path(out_dir)
-    scorer, spec, mixture = load_scorer(mix_path)
+    scorer, spec, mixture = load_scorer(mix_path, score_steps)
     L, C, D = spec.L, len(spec.input_names), len(spec.target_names)
+    if score_steps is not None and not 1 <= score_steps <= L:
+        raise ExportError(f"{mix_path}: score_steps {score_steps} is not in 1..L = 1..{L}")
     K = len(spec.command_names)
     ds_path = _dataset_of(spec, Path(data_dir) if data_dir is not None else None)
     val_c: NDArray[np.float32] | None
@@ -229,7 +239,7 @@ def export_bundle(
         files = {
             name: sha256_file(tmp / name) for name in (ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE)
         }
-        manifest = bundle_manifest(spec, mix_path, facts, parity, files)
+        manifest = bundle_manifest(spec, mix_path, facts, parity, files, score_steps)
         atomic_write_json(tmp / BUNDLE_FILE, manifest)
         replace_dir(tmp, out)
     except BaseException:

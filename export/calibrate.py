@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from export.bundle import CALIBRATION_FILE, load_bundle, register_file
 from export.errors import CalibrationError
+from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration, IntegrationRule, integrate
 from pipeline.episode import EpisodeLog
@@ -47,6 +48,10 @@ class CalibrationSettings:
     cap_factor: float = 2.0
     grace_s: float = 0.5
     stale_periods: int = 5
+    reflex: bool = False  # calibrate a force-rate reflex OR'ed with the score (export.reflex)
+    reflex_lag_s: float = 0.01
+    reflex_persist_s: float = 0.01
+    feed_rate_hz: float = 1000.0
 
 
 @dataclass
@@ -291,11 +296,16 @@ def calibrate_scored(
     events: Sequence[ScoredEpisode],
     settings: CalibrationSettings,
     provenance: dict[str, Any] | None = None,
+    reflex_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
     provenance: extra `method` entries, e.g. the calibration files (`normal_files`) that
-    `forcewatch evaluate` sets its baselines' thresholds on.
+    `forcewatch evaluate` sets its baselines' thresholds on. reflex_normal: with
+    settings.reflex, the force-rate statistic (K_i,) [N/s] of every normal episode (as
+    `export.baselines.force_rate_stream` gives it); the reflex threshold is their conformal
+    quantile at the same per-episode alpha, times 1 + margin. `figures` are the learned
+    score's alone; `forcewatch evaluate` judges the deployed OR.
     """
     if not events:
         raise CalibrationError("no event episodes to measure detection on")
@@ -304,6 +314,18 @@ def calibrate_scored(
     chosen = choose_calibration(normal, rate_hz, settings)
     alpha, beta, k_max = gain_law_of(list(events) + list(normal))
     figures = evaluate(chosen, normal, events, settings.grace_s)
+    reflex = None
+    if settings.reflex:
+        if not reflex_normal:
+            raise CalibrationError("the reflex needs the normal episodes' force-rate statistic")
+        maxima = np.array([float(np.max(r, initial=0.0)) for r in reflex_normal])
+        q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
+        reflex = ReflexRule(
+            threshold=max(q * (1.0 + settings.margin), 1e-9),
+            lag_s=settings.reflex_lag_s,
+            persist_s=settings.reflex_persist_s,
+            feed_rate_hz=settings.feed_rate_hz,
+        )
     cal = Calibration(
         rule=chosen.rule,
         threshold=chosen.threshold,
@@ -318,6 +340,7 @@ def calibrate_scored(
             **(provenance or {}),
         },
         figures=figures,
+        reflex=reflex,
     )
     cal.save(bundle_dir / CALIBRATION_FILE)
     register_file(bundle_dir, CALIBRATION_FILE)

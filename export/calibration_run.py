@@ -195,12 +195,13 @@ def calibrate_bundle(
     from export.evaluate import score_files
 
     unique = list(dict.fromkeys([*normal_paths, *event_paths]))
-    scored: dict[Path, ScoredEpisode] = {
-        Path(r.path): r.bundle
+    results = {
+        Path(r.path): r
         for r in score_files(
             root, unique, Path(recipe), rate_hz, jobs, on_done, cache_dir, baselines=False
         )
     }
+    scored: dict[Path, ScoredEpisode] = {p: r.bundle for p, r in results.items()}
     normal_set = [scored[p] for p in normal_paths if not scored[p].events]
     event_set = [scored[p] for p in event_paths if scored[p].events]
     if not normal_set:
@@ -212,7 +213,12 @@ def calibrate_bundle(
         "event_files": [str(p) for p in event_paths if scored[p].events],
         "recipe": str(recipe),
     }
-    cal = calibrate_scored(root, info.rate_hz, normal_set, event_set, settings, provenance)
+    reflex_normal = [
+        results[p].streams["force_rate"].s for p in normal_paths if not scored[p].events
+    ]
+    cal = calibrate_scored(
+        root, info.rate_hz, normal_set, event_set, settings, provenance, reflex_normal
+    )
     plots: list[Path] = []
     if reports_dir is not None:
         # One normal episode, then one episode per event kind, then more events.

@@ -45,6 +45,7 @@ from forcewatch.files import sha256_file
 GRACE_S = 0.5
 FAST_MS = 70.0
 BUNDLE = "bundle"
+BUNDLE_LEARNED = "bundle_learned_only"
 BASELINES = ("force_rate", "residual", "residual_or_rate", "isolation_forest")
 FloatArray = NDArray[np.float64]
 EventSpan = tuple[str, float, float]
@@ -186,6 +187,7 @@ def _init_worker(
         cal = Calibration.uncalibrated(load_bundle(bundle_dir).rate_hz)
     _WORKER["runtime"] = DetectorRuntime(bundle_dir, calibration=cal)
     _WORKER["baselines"] = baselines
+    _WORKER["reflex"] = cal.reflex
     _WORKER["recipe"] = recipe
     _WORKER["rate_hz"] = rate_hz
     _WORKER["cache_dir"] = None if cache_dir is None else Path(cache_dir)
@@ -207,9 +209,14 @@ def _score_path(path: str) -> EpisodeScores:
         events=list(scored.events),
         bundle=scored,
     )
+    reflex = _WORKER["reflex"]
+    base.streams = {
+        "force_rate": force_rate_stream(log)
+        if reflex is None
+        else force_rate_stream(log, reflex.lag_s, reflex.persist_s)
+    }
     if not _WORKER["baselines"]:
         return base
-    base.streams = {"force_rate": force_rate_stream(log)}
     res = residual_stream(log)
     if res is not None:
         base.streams["residual"] = res
@@ -260,6 +267,23 @@ def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> 
     return FlaggedEpisode(ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag)
 
 
+def deployed_flag(
+    ep: EpisodeScores, calibration: Calibration
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it.
+
+    Without a reflex: the learned flag at the model ticks. With one: on the feed's sample
+    times, the learned flag (held from each tick to the next) OR the force-rate reflex.
+    """
+    _, learned = flags_of(ep.bundle, calibration.rule, calibration.threshold)
+    if calibration.reflex is None:
+        return ep.bundle.tick_s, learned
+    fr = ep.streams["force_rate"]
+    idx = np.searchsorted(ep.bundle.tick_s, fr.tick_s + 1e-9, side="right") - 1
+    held = np.where(idx >= 0, learned[np.clip(idx, 0, None)], False) if learned.size else idx < -1
+    return fr.tick_s, held | (fr.s >= calibration.reflex.threshold)
+
+
 def judge(
     calibration: Calibration,
     evaluated: Sequence[EpisodeScores],
@@ -276,11 +300,14 @@ def judge(
     alpha = float(method.get("alpha_episode_target", 0.01))
     margin = float(method.get("margin", 0.25))
     reports: dict[str, dict[str, Any]] = {}
-    flagged = []
+    flagged, learned = [], []
     for ep in evaluated:
         _, flag = flags_of(ep.bundle, calibration.rule, calibration.threshold)
-        flagged.append(_flagged(ep, ep.bundle.tick_s, flag))
+        learned.append(_flagged(ep, ep.bundle.tick_s, flag))
+        flagged.append(_flagged(ep, *deployed_flag(ep, calibration)))
     reports[BUNDLE] = detector_report(flagged, grace_s)
+    if calibration.reflex is not None:
+        reports[BUNDLE_LEARNED] = detector_report(learned, grace_s)
     thresholds: dict[str, Threshold] = {}
     streams: dict[str, list[Stream]] = {}
     for name in ("force_rate", "residual"):
@@ -391,49 +418,55 @@ def evaluate_bundle(
     }
 
 
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
 def format_tables(result: dict[str, Any]) -> list[str]:
     """Plain-text tables: summary per detector, events per kind, false alarms per scenario."""
     dets: dict[str, dict[str, Any]] = result["detectors"]
+    w = max(len(n) for n in dets) + 2
     lines = [
-        "detector            detected  median ms  within 70 ms  normal alarms  /h (up95)   outside"
+        f"{'detector':<{w}}detected  median ms  <=70 ms   false alarms (normal)"
+        "       per h (95% up)  outside events"
     ]
     for name, rep in dets.items():
         s, n = rep["summary"], rep["normal"]
-        med = "-" if s["median_latency_ms"] is None else f"{s['median_latency_ms']:.0f}"
         per_h = "-" if n["per_hour"] is None else f"{n['per_hour']:.1f}"
         up = "-" if n["per_hour_upper95"] is None else f"{n['per_hour_upper95']:.1f}"
         lines.append(
-            f"{name:<19} {s['detected']:>3}/{s['n']:<5} {med:>9}  {s['within_70ms']:>5}/{s['n']:<6}"
-            f" {n['false_alarms']:>6} in {n['minutes']:.0f} min  {per_h:>5} ({up})"
-            f" {rep['outside_event_alarms']:>5}"
+            f"{name:<{w}}{s['detected']:>3}/{s['n']:<5}{_ms(s['median_latency_ms']):>9}  "
+            f"{s['within_70ms']:>3}/{s['n']:<5} {n['false_alarms']:>4} in {n['minutes']:5.1f} min"
+            f" ({n['episodes']} ep.)   {per_h:>5} ({up:>4})  {rep['outside_event_alarms']:>5}"
         )
     kinds = sorted({k for rep in dets.values() for k in rep["per_kind"]})
     if kinds:
-        lines.append("")
-        lines.append("event kind      " + "".join(f"{n:>20}" for n in dets))
-        for kind in kinds:
+        lines += ["", "per event kind: detected/n, median latency [ms], within 70 ms"]
+        lines.append(f"{'detector':<{w}}" + "".join(f"{k:>22}" for k in kinds))
+        for name, rep in dets.items():
             cells = []
-            for rep in dets.values():
+            for kind in kinds:
                 k = rep["per_kind"].get(kind)
-                if k is None:
-                    cells.append(f"{'-':>20}")
-                    continue
-                med = "-" if k["median_latency_ms"] is None else f"{k['median_latency_ms']:.0f} ms"
-                cells.append(f"{k['detected']}/{k['n']} {med:>7} f{k['within_70ms']:<3}".rjust(20))
-            lines.append(f"{kind:<16}" + "".join(cells))
+                text = "-"
+                if k is not None:
+                    med = _ms(k["median_latency_ms"])
+                    text = f"{k['detected']}/{k['n']} {med:>5} {k['within_70ms']:>3}"
+                cells.append(f"{text:>22}")
+            lines.append(f"{name:<{w}}" + "".join(cells))
     scen = sorted({s for rep in dets.values() for s in rep["per_scenario"]})
     if scen:
-        lines.append("")
-        lines.append("normal scenario (min)" + "".join(f"{n:>18}" for n in dets))
-        for sc in scen:
-            first = next(
-                rep["per_scenario"][sc] for rep in dets.values() if sc in rep["per_scenario"]
-            )
+        lines += ["", "false alarms per normal scenario"]
+        lines.append(f"{'detector':<{w}}" + "".join(f"{sc:>16}" for sc in scen))
+        first = next(iter(dets.values()))["per_scenario"]
+        lines.append(
+            f"{'(minutes)':<{w}}"
+            + "".join(f"{first.get(sc, {}).get('minutes', 0.0):>16.1f}" for sc in scen)
+        )
+        for name, rep in dets.items():
             cells = [
-                f"{rep['per_scenario'].get(sc, {}).get('false_alarms', '-'):>18}"
-                for rep in dets.values()
+                f"{rep['per_scenario'].get(sc, {}).get('false_alarms', '-'):>16}" for sc in scen
             ]
-            lines.append(f"{sc:<15} {first['minutes']:>5.1f}" + "".join(cells))
+            lines.append(f"{name:<{w}}" + "".join(cells))
     return lines
 
 

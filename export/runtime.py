@@ -8,6 +8,8 @@ the grid k * P (a simple anti-alias filter before decimation, aligned with the p
 zero-phase resampling); when a period is complete (the first sample of the next one arrives) its
 average enters the last-L history, the window is scored once and the abnormal score advances by
 the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
+With a `reflex` in calibration.json, a model-free force-rate reflex (`export.reflex`) runs on
+every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired).
 A bundle whose graph has a `command` input (bundle.json `inputs.command`) needs the controller's
 command (C,) with every sample, averaged like velocity and force; without it the sample faults.
 """
@@ -24,6 +26,7 @@ from numpy.typing import NDArray
 
 from export.bundle import BundleInfo, load_bundle
 from export.errors import BundleError
+from export.reflex import ForceRateReflex
 from export.threshold import AbnormalIntegrator, Calibration
 from sim_collect.detection import Detection
 
@@ -115,6 +118,7 @@ class DetectorRuntime:
             )
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
+        self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
         self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
         self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
         self._cmd = np.zeros((1, self.L, self.n_commands), dtype=np.float32)
@@ -134,6 +138,9 @@ class DetectorRuntime:
     def reset(self) -> None:
         """Forget the history and set A to 0 (start of an episode)."""
         self._integrator.reset()
+        if self.reflex is not None:
+            self.reflex.reset()
+        self.reflex_on = False
         self._bin: int | None = None
         self._v_sum = np.zeros(self.n_inputs, dtype=np.float64)
         self._f_sum = np.zeros(self.n_targets, dtype=np.float64)
@@ -197,6 +204,8 @@ class DetectorRuntime:
                 self._f_sum[:] = 0.0
                 self._c_sum[:] = 0.0
                 self._refill_abnormal = True
+                if self.reflex is not None:
+                    self.reflex.reset()
                 self.faults += 1
                 self.last_fault = f"no sample for {(t - self._last_t_ns) / 1e6:.1f} ms"
         self._last_t_ns = t
@@ -219,8 +228,12 @@ class DetectorRuntime:
         if self.n_commands:
             self._c_sum += c
         self._count += 1
+        if self.reflex is not None:
+            self.reflex_on = self.reflex.update(f)
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)
+        if self.reflex_on and not self._last.abnormal:
+            return Detection(self._last.score, self._last.abnormal_score, True)
         return self._last
 
     def _push(

@@ -130,7 +130,9 @@ def spec_of(mixture: Mixture) -> ScorerSpec:
     )
 
 
-def load_scorer(mixture_path: Path | str) -> tuple[MixtureScorer, ScorerSpec, Mixture]:
+def load_scorer(
+    mixture_path: Path | str, score_steps: int | None = None
+) -> tuple[MixtureScorer, ScorerSpec, Mixture]:
     """(scorer in eval mode, its spec, the mixture) from mixture.json (member hashes checked)."""
     mixture = load_mixture(mixture_path)
-    return mixture.scorer().eval(), spec_of(mixture), mixture
+    return mixture.scorer(score_steps).eval(), spec_of(mixture), mixture

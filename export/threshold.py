@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from export.bundle import atomic_write_json, read_json
 from export.errors import CalibrationError
+from export.reflex import ReflexRule
 
 CALIBRATION_FORMAT_VERSION = 1
 RULE_TEXT = (
@@ -88,7 +89,10 @@ def integrate(scores: NDArray[np.float64], rule: IntegrationRule) -> NDArray[np.
 
 @dataclass(frozen=True)
 class Calibration:
-    """calibration.json: the rule, the threshold, controller laws (alpha, beta, k_max), figures."""
+    """calibration.json: the rule, the threshold, controller laws (alpha, beta, k_max), figures.
+
+    reflex: an optional force-rate reflex OR'ed with the learned flag (`export.reflex`).
+    """
 
     rule: IntegrationRule
     threshold: float
@@ -98,6 +102,7 @@ class Calibration:
     k_max: float | None = None
     method: dict[str, Any] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)
+    reflex: ReflexRule | None = None
 
     @staticmethod
     def uncalibrated(rate_hz: float, stale_periods: int = 5) -> Calibration:
@@ -119,6 +124,7 @@ class Calibration:
             "k_max": self.k_max,
             "method": self.method,
             "figures": self.figures,
+            "reflex": None if self.reflex is None else self.reflex.to_json(),
         }
 
     @staticmethod
@@ -140,6 +146,9 @@ class Calibration:
                 k_max=_opt_float(data.get("k_max")),
                 method=dict(data.get("method", {})),
                 figures=dict(data.get("figures", {})),
+                reflex=None
+                if data.get("reflex") is None
+                else ReflexRule.from_json(data["reflex"], source),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(

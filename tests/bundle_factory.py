@@ -182,11 +182,13 @@ def calibrate_by_hand(
     threshold: float,
     cap_factor: float = 2.0,
     stale_periods: int = 5,
+    reflex_threshold: float | None = None,
 ) -> None:
-    """Write a hand-set calibration.json into a bundle and register its sha256."""
+    """Write a hand-set calibration.json (optionally with a force-rate reflex [N/s])."""
     import json
 
     from export.bundle import CALIBRATION_FILE, register_file
+    from export.reflex import ReflexRule
     from export.threshold import Calibration, IntegrationRule
 
     rate = float(json.loads((bundle / "bundle.json").read_text())["rate_hz"])
@@ -198,6 +200,7 @@ def calibrate_by_hand(
         beta=0.4,
         k_max=1.0,
         method={"name": "hand-set for a test"},
+        reflex=None if reflex_threshold is None else ReflexRule(reflex_threshold),
     )
     cal.save(bundle / CALIBRATION_FILE)
     register_file(bundle, CALIBRATION_FILE)

@@ -256,3 +256,57 @@ def test_cli_evaluate_uncalibrated_bundle_fails_in_one_line(tmp_path: Path) -> N
     res = CliRunner().invoke(build_app(), ["evaluate", str(bundle), str(tmp_path / "e.parquet")])
     assert res.exit_code == 1
     assert res.output.strip().count("\n") == 0 and "not calibrated" in res.output
+
+
+def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
+    calibrated: tuple[Path, Path], tmp_path: Path
+) -> None:
+    src, root = calibrated
+    bundle = tmp_path / "b"
+    bundle.mkdir()
+    for f in src.iterdir():
+        (bundle / f.name).write_bytes(f.read_bytes())
+    recipe = str(REPO / "datasets" / "sim.yaml")
+    cal = root / "calibration"
+    res = CliRunner().invoke(
+        build_app(),
+        [
+            "calibrate",
+            str(bundle),
+            "--normal",
+            str(cal),
+            "--events",
+            str(cal),
+            "--reflex",
+            "--recipe",
+            recipe,
+            "--reports",
+            str(tmp_path / "r"),
+            "--jobs",
+            "1",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    reflex = json.loads((bundle / "calibration.json").read_text())["reflex"]
+    assert reflex["kind"] == "force_rate" and reflex["threshold"] > 0
+    held = tmp_path / "held"
+    held.mkdir()
+    ep = _with_target(make_episode(300, 6.0, anomalies=[Anomaly("spike", 3.0)]))
+    write_canonical(held / "spike.parquet", ep)
+    ep = _with_target(make_episode(301, 6.0))
+    ep.metadata.update(rate_hz=1000.0, scenario="flat")
+    write_canonical(held / "flat.parquet", ep)
+    out = tmp_path / "r.json"
+    res = CliRunner().invoke(
+        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
+    )
+    assert res.exit_code == 0, res.output
+    dets = json.loads(out.read_text())["detectors"]
+    assert "bundle_learned_only" in dets and "bundle_learned_only" in res.output
+    (deployed,) = dets["bundle"]["events"]
+    (learned,) = dets["bundle_learned_only"]["events"]
+    # The 30 N, 20 ms spike: the reflex fires within its 10 ms lag + 10 ms persistence, never
+    # later than the learned score alone.
+    assert deployed["detected"] and deployed["latency_ms"] <= 21.0
+    assert learned["latency_ms"] is None or deployed["latency_ms"] <= learned["latency_ms"]
+    assert dets["bundle"]["normal"]["false_alarms"] == 0

@@ -147,9 +147,10 @@ class Mixture:
             for m, c in zip(self.models, self.cards, strict=True)
         ]
 
-    def scorer(self) -> MixtureScorer:
-        """The whole mixture as one module (raw units in, score/member_scores/mean/std out)."""
-        return MixtureScorer(self.member_scorers(), self.weights).eval()
+    def scorer(self, score_steps: int | None = None) -> MixtureScorer:
+        """The whole mixture as one module (raw units in, score/member_scores/mean/std out);
+        score_steps: score the newest steps of the window only (None: all L)."""
+        return MixtureScorer(self.member_scorers(), self.weights, score_steps).eval()
 
 
 def read_entries(path: Path) -> tuple[Weighting, list[MemberEntry]]:

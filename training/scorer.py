@@ -125,12 +125,24 @@ class MixtureScorer(nn.Module):
 
     forward(velocity (B, L, 6), force (B, L, D), command (B, L, C) or None) in raw units returns
     score (B,) = logsumexp_m(log w_m + member_scores), member_scores (B, M) = sum_t log
-    p_m(force_t), and the predicted mean and std (B, L, D) of the weight-averaged per-step
-    mixture. command is required when the members have command channels (`command_names`).
+    p_m(force_t) over the newest `score_steps` steps t of the window (None: all L), and the
+    predicted mean and std (B, L, D) of the weight-averaged per-step mixture. command is
+    required when the members have command channels (`command_names`).
+
+    Scoring only the newest steps: a new disturbance enters the window at its last step, so a
+    score over few steps sees it with the noise of few steps instead of L.
     """
 
-    def __init__(self, members: Sequence[MemberScorer], weights: Sequence[float]) -> None:
+    def __init__(
+        self,
+        members: Sequence[MemberScorer],
+        weights: Sequence[float],
+        score_steps: int | None = None,
+    ) -> None:
         super().__init__()
+        if score_steps is not None and score_steps < 1:
+            raise ValueError(f"score_steps must be >= 1, got {score_steps}")
+        self.score_steps = score_steps
         self.command_names: tuple[str, ...] = check_same_commands(members)
         self.members = nn.ModuleList(members)
         self._typed_members = tuple(members)
@@ -160,7 +172,11 @@ class MixtureScorer(nn.Module):
         second = torch.zeros_like(force)
         for i, member in enumerate(self.member_list()):
             log_p, m, s = member.outputs(velocity, force, command)
-            scores.append(log_p.sum(dim=1))
+            scores.append(
+                log_p.sum(dim=1)
+                if self.score_steps is None
+                else log_p[:, -self.score_steps :].sum(dim=1)
+            )
             mean = mean + w[i] * m
             second = second + w[i] * (s * s + m * m)
         member_scores = torch.stack(scores, dim=-1)

@@ -48,6 +48,13 @@ def calibrate(
         "build/reports/calibration"
     ),
     jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
+    reflex: Annotated[
+        bool,
+        typer.Option(
+            help="Also calibrate a model-free force-rate reflex that the runtime ORs with the "
+            "learned score (same false-alarm target)."
+        ),
+    ] = False,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
@@ -58,7 +65,11 @@ def calibrate(
         from export.evaluate import EpisodeScores
 
         settings = CalibrationSettings(
-            target_far_per_hour=target_far, margin=margin, reference_quantile=reference_quantile
+            target_far_per_hour=target_far,
+            margin=margin,
+            reference_quantile=reference_quantile,
+            reflex=reflex,
+            feed_rate_hz=rate_hz,
         )
         bar = Progress(
             TextColumn("calibrate"),
@@ -108,6 +119,11 @@ def calibrate(
         for ev in fig["events"]:
             got = "missed" if ev["latency_ms"] is None else f"{ev['latency_ms']:.0f} ms"
             typer.echo(f"  {ev['episode']}: {ev['kind']} at {ev['onset_s']:.2f} s -> {got}")
+        if cal.reflex is not None:
+            typer.echo(
+                f"reflex: force rate >= {cal.reflex.threshold:.0f} N/s for "
+                f"{cal.reflex.persist_s * 1000:.0f} ms (OR'ed; figures above are the score's)"
+            )
         typer.echo(f"wrote {Path(bundle) / 'calibration.json'}")
         for p in plots:
             typer.echo(f"plot {p}")

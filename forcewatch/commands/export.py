@@ -17,6 +17,12 @@ def export(
         Path | None,
         typer.Option(help="Window dataset for the parity check (default: the first member's)."),
     ] = None,
+    score_steps: Annotated[
+        int | None,
+        typer.Option(
+            help="Score the newest K steps of each window instead of all L (faster onsets)."
+        ),
+    ] = None,
 ) -> None:
     """Export the mixture as one ONNX graph plus TorchScript, check parity, write bundle.json."""
     with user_errors():
@@ -25,7 +31,7 @@ def export(
         from export.build import export_bundle
 
         torch.set_num_threads(1)
-        manifest = export_bundle(mixture, out, data_dir=data)
+        manifest = export_bundle(mixture, out, data_dir=data, score_steps=score_steps)
         facts = manifest["export"]
         parity = manifest["parity"]
         typer.echo(

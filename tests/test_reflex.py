@@ -1,0 +1,74 @@
+"""Force-rate reflex: streaming equals the batch statistic, the runtime ORs it, JSON round trip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from export.baselines import force_rate_stream
+from export.errors import CalibrationError
+from export.reflex import ForceRateReflex, ReflexRule
+from export.runtime import DetectorRuntime
+from export.threshold import Calibration
+from pipeline.episode import EpisodeLog
+from tests.bundle_factory import calibrate_by_hand, make_toy_bundle
+
+
+def _force_log(seed: int, n: int = 2000) -> EpisodeLog:
+    """1 kHz noisy force with a 6 N step at 0.8 s and a 3 N ramp over 0.1 s at 1.5 s."""
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    f = rng.normal(0.0, 0.05, (n, 3))
+    f[:, 2] += 10.0
+    f[800:, 2] += 6.0
+    f[1500:1600, 0] += np.linspace(0.0, 3.0, 100)
+    f[1600:, 0] += 3.0
+    return EpisodeLog(t_ns, {"force.x": f[:, 0], "force.y": f[:, 1], "force.z": f[:, 2]})
+
+
+@pytest.mark.parametrize("threshold", [25.0, 300.0, 500.0])
+def test_streaming_reflex_matches_the_batch_statistic(threshold: float) -> None:
+    log = _force_log(3)
+    batch = force_rate_stream(log).s >= threshold
+    reflex = ForceRateReflex(ReflexRule(threshold))
+    force = log.stack(["force.x", "force.y", "force.z"])
+    stream = np.array([reflex.update(force[i]) for i in range(len(log))])
+    assert np.array_equal(stream, batch)
+    if threshold == 500.0:  # only the step: 600 N/s for 10 samples, held 10 ms -> 1 sample
+        assert np.flatnonzero(stream).tolist() == [809]
+
+
+def test_reflex_rule_json_round_trip_and_errors() -> None:
+    rule = ReflexRule(420.0, lag_s=0.02, persist_s=0.005, feed_rate_hz=500.0)
+    assert ReflexRule.from_json(rule.to_json(), "x") == rule
+    assert (rule.lag, rule.persist) == (10, 2)
+    with pytest.raises(CalibrationError, match=r"c\.json: reflex must be an object"):
+        ReflexRule.from_json({"kind": "magnitude"}, "c.json")
+    with pytest.raises(CalibrationError, match=r"c\.json: reflex: bad or missing 'lag_s'"):
+        ReflexRule.from_json({"kind": "force_rate", "threshold": 1.0}, "c.json")
+
+
+def test_runtime_ors_the_reflex_with_the_learned_flag(tmp_path: Path) -> None:
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    # A reference far below every score: the learned flag never rises, only the reflex can.
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, reflex_threshold=300.0)
+    cal = Calibration.load(bundle / "calibration.json")
+    assert cal.reflex is not None and cal.reflex.threshold == 300.0
+    rt = DetectorRuntime(bundle)
+    log = _force_log(4)
+    force = log.stack(["force.x", "force.y", "force.z"])
+    flags = []
+    for i in range(len(log)):
+        det = rt.update(int(log.t_ns[i]), np.zeros(6), force[i])
+        flags.append(det.abnormal)
+    on = np.flatnonzero(flags)
+    assert on.size > 0 and 808 <= on[0] <= 810  # the step, 10 ms after it began
+    assert not any(flags[:800]) and not any(flags[830:1500])
+    # Without the reflex the same bundle and samples raise nothing.
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0)
+    rt = DetectorRuntime(bundle)
+    assert not any(
+        rt.update(int(log.t_ns[i]), np.zeros(6), force[i]).abnormal for i in range(len(log))
+    )
