@@ -62,8 +62,10 @@ EPISODES_CAL := build/episodes/calibration/manifest.json
 EPISODES_TEST := build/episodes/test/manifest.json
 SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py))
 COLLECT_DURATION ?= 12
-# 48 train episodes of 12 s = 9.6 min of 100 Hz data (24 gave a too narrow spread on val).
-TRAIN_EPISODES ?= 48
+# 160 train episodes of 12 s = 32 min of 100 Hz data, 20 of each train scenario: with 48
+# (9.6 min) single moving and step episodes of the calibration suite scored far outside the
+# rest and set the threshold (see the issue-9 note).
+TRAIN_EPISODES ?= 160
 EVAL_EPISODES ?= 24
 # Calibration: 22 cycles of the 11 scenarios = 154 normal episodes (30.8 min, all seven normal
 # scenarios) + 88 event episodes. Test (forcewatch evaluate): 15 of every scenario on other seeds
@@ -109,11 +111,16 @@ FEED_CACHE := build/.cache/feed
 EVALUATE_SIM2 := build/reports/evaluate/sim2.json
 EXPORT_SOURCES := $(wildcard export/*.py)
 
+# The bundle scores the newest SCORE_STEPS steps of each window and calibrates a force-rate
+# reflex beside the learned threshold (ablation in the issue-9 note).
+SCORE_STEPS ?= 1
+CALIBRATE_FLAGS ?= --reflex
+
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
-	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim
+	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)
 
 $(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL)
-	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration --cache $(FEED_CACHE)
+	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration --cache $(FEED_CACHE) $(CALIBRATE_FLAGS)
 
 $(EVALUATE_SIM): $(CALIBRATION_SIM) $(EPISODES_TEST)
 	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
@@ -179,10 +186,10 @@ $(MIXTURE_SIM2): $(MIXTURE_SIM) $(DATASET_STUCK) $(TRAIN_CONFIG)
 	rm -rf build/models/sim2 && mv build/models/.sim2.partial build/models/sim2
 
 $(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
-	$(FW) export $(MIXTURE_SIM2) --out build/bundles/sim2 --data build/datasets/sim
+	$(FW) export $(MIXTURE_SIM2) --out build/bundles/sim2 --data build/datasets/sim --score-steps $(SCORE_STEPS)
 
 $(CALIBRATION_SIM2): $(BUNDLE_SIM2) $(EPISODES_CAL)
-	$(FW) calibrate build/bundles/sim2 --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/adapt/calibration --cache $(FEED_CACHE)
+	$(FW) calibrate build/bundles/sim2 --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/adapt/calibration --cache $(FEED_CACHE) $(CALIBRATE_FLAGS)
 
 $(EVALUATE_SIM2): $(CALIBRATION_SIM2) $(EPISODES_TEST)
 	$(FW) evaluate build/bundles/sim2 build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
