@@ -92,6 +92,24 @@ def test_scale_floor_bounds_component_std() -> None:
     assert torch.isfinite(log_prob(params, torch.randn(2, 20, 3))).all()
 
 
+def test_scale_ceiling_bounds_component_std_from_both_sides() -> None:
+    cfg = ModelConfig(hidden_size=4, num_components=2, scale_floor=0.05, scale_ceiling=0.4)
+    model = ForceMDN(cfg, 6, 3)
+    for bias in (1e4, -1e4):
+        with torch.no_grad():
+            model.head.bias.fill_(bias)
+        params = model(100.0 * torch.randn(2, 20, 6))  # far outside any training input
+        sigma = torch.exp(-params.log_diag_precision)
+        target = 0.4 if bias > 0 else 0.05
+        torch.testing.assert_close(sigma, torch.full_like(sigma, target))
+    # In between, the std moves smoothly with the head output.
+    with torch.no_grad():
+        model.head.bias.zero_()
+        model.head.weight.zero_()
+    sigma = torch.exp(-model(torch.randn(1, 20, 6)).log_diag_precision)
+    torch.testing.assert_close(sigma, torch.full_like(sigma, 0.05 + 0.35 * 0.5))
+
+
 def test_model_traces_for_export_at_other_batch_sizes() -> None:
     """No data-dependent control flow: a trace at batch 2 gives the same values at batch 8."""
     torch.manual_seed(3)

@@ -24,7 +24,12 @@ _MAX_TIME = re.compile(r"^\d{2}:\d{2}:\d{2}:\d{2}$")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Bi-GRU MDN architecture; scale_floor is the least component std (normalised units)."""
+    """Bi-GRU MDN architecture; scale_floor / scale_ceiling bound every component std.
+
+    Both in normalised units. scale_ceiling (None: unbounded) stops the head from explaining a
+    disturbance away: velocities it never saw in training (a pull, a collision moving the arm)
+    otherwise get a wide band, and a force far off the band scores as merely unlikely.
+    """
 
     hidden_size: int = 48
     num_layers: int = 1
@@ -32,6 +37,7 @@ class ModelConfig:
     covariance: Covariance = "diag"
     scale_floor: float = 1e-2
     dropout: float = 0.0
+    scale_ceiling: float | None = None
 
 
 @dataclass(frozen=True)
@@ -160,6 +166,10 @@ def _validate(cfg: TrainConfig, where: str) -> None:
         (m.num_layers >= 1, "model.num_layers must be >= 1"),
         (m.num_components >= 1, "model.num_components must be >= 1"),
         (m.scale_floor > 0, "model.scale_floor must be > 0"),
+        (
+            m.scale_ceiling is None or m.scale_ceiling > m.scale_floor,
+            "model.scale_ceiling must be > model.scale_floor",
+        ),
         (0.0 <= m.dropout < 1.0, "model.dropout must be in [0, 1)"),
         (d.batch_size >= 1, "data.batch_size must be >= 1"),
         (d.num_workers >= 0, "data.num_workers must be >= 0"),

@@ -56,7 +56,11 @@ class ForceMDN(nn.Module):
         logits = out[..., :k]
         means = out[..., k : k + k * d].unflatten(-1, (k, d))
         raw_scale = out[..., k + k * d : k + 2 * k * d].unflatten(-1, (k, d))
-        scale = nn.functional.softplus(raw_scale) + self.config.scale_floor
+        floor, ceiling = self.config.scale_floor, self.config.scale_ceiling
+        if ceiling is None:
+            scale = nn.functional.softplus(raw_scale) + floor
+        else:  # smooth and bounded: floor < s < ceiling
+            scale = floor + (ceiling - floor) * torch.sigmoid(raw_scale)
         log_diag = -torch.log(scale)
         u = (1.0 / scale).unsqueeze(-1) * self.eye  # (B, L, K, D, D) diagonal part
         if self.n_off > 0:
