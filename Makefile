@@ -114,7 +114,8 @@ EXPORT_SOURCES := $(wildcard export/*.py)
 # The bundle scores the newest SCORE_STEPS steps of each window and calibrates a force-rate
 # reflex beside the learned threshold (ablation in the issue-9 note).
 SCORE_STEPS ?= 1
-CALIBRATE_FLAGS ?= --reflex
+# margin 0.6 on the learned threshold: with 0.25, step episodes of other seeds still alarmed.
+CALIBRATE_FLAGS ?= --reflex --margin 0.6
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)

@@ -49,6 +49,7 @@ class CalibrationSettings:
     grace_s: float = 0.5
     stale_periods: int = 5
     reflex: bool = False  # calibrate a force-rate reflex OR'ed with the score (export.reflex)
+    reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
     reflex_lag_s: float = 0.01
     reflex_persist_s: float = 0.01
     feed_rate_hz: float = 1000.0
@@ -215,6 +216,7 @@ def choose_calibration(
             "target_far_per_hour": settings.target_far_per_hour,
             "reference_quantile": settings.reference_quantile,
             "margin": settings.margin,
+            "reflex_margin": settings.reflex_margin if settings.reflex else None,
             "floor_ticks": settings.floor_ticks,
             "floor": floor,
             "cap_factor": settings.cap_factor,
@@ -304,7 +306,7 @@ def calibrate_scored(
     `forcewatch evaluate` sets its baselines' thresholds on. reflex_normal: with
     settings.reflex, the force-rate statistic (K_i,) [N/s] of every normal episode (as
     `export.baselines.force_rate_stream` gives it); the reflex threshold is their conformal
-    quantile at the same per-episode alpha, times 1 + margin. `figures` are the learned
+    quantile at the same per-episode alpha, times 1 + reflex_margin. `figures` are the learned
     score's alone; `forcewatch evaluate` judges the deployed OR.
     """
     if not events:
@@ -321,7 +323,7 @@ def calibrate_scored(
         maxima = np.array([float(np.max(r, initial=0.0)) for r in reflex_normal])
         q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
         reflex = ReflexRule(
-            threshold=max(q * (1.0 + settings.margin), 1e-9),
+            threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
             lag_s=settings.reflex_lag_s,
             persist_s=settings.reflex_persist_s,
             feed_rate_hz=settings.feed_rate_hz,

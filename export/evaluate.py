@@ -293,12 +293,15 @@ def judge(
 ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
     """(reports by detector name, baseline thresholds by name) for the evaluated episodes.
 
-    Baseline thresholds use the calibration's per-episode alpha and margin on the normal
-    calibration episodes' statistics; a baseline the episodes cannot feed is left out.
+    Baseline thresholds use the calibration's per-episode alpha on the normal calibration
+    episodes' statistics, with the smaller of the bundle's margins (learned, reflex), so no
+    baseline is held to a looser margin than a part of the bundle; a baseline the episodes
+    cannot feed is left out.
     """
     method = calibration.method
     alpha = float(method.get("alpha_episode_target", 0.01))
-    margin = float(method.get("margin", 0.25))
+    margins = [method.get("margin"), method.get("reflex_margin")]
+    margin = min([float(m) for m in margins if m is not None] or [0.25])
     reports: dict[str, dict[str, Any]] = {}
     flagged, learned = [], []
     for ep in evaluated:

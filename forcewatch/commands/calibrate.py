@@ -55,6 +55,9 @@ def calibrate(
             "learned score (same false-alarm target)."
         ),
     ] = False,
+    reflex_margin: Annotated[
+        float, typer.Option(help="Relative margin on the reflex's conformal quantile.")
+    ] = 0.25,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
@@ -69,6 +72,7 @@ def calibrate(
             margin=margin,
             reference_quantile=reference_quantile,
             reflex=reflex,
+            reflex_margin=reflex_margin,
             feed_rate_hz=rate_hz,
         )
         bar = Progress(

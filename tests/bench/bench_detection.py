@@ -64,7 +64,11 @@ def main() -> int:
         for bundle in bundles:
             t0 = time.perf_counter()
             result = evaluate_bundle(
-                bundle, files, recipe=REPO / "datasets" / "sim.yaml", jobs=args.jobs
+                bundle,
+                files,
+                recipe=REPO / "datasets" / "sim.yaml",
+                jobs=args.jobs,
+                cache_dir=REPO / "build" / ".cache" / "feed",  # calibration files: decoded once
             )
             print(f"\n== {bundle.relative_to(REPO)} ({time.perf_counter() - t0:.0f} s)")
             for line in format_tables(result):

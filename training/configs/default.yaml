@@ -6,6 +6,7 @@ model:
   num_components: 4
   covariance: diag     # diag | full (upper-triangular precision factor)
   scale_floor: 0.15    # least component std, normalised units; 0.05 was overconfident off-train
+  scale_ceiling: 0.6   # greatest component std (2 N here): unseen velocities cannot widen the band
   dropout: 0.0
 data:
   train_split: train
