@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from typer.testing import CliRunner, Result
 
 from export.baselines import (
     calibrate_threshold,
@@ -142,6 +142,13 @@ def _with_target(ep: EpisodeLog) -> EpisodeLog:
     return ep
 
 
+def _calibrate(bundle: Path, episodes: Path, reports: Path, *extra: str) -> Result:
+    """`forcewatch calibrate` on one folder of normal and event episodes."""
+    args = ["calibrate", str(bundle), "--normal", str(episodes), "--events", str(episodes)]
+    args += ["--recipe", str(REPO / "datasets" / "sim.yaml"), "--reports", str(reports)]
+    return CliRunner().invoke(build_app(), [*args, *extra])
+
+
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("evaluate")
@@ -154,21 +161,7 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         write_canonical(cal / f"flat_{seed}.parquet", ep)
     ep = _with_target(make_episode(90, 6.0, anomalies=[Anomaly("force_step", 3.0)]))
     write_canonical(cal / "step_event.parquet", ep)
-    res = CliRunner().invoke(
-        build_app(),
-        [
-            "calibrate",
-            str(bundle),
-            "--normal",
-            str(cal),
-            "--events",
-            str(cal),
-            "--recipe",
-            str(REPO / "datasets" / "sim.yaml"),
-            "--reports",
-            str(root / "r"),
-        ],
-    )
+    res = _calibrate(bundle, cal, root / "r")
     assert res.exit_code == 0, res.output
     return bundle, root
 
@@ -268,24 +261,7 @@ def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
         (bundle / f.name).write_bytes(f.read_bytes())
     recipe = str(REPO / "datasets" / "sim.yaml")
     cal = root / "calibration"
-    res = CliRunner().invoke(
-        build_app(),
-        [
-            "calibrate",
-            str(bundle),
-            "--normal",
-            str(cal),
-            "--events",
-            str(cal),
-            "--reflex",
-            "--recipe",
-            recipe,
-            "--reports",
-            str(tmp_path / "r"),
-            "--jobs",
-            "1",
-        ],
-    )
+    res = _calibrate(bundle, cal, tmp_path / "r", "--reflex", "--jobs", "1")
     assert res.exit_code == 0, res.output
     reflex = json.loads((bundle / "calibration.json").read_text())["reflex"]
     assert reflex["kind"] == "force_rate" and reflex["threshold"] > 0

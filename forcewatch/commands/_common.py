@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import typer
 
@@ -28,3 +28,19 @@ def run_reporting_errors(fn: Callable[[], T]) -> T:
     with user_errors():
         return fn()
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+@contextmanager
+def episode_progress(label: str) -> Iterator[Callable[[Any, int, int], None]]:
+    """A progress bar over scored episodes; yields `done(episode, n_done, total)` to call."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    with Progress(
+        TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}")
+    ) as bar:
+        task = bar.add_task("", total=None)
+
+        def done(episode: Any, n_done: int, total: int) -> None:
+            bar.update(task, completed=n_done, total=total, description=str(episode.name))
+
+        yield done

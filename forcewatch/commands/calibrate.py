@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import episode_progress, user_errors
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -61,11 +61,8 @@ def calibrate(
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
         from export.calibrate import CalibrationSettings
         from export.calibration_run import calibrate_bundle
-        from export.evaluate import EpisodeScores
 
         settings = CalibrationSettings(
             target_far_per_hour=target_far,
@@ -75,18 +72,7 @@ def calibrate(
             reflex_margin=reflex_margin,
             feed_rate_hz=rate_hz,
         )
-        bar = Progress(
-            TextColumn("calibrate"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.description}"),
-        )
-        task = bar.add_task("", total=None)
-
-        def done(ep: EpisodeScores, n_done: int, total: int) -> None:
-            bar.update(task, completed=n_done, total=total, description=ep.name)
-
-        with bar:
+        with episode_progress("calibrate") as done:
             cal, plots = calibrate_bundle(
                 bundle,
                 normal,

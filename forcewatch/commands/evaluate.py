@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import episode_progress, user_errors
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -43,11 +43,8 @@ def evaluate(
 ) -> None:
     """Score episodes with the deployed runtime and baselines; print tables per event kind."""
     with user_errors():
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
         from export.calibration_run import resolve_episodes
         from export.evaluate import (
-            EpisodeScores,
             evaluate_bundle,
             format_tables,
             load_calibration,
@@ -62,17 +59,7 @@ def evaluate(
             else list(dict.fromkeys(p for s in calibration_episodes for p in resolve_episodes(s)))
         )
         workers = jobs or os.cpu_count() or 1
-        with Progress(
-            TextColumn("evaluate"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.description}"),
-        ) as bar:
-            task = bar.add_task("", total=None)
-
-            def done(ep: EpisodeScores, n_done: int, total: int) -> None:
-                bar.update(task, completed=n_done, total=total, description=ep.name)
-
+        with episode_progress("evaluate") as done:
             result = evaluate_bundle(
                 bundle,
                 files,
