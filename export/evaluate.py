@@ -216,12 +216,26 @@ def _score_path(path: str) -> EpisodeScores:
         else force_rate_stream(log, reflex.lag_s, reflex.persist_s)
     }
     if not _WORKER["baselines"]:
+        arm_streams(base)
         return base
     res = residual_stream(log)
     if res is not None:
         base.streams["residual"] = res
     base.if_ticks, base.if_features = window_features(log, runtime.bundle.rate_hz, runtime.L)
+    arm_streams(base)
     return base
+
+
+def arm_streams(ep: EpisodeScores) -> None:
+    """Zero the baselines' statistics before the bundle's first tick, in place.
+
+    Every detector is judged from the same moment: the learned score exists only once L
+    periods have filled its window, and the runtime arms its reflex then too, so the baselines
+    are not charged with the approach and touch-down of the first L periods either.
+    """
+    first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else np.inf
+    for name, st in ep.streams.items():
+        ep.streams[name] = Stream(st.tick_s, np.where(st.tick_s < first, 0.0, st.s))
 
 
 def score_files(

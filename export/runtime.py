@@ -9,7 +9,8 @@ zero-phase resampling); when a period is complete (the first sample of the next 
 average enters the last-L history, the window is scored once and the abnormal score advances by
 the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
 With a `reflex` in calibration.json, a model-free force-rate reflex (`export.reflex`) runs on
-every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired).
+every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired), from
+the moment the first window is full, like the learned flag.
 A bundle whose graph has a `command` input (bundle.json `inputs.command`) needs the controller's
 command (C,) with every sample, averaged like velocity and force; without it the sample faults.
 """
@@ -229,7 +230,9 @@ class DetectorRuntime:
             self._c_sum += c
         self._count += 1
         if self.reflex is not None:
-            self.reflex_on = self.reflex.update(f)
+            # Armed with the learned part: only once the window is full (the first L periods
+            # hold the approach and touch-down, which neither part is judged on).
+            self.reflex_on = self.reflex.update(f) and self._filled >= self.L
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)
         if self.reflex_on and not self._last.abnormal:

@@ -66,6 +66,12 @@ def test_runtime_ors_the_reflex_with_the_learned_flag(tmp_path: Path) -> None:
     on = np.flatnonzero(flags)
     assert on.size > 0 and 808 <= on[0] <= 810  # the step, 10 ms after it began
     assert not any(flags[:800]) and not any(flags[830:1500])
+    # A jump inside the first window (the first L = 4 periods, 40 ms) finds the reflex unarmed.
+    rt.reset()
+    early = force.copy()
+    early[10:, 2] += 6.0
+    armed_at = [rt.update(int(log.t_ns[i]), np.zeros(6), early[i]).abnormal for i in range(60)]
+    assert not any(armed_at)
     # Without the reflex the same bundle and samples raise nothing.
     calibrate_by_hand(bundle, reference=-1e9, threshold=1.0)
     rt = DetectorRuntime(bundle)
