@@ -18,7 +18,6 @@ times 1 + margin), so every detector in a table is held to the same false-alarm 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -194,13 +193,6 @@ class IsolationForestBaseline:
 
 def or_stream(parts: Sequence[Stream], thresholds: Sequence[float]) -> Stream:
     """max_i s_i / threshold_i over streams on the same ticks (an OR of their flags at 1)."""
-    s = np.max(
-        np.stack(
-            [
-                p.s / t if math.isfinite(t) and t > 0 else p.s * 0.0
-                for p, t in zip(parts, thresholds, strict=True)
-            ]
-        ),
-        axis=0,
-    )
+    # Thresholds from calibrate_threshold are always > 0 (floored).
+    s = np.max(np.stack([p.s / t for p, t in zip(parts, thresholds, strict=True)]), axis=0)
     return Stream(parts[0].tick_s, s)

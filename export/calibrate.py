@@ -50,8 +50,6 @@ class CalibrationSettings:
     stale_periods: int = 5
     reflex: bool = False  # calibrate a force-rate reflex OR'ed with the score (export.reflex)
     reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
-    reflex_lag_s: float = 0.01
-    reflex_persist_s: float = 0.01
     feed_rate_hz: float = 1000.0
 
 
@@ -324,8 +322,6 @@ def calibrate_scored(
         q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
         reflex = ReflexRule(
             threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
-            lag_s=settings.reflex_lag_s,
-            persist_s=settings.reflex_persist_s,
             feed_rate_hz=settings.feed_rate_hz,
         )
     cal = Calibration(

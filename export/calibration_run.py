@@ -26,6 +26,7 @@ from export.errors import CalibrationError
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration
 from pipeline.episode import EpisodeLog
+from pipeline.recipe import Recipe
 
 if TYPE_CHECKING:
     from export.evaluate import EpisodeScores
@@ -55,37 +56,34 @@ def resolve_episodes(spec: str | Path) -> list[Path]:
     return found
 
 
-def feed_cache_key(path: Path, recipe: str | Path, rate_hz: float | None) -> str:
-    """Cache name of a source read for the runtime: ingest version, recipe, rate, source sha256."""
-    import hashlib
-
-    from pipeline.ingest import INGEST_VERSION, source_sha256
-    from pipeline.recipe import load_recipe
-
-    rec = load_recipe(recipe)
-    text = f"{INGEST_VERSION}:{rec.ingest_hash}:{rate_hz}:{source_sha256(path)}"
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
-
-
 def read_for_runtime(
-    path: Path, recipe: str | Path, rate_hz: float | None, cache_dir: Path | None = None
+    path: Path,
+    recipe: Recipe | str | Path,
+    rate_hz: float | None,
+    cache_dir: Path | None = None,
+    sha256: str | None = None,
 ) -> EpisodeLog:
     """An episode at the rate the runtime is fed (its recorded 1 kHz by default).
 
-    With cache_dir, the ingested episode is kept there as canonical Parquet named by
-    `feed_cache_key`, so calibrating and evaluating several bundles on the same files decodes
-    each file once (MCAP decoding at 1 kHz costs about 1 s per 12 s episode).
+    With cache_dir, the ingested episode is kept there as canonical Parquet named by the
+    dataset cache's key (`pipeline.build.cache_key`) and the rate, so calibrating and
+    evaluating several bundles on the same files decodes each file once (MCAP decoding at
+    1 kHz costs about 1 s per 12 s episode). sha256: the source's, when the caller has it.
     """
-    from pipeline.ingest import read_episode, write_canonical
+    from pipeline.build import cache_key
+    from pipeline.ingest import read_episode, source_sha256, write_canonical
+    from pipeline.recipe import load_recipe
 
     if path.suffix == ".parquet":
         return read_episode(path, recipe, rate_hz=None)
     if cache_dir is None:
         return read_episode(path, recipe, rate_hz=rate_hz)
-    entry = Path(cache_dir) / f"{feed_cache_key(path, recipe, rate_hz)}.parquet"
+    rec = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    key = cache_key(rec, sha256 or source_sha256(path))
+    entry = Path(cache_dir) / f"{key}-{rate_hz or 'recipe'}hz.parquet"
     if entry.is_file():
-        return read_episode(entry, recipe, rate_hz=None)
-    episode = read_episode(path, recipe, rate_hz=rate_hz)
+        return read_episode(entry, rec, rate_hz=None)
+    episode = read_episode(path, rec, rate_hz=rate_hz)
     entry.parent.mkdir(parents=True, exist_ok=True)
     write_canonical(entry, episode)
     return episode

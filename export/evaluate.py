@@ -16,6 +16,7 @@ Judging rules (`detector_report`), per detector:
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -38,9 +39,11 @@ from export.baselines import (
 )
 from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
 from export.errors import CalibrationError
+from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration
-from forcewatch.files import sha256_file
+from pipeline.ingest import source_sha256
+from pipeline.recipe import load_recipe
 
 GRACE_S = 0.5
 FAST_MS = 70.0
@@ -187,8 +190,9 @@ def _init_worker(
         cal = Calibration.uncalibrated(load_bundle(bundle_dir).rate_hz)
     _WORKER["runtime"] = DetectorRuntime(bundle_dir, calibration=cal)
     _WORKER["baselines"] = baselines
-    _WORKER["reflex"] = cal.reflex
-    _WORKER["recipe"] = recipe
+    # The force-rate statistic uses the reflex's lag and persistence (its defaults without one).
+    _WORKER["reflex"] = cal.reflex or ReflexRule(math.inf)
+    _WORKER["recipe"] = load_recipe(recipe)
     _WORKER["rate_hz"] = rate_hz
     _WORKER["cache_dir"] = None if cache_dir is None else Path(cache_dir)
 
@@ -198,30 +202,27 @@ def _score_path(path: str) -> EpisodeScores:
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
-    log = read_for_runtime(p, _WORKER["recipe"], _WORKER["rate_hz"], _WORKER["cache_dir"])
+    digest = source_sha256(p)
+    log = read_for_runtime(
+        p, _WORKER["recipe"], _WORKER["rate_hz"], _WORKER["cache_dir"], sha256=digest
+    )
     scored = score_episode(runtime, log, p.stem)
     base = EpisodeScores(
         path=path,
         name=p.stem,
-        sha256=sha256_file(p),
+        sha256=digest,
         scenario=str(log.metadata.get("scenario", "")),
         duration_s=scored.duration_s,
         events=list(scored.events),
         bundle=scored,
     )
-    reflex = _WORKER["reflex"]
-    base.streams = {
-        "force_rate": force_rate_stream(log)
-        if reflex is None
-        else force_rate_stream(log, reflex.lag_s, reflex.persist_s)
-    }
-    if not _WORKER["baselines"]:
-        arm_streams(base)
-        return base
-    res = residual_stream(log)
-    if res is not None:
-        base.streams["residual"] = res
-    base.if_ticks, base.if_features = window_features(log, runtime.bundle.rate_hz, runtime.L)
+    reflex: ReflexRule = _WORKER["reflex"]
+    base.streams = {"force_rate": force_rate_stream(log, reflex.lag_s, reflex.persist_s)}
+    if _WORKER["baselines"]:
+        res = residual_stream(log)
+        if res is not None:
+            base.streams["residual"] = res
+        base.if_ticks, base.if_features = window_features(log, runtime.bundle.rate_hz, runtime.L)
     arm_streams(base)
     return base
 
@@ -282,20 +283,22 @@ def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> 
 
 
 def deployed_flag(
-    ep: EpisodeScores, calibration: Calibration
+    ep: EpisodeScores, learned: NDArray[np.bool_], reflex: ReflexRule | None
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it.
 
-    Without a reflex: the learned flag at the model ticks. With one: on the feed's sample
-    times, the learned flag (held from each tick to the next) OR the force-rate reflex.
+    learned (T,): the learned flag at the model ticks ep.bundle.tick_s. Without a reflex that
+    is the answer; with one, on the feed's sample times, the learned flag (held from each tick
+    to the next) OR the force-rate reflex.
     """
-    _, learned = flags_of(ep.bundle, calibration.rule, calibration.threshold)
-    if calibration.reflex is None:
+    if reflex is None:
         return ep.bundle.tick_s, learned
     fr = ep.streams["force_rate"]
     idx = np.searchsorted(ep.bundle.tick_s, fr.tick_s + 1e-9, side="right") - 1
-    held = np.where(idx >= 0, learned[np.clip(idx, 0, None)], False) if learned.size else idx < -1
-    return fr.tick_s, held | (fr.s >= calibration.reflex.threshold)
+    held = np.zeros(fr.tick_s.shape, dtype=bool)
+    on = idx >= 0
+    held[on] = learned[idx[on]]
+    return fr.tick_s, held | (fr.s >= reflex.threshold)
 
 
 def judge(
@@ -321,7 +324,7 @@ def judge(
     for ep in evaluated:
         _, flag = flags_of(ep.bundle, calibration.rule, calibration.threshold)
         learned.append(_flagged(ep, ep.bundle.tick_s, flag))
-        flagged.append(_flagged(ep, *deployed_flag(ep, calibration)))
+        flagged.append(_flagged(ep, *deployed_flag(ep, flag, calibration.reflex)))
     reports[BUNDLE] = detector_report(flagged, grace_s)
     if calibration.reflex is not None:
         reports[BUNDLE_LEARNED] = detector_report(learned, grace_s)

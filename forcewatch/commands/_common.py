@@ -4,13 +4,29 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any, TypeVar
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
 
 import typer
 
 from forcewatch.errors import ForcewatchError
 
 T = TypeVar("T")
+
+SIM_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "sim.yaml"
+
+# Options of the verbs that feed episodes to the runtime (calibrate, evaluate).
+RecipeOption = Annotated[
+    Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
+]
+FeedRateOption = Annotated[
+    float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
+]
+CacheOption = Annotated[
+    Path | None,
+    typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
+]
+JobsOption = Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")]
 
 
 @contextmanager

@@ -8,9 +8,15 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import episode_progress, user_errors
-
-REPO = Path(__file__).resolve().parents[2]
+from forcewatch.commands._common import (
+    SIM_RECIPE,
+    CacheOption,
+    FeedRateOption,
+    JobsOption,
+    RecipeOption,
+    episode_progress,
+    user_errors,
+)
 
 
 def calibrate(
@@ -34,20 +40,13 @@ def calibrate(
     reference_quantile: Annotated[
         float, typer.Option(help="Quantile of normal scores used as the score reference.")
     ] = 0.01,
-    recipe: Annotated[
-        Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
-    ] = REPO / "datasets" / "sim.yaml",
-    rate_hz: Annotated[
-        float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
-    ] = 1000.0,
-    cache: Annotated[
-        Path | None,
-        typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
-    ] = None,
+    recipe: RecipeOption = SIM_RECIPE,
+    rate_hz: FeedRateOption = 1000.0,
+    cache: CacheOption = None,
     reports: Annotated[Path, typer.Option(help="Folder for the calibration plots.")] = Path(
         "build/reports/calibration"
     ),
-    jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
+    jobs: JobsOption = 0,
     reflex: Annotated[
         bool,
         typer.Option(

@@ -8,9 +8,15 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import episode_progress, user_errors
-
-REPO = Path(__file__).resolve().parents[2]
+from forcewatch.commands._common import (
+    SIM_RECIPE,
+    CacheOption,
+    FeedRateOption,
+    JobsOption,
+    RecipeOption,
+    episode_progress,
+    user_errors,
+)
 
 
 def evaluate(
@@ -19,9 +25,7 @@ def evaluate(
         list[str],
         typer.Argument(help="Episode files, folders or globs to score (never tuned on)."),
     ],
-    recipe: Annotated[
-        Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
-    ] = REPO / "datasets" / "sim.yaml",
+    recipe: RecipeOption = SIM_RECIPE,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="Write the full report as JSON here.")
     ] = None,
@@ -32,14 +36,9 @@ def evaluate(
             "the bundle's calibration.json records)."
         ),
     ] = None,
-    rate_hz: Annotated[
-        float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
-    ] = 1000.0,
-    cache: Annotated[
-        Path | None,
-        typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
-    ] = None,
-    jobs: Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")] = 0,
+    rate_hz: FeedRateOption = 1000.0,
+    cache: CacheOption = None,
+    jobs: JobsOption = 0,
 ) -> None:
     """Score episodes with the deployed runtime and baselines; print tables per event kind."""
     with user_errors():
