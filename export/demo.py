@@ -22,6 +22,7 @@ from export.bundle import BUNDLE_FILE, atomic_write_json, sha256_file
 from export.errors import ExportError
 from export.recording import EpisodeRecording
 from export.runtime import DetectorRuntime
+from export.recovery import judge_events
 from export.stuck import judge_stuck
 from pipeline.episode import EpisodeLog
 from pipeline.schema import FORCE_NAMES, Mode, is_abnormal_event
@@ -61,29 +62,48 @@ class RecordingDetector:
         return det
 
 
-def summarize(episode: EpisodeLog, name: str) -> dict[str, Any]:
-    """Mode transitions of a closed-loop episode against its ground-truth events."""
+def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> dict[str, Any]:
+    """Mode record of a closed-loop episode against its ground-truth events
+    (`export.recovery.judge_events`): per-event detection, recovery and ADAPTIVE entries.
+
+    Episode-level keys: `detected` (every event detected), `latency_ms` (the first event's),
+    `back_to_normal` (every judgeable event back in NORMAL in time, the others NORMAL for good
+    before the end; without events: the final mode is NORMAL), `adaptive_entries` (all of them), `false_alarms` (entries before the
+    first event), `outside_entries` (entries away from every event), `chatter` (entries beyond
+    the first per event) and `event_results` (the per-event verdicts).
+    """
     t_s = (episode.t_ns - episode.t_ns[0]) / 1e9
     mode = episode.columns["mode"].astype(np.int64)
-    entries = np.flatnonzero(np.diff(np.concatenate([[Mode.NORMAL], mode])) != 0)
-    adaptive_at = [float(t_s[i]) for i in entries if mode[i] == Mode.ADAPTIVE]
+    verdicts = judge_events(episode, grace_s)
+    results = verdicts["events"]
     events = [e for e in episode.events if is_abnormal_event(e.kind)]
-    onset = (events[0].start_ns - int(episode.t_ns[0])) / 1e9 if events else None
-    before = [t for t in adaptive_at if onset is None or t < onset]
-    after = [t for t in adaptive_at if onset is not None and t >= onset]
+    final_normal = bool(mode[-1] == Mode.NORMAL)
+
+    def event_back(v: dict[str, Any]) -> bool:
+        if v["judgeable"]:
+            return bool(v["back_to_normal"])
+        # Too short to judge in time: NORMAL for good before the end (or at the end when the
+        # release is unknown).
+        return v["back_s"] is not None if v["released_s"] is not None else final_normal
+
+    back = all(event_back(v) for v in results) if results else final_normal
     return {
         "episode": name,
         "scenario": episode.metadata.get("scenario"),
         "events": [e.to_json() for e in events],
-        "onset_s": onset,
-        "adaptive_entries": len(adaptive_at),
-        "false_alarms": len(before),
-        "detected": bool(after),
-        "latency_ms": 1000.0 * (after[0] - onset) if after and onset is not None else None,
+        "event_results": results,
+        "onset_s": results[0]["start_s"] if results else None,
+        "adaptive_entries": verdicts["adaptive_entries"],
+        "false_alarms": verdicts["false_alarms"],
+        "outside_entries": verdicts["outside_entries"],
+        "chatter": verdicts["chatter"],
+        "detected": bool(results) and all(v["detected"] for v in results),
+        "latency_ms": results[0]["latency_ms"] if results else None,
         "final_mode": Mode(int(mode[-1])).name,
-        "back_to_normal": bool(mode[-1] == Mode.NORMAL),
+        "back_to_normal": back,
         "min_stiffness_scale": float(np.min(episode.columns["stiffness_scale"])),
         "duration_s": float(t_s[-1]),
+        "stability": episode.metadata.get("stability", {}),
     }
 
 
@@ -139,7 +159,7 @@ def run_demo(
                 if recording is not None:
                     recording.failed.append(failed)
                 continue
-            entry = summarize(episode, name)
+            entry = summarize(episode, name, grace_s)
             verdict = judge_stuck(episode, grace_s)
             entry["stuck"] = verdict["stuck"]
             entry["judgeable"] = verdict["judgeable"]
@@ -182,10 +202,15 @@ def simulator_sha256() -> str:
     return h.hexdigest()
 
 
-def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, int]:
-    """Episode counts of a demo: run, failed, with events, detected, back to NORMAL, stuck."""
+def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Counts of a demo: episodes run and failed; with events, detected (all their events),
+    back to NORMAL, stuck; per event: detected, judgeable, back to NORMAL; ADAPTIVE entries per
+    event episode, chatter, entries outside events and false alarms."""
     ok = [r for r in results if "error" not in r]
     with_events = [r for r in ok if r["events"]]
+    per_event = [v for r in with_events for v in r.get("event_results", [])]
+    judged = [v for v in per_event if v["judgeable"]]
+    entries = sum(int(r["adaptive_entries"]) for r in with_events)
     return {
         "episodes": len(results),
         "failed": len(results) - len(ok),
@@ -195,6 +220,13 @@ def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, int]:
         "judgeable": sum(1 for r in ok if r["judgeable"]),
         "stuck": sum(1 for r in ok if r["stuck"]),
         "false_alarms": sum(int(r["false_alarms"]) for r in ok),
+        "events": len(per_event),
+        "events_detected": sum(1 for v in per_event if v["detected"]),
+        "events_judgeable": len(judged),
+        "events_back_to_normal": sum(1 for v in judged if v["back_to_normal"]),
+        "adaptive_entries_per_event": entries / len(per_event) if per_event else 0.0,
+        "chatter": sum(int(r.get("chatter", 0)) for r in ok),
+        "outside_entries": sum(int(r.get("outside_entries", 0)) for r in ok),
     }
 
 

@@ -33,6 +33,11 @@ soft mode never slams the tool back onto its path:
   desired velocity includes that return velocity. While delta != 0 and out of contact the force
   loop may ease but not press deeper (pressing into the air would only wind up the offset). In
   ADAPTIVE the friction fit and the normal estimate hold (the force is the disturbance's).
+- Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
+  damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
+  and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
+  does not fling an undamped arm; above `max_adaptive_speed` an extra brake
+  `speed_brake` (|v| - v_max) opposes the tool's motion. Stiffness still goes to 0 by eq. 7.
 - Always: the spring terms are bounded, |K_c (x_sp - x)| <= `max_spring_force` and
   |K_rot e_rot| <= `max_spring_torque` (error clipped), so a blocked or displaced tool is pushed
   with a bounded force at any stiffness; in normal wiping the bound is never reached.
@@ -95,6 +100,9 @@ class ControllerConfig:
     return_rot_speed: float = 0.5  # rad/s: bounded return of the orientation set-point
     max_spring_force: float = 60.0  # N: bound of |K_c (x_sp - x)|
     max_spring_torque: float = 12.0  # N*m: bound of |K_rot e_rot|
+    damping_floor: float = 0.2  # fraction of dc_trans / dc_rot kept at any sigma (not eq. 7)
+    max_adaptive_speed: float = 0.25  # m/s: ADAPTIVE brakes the tool above this speed
+    speed_brake: float = 400.0  # N*s/m: brake gain on the speed above max_adaptive_speed
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:
@@ -181,6 +189,7 @@ class ReferenceController:
         self._q_sp = [1.0, 0.0, 0.0, 0.0]
         self._rot_attached = True
         self.clipped_steps = 0  # steps where a spring bound was active
+        self.braked_steps = 0  # ADAPTIVE steps where the speed brake was active
         self.reset_reference()
 
     # ------------------------------------------------------------------ state
@@ -479,7 +488,8 @@ class ReferenceController:
         # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
         self.sample = (*wr, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
         kt, kr = sigma * cfg.kc_trans, sigma * cfg.kc_rot
-        dtr, drr = sigma * cfg.dc_trans, sigma * cfg.dc_rot
+        s_d = sigma if sigma >= cfg.damping_floor else cfg.damping_floor
+        dtr, drr = s_d * cfg.dc_trans, s_d * cfg.dc_rot
         ep0 = ref_pos[0] + off[0] + dev[0] - x0
         ep1 = ref_pos[1] + off[1] + dev[1] - x1
         ep2 = ref_pos[2] + off[2] + dev[2] - x2
@@ -494,14 +504,32 @@ class ReferenceController:
             k = cfg.max_spring_torque / math.sqrt(e2)
             eo0, eo1, eo2 = eo0 * k, eo1 * k, eo2 * k
             self.clipped_steps += 1
-        self._fm[:] = (
-            kt * ep0 + dtr * (ref_vel[0] + vf * z0 + rv0 - v0),
-            kt * ep1 + dtr * (ref_vel[1] + vf * z1 + rv1 - v1),
-            kt * ep2 + dtr * (ref_vel[2] + vf * z2 + rv2 - v2),
-            kr * eo0 + drr * (wr0 - w0),
-            kr * eo1 + drr * (wr1 - w1),
-            kr * eo2 + drr * (wr2 - w2),
-        )
+        if adaptive:
+            # Damp toward rest (the held reference velocity would drive the soft arm), and brake
+            # above max_adaptive_speed: the safe-compliance departure from eq. 7.
+            speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            brake = 0.0
+            if speed > cfg.max_adaptive_speed:
+                brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
+                self.braked_steps += 1
+            c = dtr + brake
+            self._fm[:] = (
+                kt * ep0 - c * v0,
+                kt * ep1 - c * v1,
+                kt * ep2 - c * v2,
+                kr * eo0 - drr * w0,
+                kr * eo1 - drr * w1,
+                kr * eo2 - drr * w2,
+            )
+        else:
+            self._fm[:] = (
+                kt * ep0 + dtr * (ref_vel[0] + vf * z0 + rv0 - v0),
+                kt * ep1 + dtr * (ref_vel[1] + vf * z1 + rv1 - v1),
+                kt * ep2 + dtr * (ref_vel[2] + vf * z2 + rv2 - v2),
+                kr * eo0 + drr * (wr0 - w0),
+                kr * eo1 + drr * (wr1 - w1),
+                kr * eo2 + drr * (wr2 - w2),
+            )
         # Null-space posture torque, projected out of the task space (projector every 5 ms).
         if self._steps % 5 == 0:
             A = J @ J.T + self._lam

@@ -22,14 +22,20 @@ class GainLaw:
 
     alpha: 4.0 /s reaches 2 % of k_max 245 ms after entering ADAPTIVE (0 % at 250 ms).
     beta: 0.4 /s brings the gains from 0 back to k_max in 2.5 s (recovery is deliberately slow).
+    release_s: ADAPTIVE is left for RECOVERY only once the detector has said normal for this
+    long without a break (hysteresis: a flag that flickers at the end of an event would
+    otherwise start RECOVERY, raise the gains and re-enter ADAPTIVE, i.e. chatter).
     """
 
     alpha: float = 4.0
     beta: float = 0.4
+    release_s: float = 0.2
 
     def __post_init__(self) -> None:
         if not (self.alpha > 0.0 and self.beta > 0.0):
             raise SimError(f"GainLaw: alpha ({self.alpha}) and beta ({self.beta}) must be > 0 /s")
+        if not self.release_s >= 0.0:
+            raise SimError(f"GainLaw: release_s ({self.release_s}) must be >= 0 s")
 
     def time_to_fraction(self, fraction: float) -> float:
         """Seconds from k_max to `fraction` of k_max in ADAPTIVE mode."""
@@ -40,11 +46,12 @@ class GainSchedule:
     """The controller's mode machine and the gain scale sigma(t) it implies.
 
     `update(t, abnormal)` is called every control step: NORMAL -> ADAPTIVE when abnormal;
-    ADAPTIVE -> RECOVERY once normal again; RECOVERY -> ADAPTIVE when abnormal, -> NORMAL when the
-    gains are back at k_max. With `abnormal=None` (no detector) the mode never changes.
+    ADAPTIVE -> RECOVERY once normal again for `law.release_s`; RECOVERY -> ADAPTIVE when
+    abnormal, -> NORMAL when the gains are back at k_max. With `abnormal=None` (no detector) the
+    mode never changes. `entries` counts the ADAPTIVE entries so far.
     """
 
-    __slots__ = ("_law", "_mode", "_sigma", "_sigma0", "_t0")
+    __slots__ = ("_law", "_mode", "_normal_since", "_sigma", "_sigma0", "_t0", "entries")
 
     def __init__(self, law: GainLaw | None = None) -> None:
         self._law = law if law is not None else GainLaw()
@@ -52,6 +59,8 @@ class GainSchedule:
         self._t0 = 0.0
         self._sigma0 = 1.0
         self._sigma = 1.0
+        self._normal_since: float | None = None
+        self.entries = 0
 
     @property
     def law(self) -> GainLaw:
@@ -86,10 +95,17 @@ class GainSchedule:
         """Advance the mode machine to time t [s] given the detector's flag; return sigma."""
         mode = self._mode
         if abnormal is not None:
-            if abnormal and mode != Mode.ADAPTIVE:
-                self.enter(Mode.ADAPTIVE, t)
-            elif not abnormal and mode == Mode.ADAPTIVE:
-                self.enter(Mode.RECOVERY, t)
+            if abnormal:
+                self._normal_since = None
+                if mode != Mode.ADAPTIVE:
+                    self.enter(Mode.ADAPTIVE, t)
+                    self.entries += 1
+            elif mode == Mode.ADAPTIVE:
+                if self._normal_since is None:
+                    self._normal_since = t
+                if t - self._normal_since >= self._law.release_s - 1e-9:
+                    self.enter(Mode.RECOVERY, t)
+                    self._normal_since = None
         self._sigma = self.scale_at(t)
         if self._mode == Mode.RECOVERY and self._sigma >= 1.0:
             self._mode = Mode.NORMAL

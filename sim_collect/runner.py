@@ -201,6 +201,8 @@ class EpisodeSim:
                 "max_abs_force_n": max_force,
                 "min_joint_limit_margin_rad": min_margin,
                 "friction_estimate": self.controller.mu,
+                "max_tool_speed_mps": float(np.sqrt((rec[:, 6:9] ** 2).sum(axis=1)).max()),
+                "braked_steps": self.controller.braked_steps,
             },
             "versions": {
                 "forcewatch": forcewatch.__version__,

@@ -40,17 +40,20 @@ def test_recovery_is_linear_slow_and_ends_in_normal() -> None:
     assert sched.sigma == 0.0
     sigma = _run(sched, 0.5, 3.5, False)
     assert int(sched.mode) == Mode.NORMAL and sched.sigma == 1.0
-    # Eq. 8: k = min(k(t0) + beta (t - t0), k_max); takes 1 / beta = 2.5 s from zero.
-    assert sigma[1000] == pytest.approx(0.4, abs=2e-3)
+    # ADAPTIVE holds for release_s after the flag clears, then eq. 8:
+    # k = min(k(t0) + beta (t - t0), k_max); takes 1 / beta = 2.5 s from zero.
+    hold = round(law.release_s / DT)
+    assert max(sigma[:hold]) == 0.0
+    assert sigma[hold + 1000] == pytest.approx(0.4, abs=2e-3)
     back = next(i for i, s in enumerate(sigma) if s >= 1.0) * DT
-    assert back == pytest.approx(1.0 / law.beta, abs=0.01)
+    assert back == pytest.approx(law.release_s + 1.0 / law.beta, abs=0.01)
     assert back >= 5 * law.time_to_fraction(0.0)  # recovery deliberately slower
 
 
 def test_abnormal_during_recovery_restarts_adaptive_from_current_gain() -> None:
     sched = GainSchedule(GainLaw(alpha=4.0, beta=0.4))
     _run(sched, 0.0, 0.3, True)
-    _run(sched, 0.3, 1.3, False)  # recover to 0.4
+    _run(sched, 0.3, 1.5, False)  # release_s 0.2 s, then recover to 0.4
     assert int(sched.mode) == Mode.RECOVERY
     k0 = sched.sigma
     sigma = _run(sched, 1.3, 1.4, True)
@@ -67,3 +70,24 @@ def test_without_detector_the_gains_stay_high() -> None:
 def test_rates_must_be_positive() -> None:
     with pytest.raises(SimError, match="alpha"):
         GainLaw(alpha=0.0)
+
+
+def test_a_flickering_flag_does_not_chatter() -> None:
+    """Flag off for less than release_s between on-spells: one ADAPTIVE entry, no RECOVERY."""
+    sched = GainSchedule(GainLaw(release_s=0.2))
+    t = 0.0
+    for _ in range(5):
+        _run(sched, t, t + 0.1, True)
+        _run(sched, t + 0.1, t + 0.25, False)  # 150 ms off: below release_s
+        assert int(sched.mode) == Mode.ADAPTIVE
+        t += 0.25
+    assert sched.entries == 1
+    _run(sched, t, t + 0.3, False)
+    assert int(sched.mode) == Mode.RECOVERY
+    _run(sched, t + 0.3, t + 0.4, True)
+    assert sched.entries == 2
+
+
+def test_release_must_not_be_negative() -> None:
+    with pytest.raises(SimError, match="release_s"):
+        GainLaw(release_s=-0.1)
