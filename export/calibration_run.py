@@ -92,7 +92,20 @@ def read_for_runtime(
 def episode_windows(
     runtime: DetectorRuntime, episode: EpisodeLog, name: str = "episode"
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """(tick times [s] (K,), period-averaged force (K, D), decimated windows' outputs) for plots.
+    """(tick times [s] (K,), period-averaged force (K, D), predicted mean and std of the newest
+    step (K, 2, D)) for plots (`episode_outputs`)."""
+    t_s, f, out = episode_outputs(runtime, episode, name)
+    if t_s.size == 0:
+        return t_s, f, np.zeros((0, 2, f.shape[1]))
+    pred = np.stack([out["mean"][:, -1, :], out["std"][:, -1, :]], axis=1).astype(np.float64)
+    return t_s, f, pred
+
+
+def episode_outputs(
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str = "episode"
+) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, NDArray[np.float32]]]:
+    """(tick times [s] (K,), period-averaged force (K, D), every graph output per window:
+    score (K,), member_scores (K, M), mean and std (K, L, D)).
 
     Windows are those the runtime scores: the last L period averages at every tick (of the
     command channels too, for a bundle with a command input; CalibrationError if missing).
@@ -112,14 +125,12 @@ def episode_windows(
     c = None if command is None else decimate(episode.t_ns, command, runtime.period_ns)[1]
     L = runtime.L
     if stamps.shape[0] < L:
-        empty = np.zeros((0, f.shape[1]))
-        return np.zeros(0), empty, np.zeros((0, 2, f.shape[1]))
+        return np.zeros(0), np.zeros((0, f.shape[1])), {}
     vw = np.moveaxis(sliding_window_view(v, L, axis=0), -1, 1)
     fw = np.moveaxis(sliding_window_view(f, L, axis=0), -1, 1)
     cw = None if c is None else np.moveaxis(sliding_window_view(c, L, axis=0), -1, 1)
     out = runtime.score_windows(vw, fw, cw)
-    pred = np.stack([out["mean"][:, -1, :], out["std"][:, -1, :]], axis=1).astype(np.float64)
-    return (stamps[L - 1 :] - t0) / 1e9, f[L - 1 :], pred
+    return (stamps[L - 1 :] - t0) / 1e9, f[L - 1 :], out
 
 
 def write_plots(

@@ -21,14 +21,15 @@ from numpy.typing import NDArray
 from export.bundle import BUNDLE_FILE, atomic_write_json, sha256_file
 from export.errors import ExportError
 from export.recording import EpisodeRecording
-from export.runtime import DetectorRuntime
 from export.recovery import judge_events
+from export.runtime import DetectorRuntime
 from export.stuck import judge_stuck
 from pipeline.episode import EpisodeLog
 from pipeline.schema import FORCE_NAMES, Mode, is_abnormal_event
 from sim_collect.detection import Detection
 
-DEMO_SCENARIOS = ("collision", "dragging", "contact_loss", "flat")
+DEMO_SCENARIOS = ("collision", "blocking", "dragging", "contact_loss", "flat")
+FIG7_SCENARIO = "sequence"  # its episodes also get the paper's Fig. 7 (`export.plots.plot_fig7`)
 
 
 class RecordingDetector:
@@ -68,9 +69,10 @@ def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> d
 
     Episode-level keys: `detected` (every event detected), `latency_ms` (the first event's),
     `back_to_normal` (every judgeable event back in NORMAL in time, the others NORMAL for good
-    before the end; without events: the final mode is NORMAL), `adaptive_entries` (all of them), `false_alarms` (entries before the
-    first event), `outside_entries` (entries away from every event), `chatter` (entries beyond
-    the first per event) and `event_results` (the per-event verdicts).
+    before the end; without events: the final mode is NORMAL), `adaptive_entries` (all of
+    them), `false_alarms` (entries before the first event), `outside_entries` (entries away
+    from every event), `chatter` (entries beyond the first per event) and `event_results`
+    (the per-event verdicts).
     """
     t_s = (episode.t_ns - episode.t_ns[0]) / 1e9
     mode = episode.columns["mode"].astype(np.int64)
@@ -167,6 +169,8 @@ def run_demo(
             entry["detector_faults"] = runtime.faults
             if plots:
                 entry["plot"] = str(_plot(out, name, episode, entry, recorder))
+                if scenario == FIG7_SCENARIO:
+                    entry["fig7"] = str(_fig7(out, name, episode, entry, runtime))
             if recording is not None:
                 entry["mcap"] = str(recording.add(episode, name, entry))
             results.append(entry)
@@ -252,4 +256,45 @@ def _plot(
         episode.columns["stiffness_scale"],
         spans,
         f"{name}: closed loop",
+    )
+
+
+def _spans(episode: EpisodeLog, entry: dict[str, Any]) -> list[tuple[str, float, float]]:
+    t0 = int(episode.t_ns[0])
+    return [
+        (
+            e["kind"],
+            (e["start_ns"] - t0) / 1e9,
+            (e.get("released_ns") or e["end_ns"]) / 1e9 - t0 / 1e9,
+        )
+        for e in entry["events"]
+    ]
+
+
+def _fig7(
+    out: Path, name: str, episode: EpisodeLog, entry: dict[str, Any], runtime: DetectorRuntime
+) -> Path:
+    """The paper's Fig. 7 for one episode: the logged windows scored again by the full graph
+    (band and member scores), beside the logged A, mode and stiffness."""
+    from export.calibration_run import episode_outputs
+    from export.plots import plot_fig7
+
+    tick_s, force, outs = episode_outputs(runtime, episode, name)
+    z = list(runtime.bundle.target_names).index("force.z")
+    band = np.stack([outs["mean"][:, -1, z], outs["std"][:, -1, z]], axis=1)
+    t0 = int(episode.t_ns[0])
+    return plot_fig7(
+        out / f"{name}_fig7.png",
+        tick_s,
+        force[:, z],
+        band,
+        outs["member_scores"],
+        outs["score"],
+        (episode.t_ns - t0) / 1e9,
+        episode.columns["abnormal_score"],
+        runtime.calibration.threshold,
+        episode.columns["mode"],
+        episode.columns["stiffness_scale"],
+        _spans(episode, entry),
+        f"{name}: closed loop (Fig. 7), shaded from event start to release",
     )

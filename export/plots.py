@@ -3,6 +3,8 @@
 - `plot_force_band`: force channels with the predicted mean and a 3-sigma band (paper Fig. 6).
 - `plot_scores`: score with its reference, abnormal score A with the threshold (paper Fig. 7).
 - `plot_closed_loop`: force, score, A, controller mode and stiffness scale of a demo episode.
+- `plot_fig7`: the paper's Fig. 7 for a closed-loop episode: F_z with the predicted band, every
+  member's score and the mixture score, A with the threshold, stiffness scale and mode.
 """
 
 from __future__ import annotations
@@ -147,6 +149,69 @@ def plot_closed_loop(
         ax.set_ylim(max(float(finite.min()), med - 4.0 * max(top - med, 1.0)) - 1.0, top + 1.0)
     ax = axes[2]
     ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="A")
+    ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
+    ax.set_ylabel("A [nat·s]")
+    ax.legend(loc="upper right", fontsize=7)
+    ax = axes[3]
+    ax.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
+    ax.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
+    ax.set_ylabel("scale")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="lower left", fontsize=7)
+    for a in axes:
+        _shade(a, events)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_fig7(
+    path: Path,
+    tick_s: NDArray[np.float64],
+    force_z: NDArray[Any],
+    band: NDArray[Any],
+    member_scores: NDArray[Any],
+    score: NDArray[Any],
+    t_s: NDArray[np.float64],
+    abnormal: NDArray[Any],
+    threshold: float,
+    mode: NDArray[Any],
+    stiffness: NDArray[Any],
+    events: Spans,
+    title: str,
+) -> Path:
+    """At model ticks tick_s (K,): F_z (K,) [N] with band (K, 2) = predicted mean and std of the
+    newest step, member scores (K, M) and the mixture score (K,) [nat]; at controller samples
+    t_s (N,): A (N,) [nat*s] with the threshold, mode (N,) and stiffness scale (N,)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(12, 9), sharex=True)
+    ax = axes[0]
+    mean, std = band[:, 0], band[:, 1]
+    ax.fill_between(
+        tick_s,
+        mean - 3 * std,
+        mean + 3 * std,
+        color="tab:blue",
+        alpha=0.25,
+        label="predicted mean ± 3σ",
+    )
+    ax.plot(tick_s, mean, color="tab:blue", lw=0.8, label="predicted mean")
+    ax.plot(tick_s, force_z, color="black", lw=0.7, label="F_z measured")
+    ax.set_ylabel("F_z [N]")
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    ax.set_title(title)
+    ax = axes[1]
+    for m in range(member_scores.shape[1]):
+        ax.plot(tick_s, member_scores[:, m], lw=0.7, label=f"member {m + 1}")
+    ax.plot(tick_s, score, color="black", lw=0.9, label="mixture (logsumexp)")
+    finite = score[np.isfinite(score)]
+    if finite.size:
+        top = float(finite.max())
+        med = float(np.median(finite))
+        ax.set_ylim(max(float(finite.min()), med - 6.0 * max(top - med, 1.0)) - 1.0, top + 1.0)
+    ax.set_ylabel("score [nat]")
+    ax.legend(loc="lower left", fontsize=7, ncol=3)
+    ax = axes[2]
+    ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="abnormal score A")
     ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
     ax.set_ylabel("A [nat·s]")
     ax.legend(loc="upper right", fontsize=7)

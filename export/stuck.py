@@ -5,6 +5,9 @@ about 1 / beta seconds (the RECOVERY ramp from zero gains back to k_max). An epi
 when, more than `grace_s` after the last abnormal event ended, the controller is still (or again)
 out of NORMAL: its final mode is not NORMAL, or it left NORMAL later than event end + grace.
 Episodes that end less than `grace_s` after their event cannot be judged and are never stuck.
+An episode without abnormal events is stuck when the controller left NORMAL at all (compliant
+without a disturbance: normal work the mixture does not know yet, such as a friction change).
+The event's end is its physical end (`released_ns`) when the simulator recorded one.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode, is_abnormal_event
@@ -60,7 +64,19 @@ def judge_stuck(episode: EpisodeLog, grace_s: float | None = None) -> dict[str, 
         "settle_s": None,
     }
     if not events:
-        verdict["reason"] = "no abnormal event"
+        # Compliant without a disturbance: the model did not know this normal work (a changed
+        # task parameter, e.g. friction): the data for another member.
+        verdict["judgeable"] = True
+        entered = np.flatnonzero(out_of_normal)
+        if entered.size:
+            verdict["stuck"] = True
+            verdict["non_normal_after_grace_s"] = float(entered.size) * _dt(t_s)
+            verdict["reason"] = (
+                f"out of NORMAL at {float(t_s[entered[0]]):.2f} s without an abnormal event "
+                f"({verdict['non_normal_after_grace_s']:.2f} s in all)"
+            )
+        else:
+            verdict["reason"] = "no abnormal event, NORMAL throughout"
         return verdict
     # The disturbance's physical end (released_ns) when the simulator recorded it.
     end = max((max(e.end_ns, getattr(e, "released_ns", None) or 0) - t0) / 1e9 for e in events)
@@ -75,8 +91,7 @@ def judge_stuck(episode: EpisodeLog, grace_s: float | None = None) -> dict[str, 
         )
         return verdict
     late = t_s > end + grace
-    dt = float(np.median(np.diff(t_s))) if t_s.size > 1 else 0.0
-    stuck_time = float(np.count_nonzero(out_of_normal & late)) * dt
+    stuck_time = float(np.count_nonzero(out_of_normal & late)) * _dt(t_s)
     verdict["judgeable"] = True
     verdict["non_normal_after_grace_s"] = stuck_time
     if final_mode != Mode.NORMAL.name:
@@ -93,3 +108,8 @@ def judge_stuck(episode: EpisodeLog, grace_s: float | None = None) -> dict[str, 
     else:
         verdict["reason"] = f"NORMAL from {grace:.2f} s after the event ended to the end"
     return verdict
+
+
+def _dt(t_s: NDArray[np.float64]) -> float:
+    """The median sample period [s] of stamps t_s (N,)."""
+    return float(np.median(np.diff(t_s))) if t_s.size > 1 else 0.0

@@ -68,7 +68,24 @@ def test_stuck_verdicts_follow_the_mode_record() -> None:
     v = judge_stuck(short)
     assert not v["stuck"] and not v["judgeable"] and "less than the grace" in v["reason"]
     normal = _episode([], 5, [Event("friction_change", 1_000_000_000, 5_000_000_000)])
-    assert judge_stuck(normal)["reason"] == "no abnormal event"
+    v = judge_stuck(normal)
+    assert (
+        not v["stuck"] and v["judgeable"] and v["reason"] == "no abnormal event, NORMAL throughout"
+    )
+    # Compliant without a disturbance (a false alarm after a friction change): stuck, harvested.
+    alarmed = _episode(
+        [(2.0, Mode.ADAPTIVE), (2.3, Mode.RECOVERY), (4.8, Mode.NORMAL)],
+        6,
+        [Event("friction_change", 1_000_000_000, 6_000_000_000)],
+    )
+    v = judge_stuck(alarmed)
+    assert v["stuck"] and v["judgeable"] and "without an abnormal event" in v["reason"]
+    assert v["non_normal_after_grace_s"] == pytest.approx(2.8, abs=2e-3)
+    # A physical end later than the ground-truth event end (the tray taken away after the
+    # last touch): the grace counts from the release.
+    held = [Event("collision", 3_000_000_000, 4_000_000_000, released_ns=6_000_000_000)]
+    rec = _episode([(3.1, Mode.ADAPTIVE), (6.2, Mode.RECOVERY), (8.9, Mode.NORMAL)], 12, held)
+    assert not judge_stuck(rec)["stuck"]
 
 
 def test_recording_refuses_a_foreign_folder(tmp_path: Path) -> None:
