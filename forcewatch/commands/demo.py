@@ -17,7 +17,7 @@ def demo(
     ),
     scenarios: Annotated[
         str, typer.Option(help="Comma-separated scenarios, cycled over the episodes.")
-    ] = "collision,dragging,contact_loss,flat",
+    ] = "collision,blocking,dragging,contact_loss,flat",
     duration: Annotated[float, typer.Option(help="Episode length [s].")] = 10.0,
     seed: Annotated[int, typer.Option(help="Seed of the first episode (then seed + 1, ...).")] = 7,
     episodes: Annotated[
@@ -73,13 +73,33 @@ def demo(
                 f"final mode {ep['final_mode']}, "
                 f"{'STUCK' if ep['stuck'] else 'not stuck'} ({ep['stuck_check']['reason']})"
             )
-            if "plot" in ep:
-                typer.echo(f"  plot {ep['plot']}")
+            for v in ep.get("event_results", []):
+                lat = "-" if v["latency_ms"] is None else f"{v['latency_ms']:.0f} ms"
+                back = "-" if v["back_s"] is None else f"{v['back_s']:.2f} s"
+                judged = (
+                    "not judgeable"
+                    if not v["judgeable"]
+                    else ("back in NORMAL in time" if v["back_to_normal"] else "NOT back in time")
+                )
+                typer.echo(
+                    f"  {v['kind']} at {v['start_s']:.2f} s: detected "
+                    f"{'yes' if v['detected'] else 'no'} ({lat}), {v['adaptive_entries']} "
+                    f"ADAPTIVE entries, NORMAL {back} after the release, {judged}"
+                )
+            for key in ("plot", "fig7"):
+                if key in ep:
+                    typer.echo(f"  {key} {ep[key]}")
         c = summary["counts"]
         typer.echo(
             f"{c['episodes']} episodes ({c['failed']} failed): {c['with_events']} with events, "
             f"{c['detected']} detected, {c['back_to_normal']} back to NORMAL, "
             f"{c['stuck']} stuck of {c['judgeable']} judgeable, {c['false_alarms']} false alarms"
+        )
+        typer.echo(
+            f"{c['events']} events: {c['events_detected']} detected, "
+            f"{c['events_back_to_normal']}/{c['events_judgeable']} judgeable back in NORMAL "
+            f"within the grace, {c['adaptive_entries_per_event']:.2f} ADAPTIVE entries per "
+            f"event, chatter {c['chatter']}, {c['outside_entries']} entries outside events"
         )
         if "recording" in summary:
             typer.echo(f"wrote {summary['recording']}")
