@@ -7,8 +7,11 @@ on disk in both folders and as listed in both mixture.json files).
 `python -m export.adapt report OUT_JSON RECORDING BUNDLE DEMO [BUNDLE DEMO ...]` writes
 OUT_JSON, the comparison of bundles run on the same closed-loop episodes (demo summary.json of
 `forcewatch demo`): episodes back to NORMAL, stuck, detection latency and false alarms in closed
-loop, and each bundle's calibration figures. `python -m export.adapt show OUT_JSON` prints it
-side by side. Reads only JSON (no torch, no simulation).
+loop, and each bundle's calibration figures. `python -m export.adapt show OUT_JSON
+[SHARE_JSON]` prints it side by side. `python -m export.adapt share OUT_JSON BUNDLE
+DATASET[:SPLIT] ...` writes each member's likelihood share on dataset windows (the added
+member must carry real share on the windows it was trained for; ONNX Runtime, no torch).
+The rest reads only JSON.
 """
 
 from __future__ import annotations
@@ -61,14 +64,33 @@ def closed_loop_figures(demo: dict[str, Any]) -> dict[str, Any]:
     lat = [float(e["latency_ms"]) for e in events if e["latency_ms"] is not None]
     judged = [e for e in ok if e.get("judgeable")]
     per_scenario: dict[str, dict[str, int]] = {}
-    for e in events:
+    for e in ok:
         row = per_scenario.setdefault(
-            str(e["scenario"]), {"episodes": 0, "back_to_normal": 0, "stuck": 0, "judgeable": 0}
+            str(e["scenario"]),
+            {
+                "episodes": 0,
+                "back_to_normal": 0,
+                "stuck": 0,
+                "judgeable": 0,
+                "events": 0,
+                "events_detected": 0,
+                "events_judgeable": 0,
+                "events_back_to_normal": 0,
+                "adaptive_entries": 0,
+                "false_alarms": 0,
+            },
         )
+        verdicts = e.get("event_results", [])
         row["episodes"] += 1
         row["back_to_normal"] += int(bool(e["back_to_normal"]))
         row["stuck"] += int(bool(e.get("stuck")))
         row["judgeable"] += int(bool(e.get("judgeable")))
+        row["events"] += len(verdicts)
+        row["events_detected"] += sum(1 for v in verdicts if v["detected"])
+        row["events_judgeable"] += sum(1 for v in verdicts if v["judgeable"])
+        row["events_back_to_normal"] += sum(1 for v in verdicts if v["back_to_normal"])
+        row["adaptive_entries"] += int(e["adaptive_entries"])
+        row["false_alarms"] += int(e["false_alarms"])
     modes: dict[str, int] = {}
     for e in events:
         modes[e["final_mode"]] = modes.get(e["final_mode"], 0) + 1
@@ -89,6 +111,18 @@ def closed_loop_figures(demo: dict[str, Any]) -> dict[str, Any]:
         "latency_ms": {"median": _median(lat), "max": max(lat) if lat else None},
         "false_alarms": sum(int(e["false_alarms"]) for e in ok),
         "settle_s_median_unstuck": _median(settle),
+        **{
+            k: demo.get("counts", {}).get(k)
+            for k in (
+                "events",
+                "events_detected",
+                "events_judgeable",
+                "events_back_to_normal",
+                "adaptive_entries_per_event",
+                "chatter",
+                "outside_entries",
+            )
+        },
         "per_scenario": per_scenario,
     }
 
@@ -189,6 +223,15 @@ def report_lines(comparison: dict[str, Any]) -> list[str]:
         ),
         row("false alarms (demo)", [str(x["false_alarms"]) for x in cl]),
         row("settle after event", [_f(x["settle_s_median_unstuck"], ".2f", " s") for x in cl]),
+        row("events detected", [f"{x['events_detected']} / {x['events']}" for x in cl]),
+        row(
+            "events back in time",
+            [f"{x['events_back_to_normal']} / {x['events_judgeable']}" for x in cl],
+        ),
+        row("ADAPTIVE entries/event", [_f(x["adaptive_entries_per_event"], ".2f") for x in cl]),
+        row("chatter / outside", [f"{x['chatter']} / {x['outside_entries']}" for x in cl]),
+        "  per scenario: events detected, back in time / judgeable, stuck / judgeable episodes, "
+        "false alarms",
     ]
     scenarios = sorted({s for x in cl for s in x["per_scenario"]})
     for s in scenarios:
@@ -198,7 +241,8 @@ def report_lines(comparison: dict[str, Any]) -> list[str]:
             cells.append(
                 "-"
                 if r is None
-                else f"N {r['back_to_normal']}/{r['episodes']} stuck {r['stuck']}/{r['judgeable']}"
+                else f"D{r['events_detected']}/{r['events']} N{r['events_back_to_normal']}/"
+                f"{r['events_judgeable']} S{r['stuck']}/{r['judgeable']} F{r['false_alarms']}"
             )
         lines.append(row(f"  {s}", cells))
     lines += [
@@ -220,9 +264,55 @@ def report_lines(comparison: dict[str, Any]) -> list[str]:
         row("  outside events", [str(c["false_alarms_outside_events"]) for c in cols]),
     ]
     lines.append(
-        "  (N a/b: episodes back in NORMAL at the end; stuck: out of NORMAL later than "
-        "1/beta + 1 s after the event ended; judgeable: episode lasts that long after it)"
+        "  (back in time: NORMAL from 1/beta + 1 s after the disturbance's physical end until "
+        "the next event; stuck: out of NORMAL after that, or compliant without any event)"
     )
+    return lines
+
+
+def member_share(bundle: Path, dataset: Path, split: str) -> dict[str, Any]:
+    """Likelihood share of each member on a dataset split's windows.
+
+    share_m(window) = w_m p_m / sum_k w_k p_k, from the bundle's `member_scores` (log p_m per
+    window) and the manifest's weights: how much of the mixture's likelihood each member
+    carries. Returns {"bundle", "dataset", "split", "windows", "mean_share": [M],
+    "dominant_fraction": [M] (fraction of windows where member m has the largest share)}.
+    """
+    import numpy as np
+
+    from export.runtime import DetectorRuntime
+    from pipeline.window_dataset import WindowDataset
+
+    runtime = DetectorRuntime(bundle)
+    data = WindowDataset.open(dataset).split(split)
+    velocity, force = data.windows()
+    out = runtime.score_windows(velocity, force, data.command_windows())
+    weights = np.array([float(m["weight"]) for m in runtime.bundle.members])
+    logp = out["member_scores"].astype(np.float64) + np.log(weights)[None, :]
+    logp -= logp.max(axis=1, keepdims=True)
+    share = np.exp(logp)
+    share /= share.sum(axis=1, keepdims=True)
+    dominant = np.bincount(np.argmax(share, axis=1), minlength=share.shape[1]) / len(share)
+    return {
+        "bundle": str(bundle),
+        "dataset": str(dataset),
+        "split": split,
+        "windows": int(share.shape[0]),
+        "mean_share": [float(x) for x in share.mean(axis=0)],
+        "dominant_fraction": [float(x) for x in dominant],
+    }
+
+
+def share_lines(shares: Sequence[dict[str, Any]]) -> list[str]:
+    """Text table of `member_share` results, one row per dataset split."""
+    lines = ["likelihood share per member (mean over windows; dominant: share of windows led)"]
+    for r in shares:
+        mean = " ".join(f"{x:.3f}" for x in r["mean_share"])
+        dom = " ".join(f"{x:.3f}" for x in r["dominant_fraction"])
+        lines.append(
+            f"  {Path(r['dataset']).name}/{r['split']:<6} {r['windows']:>7} windows  "
+            f"mean [{mean}]  dominant [{dom}]"
+        )
     return lines
 
 
@@ -230,7 +320,8 @@ USAGE = (
     "usage: python -m export.adapt check OLD_MIXTURE NEW_MIXTURE\n"
     "       python -m export.adapt report OUT_JSON RECORDING_MANIFEST BUNDLE DEMO "
     "[BUNDLE DEMO ...]\n"
-    "       python -m export.adapt show OUT_JSON"
+    "       python -m export.adapt share OUT_JSON BUNDLE DATASET[:SPLIT] ...\n"
+    "       python -m export.adapt show OUT_JSON [SHARE_JSON]"
 )
 
 
@@ -248,9 +339,21 @@ def main(argv: list[str]) -> int:
             atomic_write_json(Path(argv[1]), comparison)
             print(f"wrote {argv[1]}")
             return 0
-        if len(argv) == 2 and argv[0] == "show":
+        if len(argv) >= 4 and argv[0] == "share":
+            shares = []
+            for spec in argv[3:]:
+                path, _, split = spec.partition(":")
+                shares.append(member_share(Path(argv[2]), Path(path), split or "val"))
+            atomic_write_json(Path(argv[1]), {"shares": shares})
+            for line in share_lines(shares):
+                print(line)
+            return 0
+        if len(argv) in (2, 3) and argv[0] == "show":
             for line in report_lines(read_json(Path(argv[1]), "adapt comparison")):
                 print(line)
+            if len(argv) == 3:
+                for line in share_lines(read_json(Path(argv[2]), "member shares")["shares"]):
+                    print(line)
             return 0
     except ForcewatchError as exc:
         print(f"error: {exc}", file=sys.stderr)
