@@ -11,7 +11,9 @@ manifest (`export.recording`): the stuck ones are the data for another mixture m
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import multiprocessing
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +121,47 @@ def episode_plan(
     return [(scenarios[i % len(scenarios)], seed + i) for i in range(n)]
 
 
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(bundle_dir: str, out_dir: str, settings: dict[str, Any]) -> None:
+    """One runtime per process (ONNX Runtime sessions are not shared across processes)."""
+    runtime = DetectorRuntime(bundle_dir)
+    _WORKER.update(
+        runtime=runtime, recorder=RecordingDetector(runtime), out=Path(out_dir), **settings
+    )
+
+
+def _run_one(job: tuple[str, int]) -> tuple[dict[str, Any], EpisodeLog | None]:
+    """Simulate one closed-loop episode; (summary entry, the episode when recording)."""
+    from sim_collect.errors import SimulationError
+    from sim_collect.runner import run_episode
+
+    scenario, ep_seed = job
+    w = _WORKER
+    runtime: DetectorRuntime = w["runtime"]
+    name = f"demo_{scenario}_{ep_seed}"
+    faults = runtime.faults
+    try:
+        episode = run_episode(
+            scenario, ep_seed, w["duration_s"], detector=w["recorder"], **w["overrides"]
+        )
+    except SimulationError as exc:
+        return {"episode": name, "scenario": scenario, "seed": ep_seed, "error": str(exc)}, None
+    entry = summarize(episode, name, w["grace_s"])
+    verdict = judge_stuck(episode, w["grace_s"])
+    entry["seed"] = ep_seed
+    entry["stuck"] = verdict["stuck"]
+    entry["judgeable"] = verdict["judgeable"]
+    entry["stuck_check"] = verdict
+    entry["detector_faults"] = runtime.faults - faults
+    if w["plots"]:
+        entry["plot"] = str(_plot(w["out"], name, episode, entry, w["recorder"]))
+        if scenario == FIG7_SCENARIO:
+            entry["fig7"] = str(_fig7(w["out"], name, episode, entry, runtime))
+    return entry, episode if w["record"] else None
+
+
 def run_demo(
     bundle_dir: Path | str,
     out_dir: Path | str,
@@ -131,49 +174,56 @@ def run_demo(
     record_dir: Path | str | None = None,
     grace_s: float | None = None,
     plots: bool = True,
+    jobs: int = 1,
+    on_done: Callable[[dict[str, Any], int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run closed-loop episodes, write plots and summary.json into out_dir; return the summary.
 
     episodes: how many (scenarios cycled; default one per scenario). event_start_s: fixed event
     onset [s] (default: the scenario's random one). record_dir: also write every episode as MCAP
     with a manifest of stuck verdicts (`export.recording`). grace_s: see `export.stuck`.
+    jobs: episodes simulated in parallel processes (one runtime each); results keep plan order.
+    on_done(entry, done, total) is called as each episode finishes.
     """
-    from sim_collect.errors import SimulationError
-    from sim_collect.runner import run_episode
-
-    simulator = simulator_sha256()  # the sources just imported, before any episode runs
+    simulator = simulator_sha256()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plan = episode_plan(scenarios, episodes, seed)
-    runtime = DetectorRuntime(bundle_dir)
-    recorder = RecordingDetector(runtime)
     recording = EpisodeRecording(record_dir) if record_dir is not None else None
     overrides = {} if event_start_s is None else {"event_start_s": float(event_start_s)}
+    settings = {
+        "duration_s": duration_s,
+        "overrides": overrides,
+        "grace_s": grace_s,
+        "plots": plots,
+        "record": recording is not None,
+    }
+    args = (str(bundle_dir), str(out), settings)
     results: list[dict[str, Any]] = []
     try:
-        for scenario, ep_seed in plan:
-            name = f"demo_{scenario}_{ep_seed}"
-            try:
-                episode = run_episode(scenario, ep_seed, duration_s, detector=recorder, **overrides)
-            except SimulationError as exc:
-                failed = {"episode": name, "scenario": scenario, "seed": ep_seed, "error": str(exc)}
-                results.append(failed)
+        if jobs <= 1 or len(plan) <= 1:
+            _init_worker(*args)
+            done: Iterable[tuple[dict[str, Any], EpisodeLog | None]] = map(_run_one, plan)
+            pool = None
+        else:
+            ctx = multiprocessing.get_context("forkserver")
+            pool = ProcessPoolExecutor(
+                max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=args
+            )
+            done = pool.map(_run_one, plan, chunksize=1)
+        try:
+            for entry, episode in done:
                 if recording is not None:
-                    recording.failed.append(failed)
-                continue
-            entry = summarize(episode, name, grace_s)
-            verdict = judge_stuck(episode, grace_s)
-            entry["stuck"] = verdict["stuck"]
-            entry["judgeable"] = verdict["judgeable"]
-            entry["stuck_check"] = verdict
-            entry["detector_faults"] = runtime.faults
-            if plots:
-                entry["plot"] = str(_plot(out, name, episode, entry, recorder))
-                if scenario == FIG7_SCENARIO:
-                    entry["fig7"] = str(_fig7(out, name, episode, entry, runtime))
-            if recording is not None:
-                entry["mcap"] = str(recording.add(episode, name, entry))
-            results.append(entry)
+                    if "error" in entry:
+                        recording.failed.append(entry)
+                    elif episode is not None:
+                        entry["mcap"] = str(recording.add(episode, entry["episode"], entry))
+                results.append(entry)
+                if on_done is not None:
+                    on_done(entry, len(results), len(plan))
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
         info = {
             "bundle": str(bundle_dir),
             "bundle_sha256": sha256_file(Path(bundle_dir) / BUNDLE_FILE),

@@ -11,7 +11,15 @@ def test_bench_lists_every_script() -> None:
     result = CliRunner().invoke(build_app(), ["bench", "--list"])
     assert result.exit_code == 0, result.output
     names = result.output.split()
-    for expected in ("sim", "readers", "dataset", "training", "detector", "detection"):
+    for expected in (
+        "sim",
+        "readers",
+        "dataset",
+        "training",
+        "detector",
+        "detection",
+        "closed_loop",
+    ):
         assert expected in names
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import JobsOption, user_errors
 
 
 def demo(
@@ -43,6 +44,7 @@ def demo(
         ),
     ] = None,
     plots: Annotated[bool, typer.Option(help="Draw one plot per episode.")] = True,
+    jobs: JobsOption = 1,
 ) -> None:
     """Run the reference controller with DetectorRuntime; plot force, score, mode, stiffness."""
     with user_errors():
@@ -60,6 +62,7 @@ def demo(
             record_dir=record,
             grace_s=grace,
             plots=plots,
+            jobs=jobs if jobs > 0 else (os.cpu_count() or 1),
         )
         for ep in summary["episodes"]:
             if "error" in ep:
