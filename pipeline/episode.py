@@ -17,20 +17,41 @@ from pipeline.schema import EVENT_COLUMN, TIME_COLUMN, is_abnormal_event, valida
 
 @dataclass(frozen=True)
 class Event:
-    """A ground-truth event: its kind and its [start, end) time in nanoseconds."""
+    """A ground-truth event: its kind, its [start, end) time and when it physically ended [ns].
+
+    [start_ns, end_ns) is what labels samples and what detections are matched on (robot-obstacle
+    contact, the pull, loss to regain of contact). released_ns: when the disturbance itself
+    ended (tray taken away, forearm withdrawn, pull released, contact back after a table drop),
+    the point from which a closed-loop controller should return to stiff wiping; None when it
+    did not end within the episode (or the source does not say).
+    """
 
     kind: str
     start_ns: int
     end_ns: int
+    released_ns: int | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """Plain dict for JSON: kind, start_ns, end_ns."""
-        return {"kind": self.kind, "start_ns": int(self.start_ns), "end_ns": int(self.end_ns)}
+        """Plain dict for JSON: kind, start_ns, end_ns, and released_ns when it is known."""
+        out: dict[str, Any] = {
+            "kind": self.kind,
+            "start_ns": int(self.start_ns),
+            "end_ns": int(self.end_ns),
+        }
+        if self.released_ns is not None:
+            out["released_ns"] = int(self.released_ns)
+        return out
 
     @staticmethod
     def from_json(data: dict[str, Any]) -> Event:
-        """Inverse of `to_json`."""
-        return Event(str(data["kind"]), int(data["start_ns"]), int(data["end_ns"]))
+        """Inverse of `to_json` (a missing or null released_ns reads as None)."""
+        released = data.get("released_ns")
+        return Event(
+            str(data["kind"]),
+            int(data["start_ns"]),
+            int(data["end_ns"]),
+            None if released is None else int(released),
+        )
 
 
 @dataclass

@@ -264,7 +264,13 @@ def _events_from_topic(reader: LogReader, path: Path, topic: str) -> tuple[list[
         try:
             start: Any = obj["start_ns"]
             end: Any = obj["end_ns"]
-            event = Event(str(obj["kind"]), int(start), int(end))
+            released: Any = obj.get("released_ns")
+            event = Event(
+                str(obj["kind"]),
+                int(start),
+                int(end),
+                None if released is None else int(released),
+            )
         except KeyError as exc:
             raise SchemaError(
                 f"{path}: topic {topic} message {i}: field {exc.args[0]} is "
@@ -272,7 +278,7 @@ def _events_from_topic(reader: LogReader, path: Path, topic: str) -> tuple[list[
             ) from None
         except (TypeError, ValueError):
             raise SchemaError(
-                f"{path}: topic {topic} message {i}: start_ns/end_ns are not integers"
+                f"{path}: topic {topic} message {i}: start_ns/end_ns/released_ns are not integers"
             ) from None
         if event.end_ns < event.start_ns:  # it would label no sample
             raise SchemaError(

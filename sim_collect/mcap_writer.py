@@ -5,7 +5,8 @@ Topics (log_time and header stamp = the sample's `t_ns`):
 - `/tcp/twist` geometry_msgs/msg/TwistStamped, frame_id "tool" (lin_vel.*, ang_vel.*)
 - `/tcp/pose` geometry_msgs/msg/PoseStamped, frame_id "world" (pos.*, quat.*), if present
 - `/controller/state` JSON (t_ns, mode, stiffness_scale, target_force, abnormal_score), if present
-- `/scenario/events` JSON (kind, start_ns, end_ns), one message per event at log_time start_ns
+- `/scenario/events` JSON (kind, start_ns, end_ns and, when known, released_ns: when the
+  disturbance physically ended), one message per event at log_time start_ns
 - metadata record "episode": the episode's metadata, str values verbatim, others JSON-encoded.
 
 Other columns (label, event, ...) are not written: labels follow from the events.
@@ -116,6 +117,10 @@ EVENT_JSON_SCHEMA: dict[str, Any] = {
         "kind": {"type": "string"},
         "start_ns": {"type": "integer"},
         "end_ns": {"type": "integer"},
+        "released_ns": {
+            "type": "integer",
+            "description": "when the disturbance physically ended [ns]; absent: not in the log",
+        },
     },
     "required": ["kind", "start_ns", "end_ns"],
 }
@@ -292,7 +297,7 @@ class McapEpisodeWriter:
         return cid
 
     def write_event(self, event: Event) -> None:
-        """One /scenario/events message (JSON kind, start_ns, end_ns) at log_time start_ns."""
+        """One /scenario/events message (JSON `Event.to_json`) at log_time start_ns."""
         cid = self._channel(EVENTS_TOPIC)
         seq = self._sequence[EVENTS_TOPIC]
         self._sequence[EVENTS_TOPIC] = seq + 1

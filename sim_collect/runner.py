@@ -4,7 +4,9 @@
 samples with force.*, torque.* (tool frame, filtered, the wrench the tool exerts), lin_vel.*,
 ang_vel.* (tool frame), pos.*, quat.* (tool pose in the world), target_force.z,
 stiffness_scale, mode and abnormal_score (nan without a detector), the scenario's events and
-metadata (scenario, seed, surface, gains, versions, stability figures).
+metadata (scenario, seed, surface, gains, versions, stability figures). The scene holds the
+tray, the forearm and the table's drop slide when any disturbance of the spec's plan needs them
+(a `sequence` may need all three).
 
 With a detector, `detector.update` gets every sample's tool velocity (6,), filtered force (3,)
 and, as `command`, the tick's commanded target force.z [N] as a (1,) array; its `abnormal` flag
@@ -59,9 +61,9 @@ class EpisodeSim:
 
     def __init__(self, spec: ScenarioSpec) -> None:
         self.spec = spec
-        dist = spec.disturbance
+        kinds = {d.kind for d in spec.disturbances}
         self.model = build_model(
-            spec.surface, SceneOptions(tray=dist.kind == "collision", hand=dist.kind == "blocking")
+            spec.surface, SceneOptions(tray="collision" in kinds, hand="blocking" in kinds)
         )
         self.data = mujoco.MjData(self.model)
         self.n_steps = round(spec.duration_s * RATE_HZ)

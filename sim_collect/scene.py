@@ -44,6 +44,9 @@ TRAY_HALF = (0.07, 0.05, 0.02)  # m, half sizes of the tray
 HAND_HOME = (0.5, 0.9, 0.2)  # the forearm's body origin; its slides move it from here
 HAND_KP = 400.0  # N/m, the person's arm stiffness toward where they want the forearm
 HAND_FORCE = 60.0  # N, the most a person pushes with
+HAND_TRAVEL = 0.4  # m: the person's forearm slides in over the table this far
+HAND_SPEED = 0.3  # m/s
+HAND_ARRIVAL_S = HAND_TRAVEL / HAND_SPEED  # s from the start of a blocking to the forearm in place
 
 # (pos in parent, quat in parent, joint range, mass, com, diaginertia, capsules (fromto, radius))
 _LINKS: tuple[tuple[str, str, int, float, str, str, tuple[tuple[str, float], ...]], ...] = (

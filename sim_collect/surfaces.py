@@ -190,10 +190,19 @@ def _box(
     )
 
 
+STEP_PLATEAU_HALF = 0.02  # m: half width (along x) of the step's plateau
+STEP_RAMP_DEG = 25.0
+
+
+def step_half_width(height: float) -> float:
+    """Half width [m] along x of the step's threshold, ramps included (centred on CENTER_X)."""
+    return STEP_PLATEAU_HALF + height / math.tan(math.radians(STEP_RAMP_DEG))
+
+
 def _threshold(height: float) -> list[str]:
     """A plateau of `height` across the path (along y) at the centre, with 25-degree ramps."""
-    a = math.radians(25.0)
-    plateau_half = 0.02
+    a = math.radians(STEP_RAMP_DEG)
+    plateau_half = STEP_PLATEAU_HALF
     ramp_len = height / math.sin(a)
     geoms = [_box("surface_step", 0.0, 0.0, height / 2, plateau_half, TABLE_HALF_Y, height / 2)]
     for side in (-1.0, 1.0):
