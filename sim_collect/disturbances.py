@@ -4,7 +4,7 @@
 `sequence` of several, each its own `_Action` acting from its start step). `before_step(i, k)`
 acts before physics step i (pattern step k): it drives the table's slide (moving table, dropping
 table), changes the friction, puts the tray down (and parks it again after `stay_s`), moves the
-person's forearm in (and lifts it off and draws it back after `stay_s`), applies the person's
+person's forearm in (and lifts it off and draws it away after `stay_s`), applies the person's
 pull. Objects are placed relative to the tool and the coming path at the action's own start,
 with the table's current slide offset (moving or dropped table). `after_step(i, target)` records
 what happened: robot-obstacle contacts above CONTACT_ONSET_N, loss and return of the contact
@@ -227,12 +227,13 @@ class DisturbanceDriver:
 
     def _move_hand(self, a: _Action, i: int) -> None:
         """The forearm's servo target at step i: slide in from hand_from, and from remove_at
-        lift it off and draw it back."""
+        lift it off and draw it back past hand_from, as far again (the person steps away, so
+        the forearm does not hover where a yielding arm may have been pushed to)."""
         s = min((i - a.start) * TIMESTEP * HAND_SPEED / HAND_TRAVEL, 1.0)
         lift = 0.0
         if i >= a.remove_at:  # the person lifts the forearm and draws it back
             back = (i - a.remove_at) * TIMESTEP * HAND_SPEED
-            s = min(s, max(1.0 - back / HAND_TRAVEL, 0.0))
+            s = min(s, max(1.0 - back / HAND_TRAVEL, -1.0))
             lift = min(back, HAND_LIFT)
         target = a.hand_from + s * (a.hand_to - a.hand_from)
         target[2] += lift
@@ -390,7 +391,8 @@ class DisturbanceDriver:
         return np.array([p[0], p[1], z])
 
     def _hand_start(self, target: FloatArray) -> FloatArray:
-        """Where the forearm starts sliding in from, so that its way to `target` misses the tool."""
+        """Where the forearm starts sliding in from (resting on the surface there), so that its
+        way to `target` misses the tool."""
         tool = np.array(self.tool[:2])
         best, best_clear = target, -1.0
         for dx, dy in ((1.0, 0.0), (0.0, 1.0), (0.0, -1.0), (0.7, 0.7), (0.7, -0.7)):
@@ -400,4 +402,4 @@ class DisturbanceDriver:
             clear = float(np.linalg.norm(target[:2] + u * seg - tool))
             if clear > best_clear:
                 best, best_clear = start, clear
-        return best
+        return self._hand_rest(best)

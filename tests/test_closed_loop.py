@@ -40,7 +40,10 @@ def band_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_dragging_drives_adaptive_and_back_to_normal(band_bundle: Path) -> None:
     detector = RecordingDetector(DetectorRuntime(band_bundle))
-    ep = run_episode("dragging", 1, DURATION_S, detector=detector, event_start_s=ONSET_S)
+    # On the flat table: the band scorer was set by hand for flat wiping.
+    ep = run_episode(
+        "dragging", 1, DURATION_S, detector=detector, event_start_s=ONSET_S, surface="flat"
+    )
     assert ep.events and ep.events[0].kind == "dragging"
     onset, end = ep.events[0].start_ns / 1e9, ep.events[0].end_ns / 1e9
     t = ep.t_ns / 1e9

@@ -43,7 +43,7 @@ def _read(path: Path) -> tuple[dict[str, list[Any]], dict[str, str], dict[str, s
 
 
 def test_episode_mcap_has_types_rates_frames_and_events(tmp_path: Path) -> None:
-    ep = run_episode("dragging", 2, 3.0, event_start_s=1.6)
+    ep = run_episode("dragging", 2, 3.0, event_start_s=1.6, surface="flat")
     path = write_episode_mcap(tmp_path / "drag.mcap", ep)
     topics, schemas, meta = _read(path)
     assert schemas["/ft_sensor/wrench"] == "geometry_msgs/msg/WrenchStamped"
@@ -70,10 +70,38 @@ def test_episode_mcap_has_types_rates_frames_and_events(tmp_path: Path) -> None:
     assert len(state) == 3000 and {"mode", "stiffness_scale", "target_force"} <= set(state[0][1])
     (ev,) = [m for _, m in topics["/scenario/events"]]
     assert ev["kind"] == "dragging" and ev["start_ns"] == ep.events[0].start_ns
+    # The pull is still on at the end of 3 s: no released_ns is written.
+    assert ev == ep.events[0].to_json() and "released_ns" not in ev
     assert meta["scenario"] == "dragging" and meta["surface"] == "flat"
     assert json.loads(meta["seed"]) == 2
     assert "gain_law" in json.loads(meta["gains"])
     assert "mujoco" in json.loads(meta["versions"])
+
+
+def test_released_ns_survives_mcap_ingest_and_canonical_parquet(tmp_path: Path) -> None:
+    """The physical end of a disturbance goes through every stage that carries events; an event
+    without it (friction_change) stays without it."""
+    from pipeline.canonical import read_canonical, write_canonical
+    from pipeline.episode import Event
+    from pipeline.ingest import read_episode
+
+    ep = run_episode("collision", 2, 3.5, event_start_s=1.6, event_stay_s=1.2, surface="flat")
+    (event,) = ep.events
+    assert event.released_ns == round((1.6 + 1.2) * 1000) * 1_000_000
+    ep.events.append(Event("friction_change", 3_000_000_000, 3_500_000_000))
+    assert ep.events[1].to_json() == {
+        "kind": "friction_change",
+        "start_ns": 3_000_000_000,
+        "end_ns": 3_500_000_000,
+    }
+    path = write_episode_mcap(tmp_path / "collision.mcap", ep)
+    recipe = Path(__file__).resolve().parents[1] / "datasets" / "sim.yaml"
+    ingested = read_episode(path, recipe)
+    assert ingested.events == ep.events
+    again = read_canonical(write_canonical(tmp_path / "collision.parquet", ingested))
+    assert again.events == ep.events
+    # Files written before released_ns existed read as None.
+    assert Event.from_json({"kind": "x", "start_ns": 1, "end_ns": 2}).released_ns is None
 
 
 def test_collect_verb_writes_episodes_and_manifest(tmp_path: Path) -> None:

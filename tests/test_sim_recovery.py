@@ -1,13 +1,15 @@
 """Closed-loop safety of the mode transitions: yield in ADAPTIVE, gentle return in RECOVERY.
 
 Each episode runs the reference controller with the model-free `ForceLimitDetector` through a
-dragging, collision or blocking event (tray / forearm taken away again after `event_stay_s`, so
-that the wiping can resume). After the event the tool must come back onto the table gently: the
+dragging, collision or blocking event on the flat table (tray / forearm taken away again after
+`event_stay_s`, so that the wiping can resume). After the event the tool must come back onto the table gently: the
 normal force stays below target + 10 N (a stiff set-point left on the path used to slam the tool
 back with tens to hundreds of newtons) and the mode goes NORMAL -> ADAPTIVE -> ... -> NORMAL.
 """
 
 from __future__ import annotations
+
+import math
 
 import mujoco
 import numpy as np
@@ -21,7 +23,7 @@ from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import run_episode
 from sim_collect.scenarios import make_scenario
-from sim_collect.scene import build_model
+from sim_collect.scene import HAND_ARRIVAL_S, build_model
 from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
 
 DURATION_S = 10.0
@@ -32,7 +34,13 @@ RECONTACT_MARGIN_N = 10.0  # peak normal force after the event: at most target +
 def _closed_loop(kind: str, seed: int) -> EpisodeLog:
     extra = {} if kind == "dragging" else {"event_stay_s": 2.0}
     return run_episode(
-        kind, seed, DURATION_S, detector=ForceLimitDetector(), event_start_s=ONSET_S, **extra
+        kind,
+        seed,
+        DURATION_S,
+        detector=ForceLimitDetector(),
+        event_start_s=ONSET_S,
+        surface="flat",
+        **extra,
     )
 
 
@@ -115,10 +123,28 @@ def test_adaptive_set_point_follows_the_arm_and_returns_at_bounded_speed() -> No
 
 def test_event_stay_is_checked() -> None:
     assert make_scenario("collision", 1, 5.0, event_stay_s=1.5).disturbance.stay_s == 1.5
-    assert make_scenario("blocking", 1, 5.0).disturbance.stay_s is None
+    # By default the tray / forearm is taken away again: 1-3 s after it is put down, or after
+    # the forearm has slid in; math.inf keeps it for good.
+    for seed in range(20):
+        stay = make_scenario("collision", seed, 5.0).disturbance.stay_s
+        assert stay is not None and 1.0 <= stay <= 3.0
+        stay = make_scenario("blocking", seed, 5.0).disturbance.stay_s
+        assert stay is not None and 1.0 + HAND_ARRIVAL_S <= stay <= 3.0 + HAND_ARRIVAL_S
+    assert make_scenario("blocking", 1, 5.0, event_stay_s=math.inf).disturbance.stay_s is None
+    with pytest.raises(ScenarioError, match=r"scenario collision: event_stay_s 'x' is not a number"):
+        make_scenario("collision", 1, 5.0, event_stay_s="x")
     with pytest.raises(ScenarioError, match=r"scenario blocking: event_stay_s 0 s is not > 0"):
         make_scenario("blocking", 1, 5.0, event_stay_s=0)
     with pytest.raises(
         ScenarioError, match="scenario dragging: event_stay_s applies to collision and blocking"
     ):
         make_scenario("dragging", 1, 5.0, event_stay_s=1.0)
+
+
+def test_a_tray_kept_for_good_is_never_released() -> None:
+    ep = run_episode(
+        "collision", 2, 3.5, event_start_s=1.6, event_stay_s=math.inf, surface="flat"
+    )
+    (event,) = ep.events
+    assert event.kind == "collision" and event.released_ns is None
+    assert ep.metadata["spec"]["disturbance"]["stay_s"] is None
