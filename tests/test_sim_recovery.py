@@ -2,9 +2,10 @@
 
 Each episode runs the reference controller with the model-free `ForceLimitDetector` through a
 dragging, collision or blocking event on the flat table (tray / forearm taken away again after
-`event_stay_s`, so that the wiping can resume). After the event the tool must come back onto the table gently: the
-normal force stays below target + 10 N (a stiff set-point left on the path used to slam the tool
-back with tens to hundreds of newtons) and the mode goes NORMAL -> ADAPTIVE -> ... -> NORMAL.
+`event_stay_s`, so that the wiping can resume). After the event the tool must come back onto the
+table gently: the normal force stays below target + 10 N (a stiff set-point left on the path used
+to slam the tool back with tens to hundreds of newtons) and the mode goes NORMAL -> ADAPTIVE ->
+... -> NORMAL.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def test_event_stay_is_checked() -> None:
         stay = make_scenario("blocking", seed, 5.0).disturbance.stay_s
         assert stay is not None and 1.0 + HAND_ARRIVAL_S <= stay <= 3.0 + HAND_ARRIVAL_S
     assert make_scenario("blocking", 1, 5.0, event_stay_s=math.inf).disturbance.stay_s is None
-    with pytest.raises(ScenarioError, match=r"scenario collision: event_stay_s 'x' is not a number"):
+    with pytest.raises(ScenarioError, match=r"scenario collision: event_stay_s 'x' is not a"):
         make_scenario("collision", 1, 5.0, event_stay_s="x")
     with pytest.raises(ScenarioError, match=r"scenario blocking: event_stay_s 0 s is not > 0"):
         make_scenario("blocking", 1, 5.0, event_stay_s=0)
@@ -142,9 +143,7 @@ def test_event_stay_is_checked() -> None:
 
 
 def test_a_tray_kept_for_good_is_never_released() -> None:
-    ep = run_episode(
-        "collision", 2, 3.5, event_start_s=1.6, event_stay_s=math.inf, surface="flat"
-    )
+    ep = run_episode("collision", 2, 3.5, event_start_s=1.6, event_stay_s=math.inf, surface="flat")
     (event,) = ep.events
     assert event.kind == "collision" and event.released_ns is None
     assert ep.metadata["spec"]["disturbance"]["stay_s"] is None

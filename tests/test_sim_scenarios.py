@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+
 import numpy as np
 import pytest
 
@@ -10,7 +13,10 @@ from sim_collect.errors import ScenarioError
 from sim_collect.runner import run_episode
 from sim_collect.scenarios import (
     EVENT_SCENARIOS,
+    NORMAL_SCENARIOS,
     SCENARIOS,
+    SEQUENCE,
+    SINGLE_SCENARIOS,
     SUITES,
     make_scenario,
     suite_episodes,
@@ -30,7 +36,8 @@ def test_normal_wiping_on_every_surface(kind: str) -> None:
     assert ep.metadata["stability"]["min_joint_limit_margin_rad"] > 0.1
 
 
-# (scenario, seed, duration, event_start_s): seeds whose obstacle is reached in the episode.
+# (scenario, seed, duration, event_start_s): seeds whose obstacle is reached in the episode, on
+# the flat table.
 EVENT_CASES = [
     ("collision", 2, 3.5, 1.6),
     ("blocking", 3, 4.0, 1.6),
@@ -43,7 +50,7 @@ EVENT_CASES = [
 def test_every_event_kind_has_its_ground_truth(
     scenario: str, seed: int, duration: float, start: float
 ) -> None:
-    ep = run_episode(scenario, seed, duration, event_start_s=start)
+    ep = run_episode(scenario, seed, duration, event_start_s=start, surface="flat")
     (event,) = ep.events
     assert event.kind == scenario and event.kind in ABNORMAL_EVENT_KINDS
     assert start * 1e9 <= event.start_ns < event.end_ns <= duration * 1e9
@@ -58,6 +65,59 @@ def test_every_event_kind_has_its_ground_truth(
     else:
         # The disturbance shows in the measured force.
         assert np.abs(during).max() > np.abs(before).max() + 3.0
+
+
+# (scenario, surface, seed): every surface carries an event that ends in the episode.
+SURFACE_CASES = [
+    ("collision", "slope", 1),
+    ("collision", "moving", 2),
+    ("blocking", "step", 1),
+    ("blocking", "convex", 2),
+    ("dragging", "concave", 1),
+    ("contact_loss", "step", 1),
+]
+
+
+@pytest.mark.parametrize(("scenario", "surface", "seed"), SURFACE_CASES)
+def test_events_end_physically_on_every_surface(scenario: str, surface: str, seed: int) -> None:
+    duration, start = 6.5, 1.8
+    spec = make_scenario(scenario, seed, duration, event_start_s=start, surface=surface)
+    ep = run_episode(scenario, seed, duration, event_start_s=start, surface=surface)
+    assert ep.metadata["surface"] == surface
+    (event,) = ep.events
+    assert event.kind == scenario and start * 1e9 <= event.start_ns < event.end_ns
+    assert event.released_ns is not None and event.start_ns <= event.released_ns < duration * 1e9
+    if scenario in ("collision", "blocking"):
+        # Taken away at the drawn time after it was put down.
+        stay = spec.disturbance.stay_s
+        assert stay is not None
+        assert event.released_ns == round((start + stay) * 1000) * 1_000_000
+    else:  # the pull is released / the contact is back: the end of the event
+        assert event.released_ns == event.end_ns
+    assert ep.metadata["events"] == [event.to_json()]
+    # Wiping again after the release: in contact at the end.
+    f_n, target = ep.columns["force.z"], ep.columns["target_force.z"]
+    assert float(np.mean(f_n[-300:])) > 0.3 * float(np.mean(target[-300:]))
+
+
+def test_event_scenarios_draw_every_surface_and_normal_ones_keep_their_draws() -> None:
+    for name in EVENT_SCENARIOS:
+        kinds = {make_scenario(name, seed, 8.0).surface.kind for seed in range(60)}
+        expected = set(SURFACE_KINDS) - ({"moving"} if name == "contact_loss" else set())
+        assert kinds == expected, name
+    assert make_scenario("dragging", 3, 8.0, surface="step").surface.kind == "step"
+    with pytest.raises(ScenarioError, match="scenario contact_loss: surface moving cannot drop"):
+        make_scenario("contact_loss", 0, 8.0, surface="moving")
+    # The normal scenarios' specs (so their episodes) are what they were before events ended
+    # and moved surfaces: the hash was taken from the code before that change.
+    specs = [make_scenario(n, s, 12.0).to_json() for n in NORMAL_SCENARIOS for s in (0, 5)]
+    text = json.dumps(specs, sort_keys=True)
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    assert digest == "809bd2155080c315009f67957e76b7d37731a787c19eddbfa31d3e374140f508"
+    step = make_scenario("step", 5, 12.0)
+    assert step.surface.friction == 0.4380709092542183 and step.disturbances == ()
+    assert step.surface.step_height == 0.016944529160577048
+    assert "disturbances" not in step.to_json() and step.to_json()["disturbance"]["kind"] == ""
 
 
 def test_friction_change_is_a_normal_event() -> None:
@@ -104,9 +164,12 @@ def test_suites_keep_events_out_of_training_and_hold_out_eval_seeds() -> None:
 
 def test_calibration_and_test_suites_cover_every_scenario_on_disjoint_seeds() -> None:
     n = 2 * len(SCENARIOS)
-    suites = {name: suite_episodes(name, n, 0) for name in ("train", "eval", "calibration", "test")}
+    names = ("train", "eval", "calibration", "test", "sequence")
+    suites = {name: suite_episodes(name, n, 0) for name in names}
     for name in ("calibration", "test"):
-        assert {s for s, _ in suites[name]} == set(SCENARIOS)
+        assert {s for s, _ in suites[name]} == set(SINGLE_SCENARIOS)  # no sequence in them
+    assert (*SINGLE_SCENARIOS, SEQUENCE) == SCENARIOS and SEQUENCE not in EVENT_SCENARIOS
+    assert {s for s, _ in suites["sequence"]} == {SEQUENCE}
     seeds = [{seed for _, seed in eps} for eps in suites.values()]
     for i, a in enumerate(seeds):
         for b in seeds[i + 1 :]:
