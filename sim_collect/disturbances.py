@@ -298,19 +298,21 @@ class DisturbanceDriver:
         return np.array(ahead[k])
 
     def _tray_pose(self, k_now: int, lead_s: float, reach_s: float | None) -> FloatArray:
-        """Free-joint pose (7,) of the tray put down across the path ahead: its near edge on the
+        """Free-joint pose (7,) of the tray put down on the path ahead: its near edge on the
         path about `lead_s` ahead of step k_now and TRAY_GAP clear of the tool, on the table
         where its slide has moved it now. With `reach_s` (the tray is taken away that long after
         it is put down), a pose the path reaches by then is taken first (gap >= TRAY_GAP, else
-        the best >= TRAY_NEAR_GAP), so the robot meets the tray before it is gone."""
+        the best >= TRAY_NEAR_GAP; lengthwise, then also turned across the path), so the robot
+        meets the tray before it is gone."""
         lead = round(lead_s * RATE_HZ)
         k0 = min(k_now + lead, self.n)
         if reach_s is not None:
             k1 = min(k_now + round(reach_s * RATE_HZ), self.n)
-            pose, gap = self._tray_search(k0, k1)
-            if gap >= TRAY_NEAR_GAP:
-                return pose
-        pose, gap = self._tray_search(k0, self.n)
+            for across in (False, True):
+                pose, gap = self._tray_search(k0, k1, across)
+                if gap >= TRAY_NEAR_GAP:
+                    return pose
+        pose, gap = self._tray_search(k0, self.n, False)
         if gap >= TRAY_MIN_GAP:
             return pose
         # No such pose: beyond the path's farthest point, as seen from the tool.
@@ -322,12 +324,13 @@ class DisturbanceDriver:
         c = p[:2] + (math.hypot(hx, hy) + TRAY_GAP) * away
         return self._tray_on_surface(c, 0.0)
 
-    def _tray_search(self, k0: int, k1: int) -> tuple[FloatArray, float]:
-        """(pose, gap [m]) of the first tray pose across the path between pattern steps k0 and
-        k1 whose edge is TRAY_GAP from the tool, else the one with the largest gap."""
-        hx, hy, _ = TRAY_HALF
+    def _tray_search(self, k0: int, k1: int, across: bool) -> tuple[FloatArray, float]:
+        """(pose, gap [m]) of the first tray pose on the path between pattern steps k0 and k1
+        whose edge is TRAY_GAP from the tool, else the one with the largest gap. The tray lies
+        lengthwise along the path's heading, or also turned across it when `across`."""
         off = self._table_offset()
         tool = np.array(self.tool[:2])
+        turns = (0.0, 0.5 * math.pi) if across else (0.0,)
         best, best_gap = np.zeros(7), -1.0
         for k in range(k0, k1, 20):
             p, v = self.tracks.pos[k] + off, self.tracks.vel[k, :2]
@@ -335,16 +338,19 @@ class DisturbanceDriver:
             if speed < 0.02:
                 continue
             u = v / speed
-            c = p[:2] + (hx + 0.01) * u
-            rel = tool - c
-            gx = abs(float(rel @ u)) - hx
-            gy = abs(float(rel[0] * -u[1] + rel[1] * u[0])) - hy
-            gap = math.hypot(max(gx, 0.0), max(gy, 0.0))
-            if gap > best_gap:
-                best_gap = gap
-                best = self._tray_on_surface(c, math.atan2(float(u[1]), float(u[0])))
-                if gap >= TRAY_GAP:
-                    break
+            for turn in turns:
+                # Half sizes along and across the heading.
+                hx, hy = TRAY_HALF[:2] if turn == 0.0 else TRAY_HALF[1::-1]
+                c = p[:2] + (hx + 0.01) * u
+                rel = tool - c
+                gx = abs(float(rel @ u)) - hx
+                gy = abs(float(rel[0] * -u[1] + rel[1] * u[0])) - hy
+                gap = math.hypot(max(gx, 0.0), max(gy, 0.0))
+                if gap > best_gap:
+                    best_gap = gap
+                    best = self._tray_on_surface(c, math.atan2(float(u[1]), float(u[0])) + turn)
+                    if gap >= TRAY_GAP:
+                        return best, best_gap
         return best, best_gap
 
     def _tray_on_surface(self, c: FloatArray, yaw: float) -> FloatArray:

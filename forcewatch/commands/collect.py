@@ -20,7 +20,8 @@ def collect(
         typer.Option(help="One scenario, e.g. flat, slope, collision (see --list)."),
     ] = None,
     suite: Annotated[
-        str | None, typer.Option(help="A suite of scenarios: train, eval or events.")
+        str | None,
+        typer.Option(help="A suite of scenarios: train, eval, events, ... (see --list)."),
     ] = None,
     episodes: Annotated[int, typer.Option(help="Number of episodes.", min=1)] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the first episode (then seed + 1, ...).")] = 0,

@@ -26,7 +26,7 @@ from pipeline.schema import Mode
 from sim_collect.errors import SimulationError
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import EpisodeSim, run_episode
-from sim_collect.scenarios import SCENARIOS, make_scenario
+from sim_collect.scenarios import SINGLE_SCENARIOS, make_scenario
 
 
 def real_time_factor(duration_s: float = 6.0, repeats: int = 3) -> None:
@@ -169,7 +169,7 @@ def stability(seeds: int = 100, duration_s: float = 3.0) -> None:
     failures, max_force, min_margin = [], 0.0, math.inf
     t0 = time.perf_counter()
     for _ in range(seeds):
-        name = str(rng.choice(SCENARIOS))
+        name = str(rng.choice(SINGLE_SCENARIOS))
         seed = int(rng.integers(0, 1_000_000))
         try:
             ep = run_episode(name, seed, duration_s, event_start_s=1.7)
