@@ -126,8 +126,11 @@ $(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL)
 $(EVALUATE_SIM): $(CALIBRATION_SIM) $(EPISODES_TEST)
 	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
 
+# Two closed-loop episodes of each event kind and of flat wiping (plots in build/reports/demo).
+DEMO_FLAGS ?= --episodes 10 --duration 12 --jobs $(JOBS)
+
 $(DEMO_SIM): $(CALIBRATION_SIM)
-	$(FW) demo build/bundles/sim --out build/reports/demo
+	$(FW) demo build/bundles/sim --out build/reports/demo $(DEMO_FLAGS)
 
 export: $(BUNDLE_SIM) ## Export build/models/sim/mixture.json as a detector bundle build/bundles/sim
 
@@ -157,13 +160,20 @@ train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on bui
 # the mixture (member 1 byte-identical, checked) -> bundle 2 calibrated on the same eval episodes
 # -> both bundles in closed loop on the same fresh seeds -> side-by-side summary.
 .PHONY: adapt
-ADAPT_SCENARIOS ?= collision,dragging,blocking
-ADAPT_EPISODES ?= 12
+# Every event kind on every surface (each disturbance ends) and a changed task parameter
+# (friction change: harvested when the controller goes compliant without a disturbance).
+ADAPT_SCENARIOS ?= collision,blocking,dragging,contact_loss,friction_change
+ADAPT_EPISODES ?= 20
 ADAPT_DURATION ?= 14
 ADAPT_EVENT_START ?= 3
 ADAPT_SEED ?= 100
 ADAPT_EVAL_SEED ?= 200
-ADAPT_DEMO = --scenarios $(ADAPT_SCENARIOS) --episodes $(ADAPT_EPISODES) --duration $(ADAPT_DURATION) --event-start $(ADAPT_EVENT_START)
+ADAPT_DEMO = --scenarios $(ADAPT_SCENARIOS) --episodes $(ADAPT_EPISODES) --duration $(ADAPT_DURATION) --event-start $(ADAPT_EVENT_START) --jobs $(JOBS)
+ADAPT_SHARE := build/reports/adapt/share.json
+# The paper's Fig. 7: long `sequence` episodes (4-6 disturbances in a row) with both bundles.
+SEQUENCE_FLAGS ?= --scenarios sequence --episodes 2 --duration 90 --seed 300 --jobs $(JOBS)
+SEQUENCE_SIM := build/reports/sequence/sim/summary.json
+SEQUENCE_SIM2 := build/reports/sequence/sim2/summary.json
 CLOSED_LOOP := build/episodes/closed_loop/manifest.json
 DATASET_STUCK := build/datasets/sim_stuck/info.json
 MIXTURE_SIM2 := build/models/sim2/mixture.json
@@ -204,9 +214,19 @@ $(ADAPT_EVAL2): $(CALIBRATION_SIM2)
 $(ADAPT_REPORT): $(CLOSED_LOOP) $(ADAPT_EVAL2) $(ADAPT_EVAL1)
 	$(BIN)/python -m export.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
 
-adapt: $(ADAPT_REPORT) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
-	@$(BIN)/python -m export.adapt show $(ADAPT_REPORT)
+# Likelihood share of each member on member 2's own windows and on member 1's validation data.
+$(ADAPT_SHARE): $(CALIBRATION_SIM2) $(DATASET_STUCK)
+	$(BIN)/python -m export.adapt share $@ build/bundles/sim2 build/datasets/sim_stuck:train build/datasets/sim_stuck:val build/datasets/sim:val
+
+$(SEQUENCE_SIM): $(CALIBRATION_SIM)
+	$(FW) demo build/bundles/sim --out build/reports/sequence/sim $(SEQUENCE_FLAGS)
+
+$(SEQUENCE_SIM2): $(CALIBRATION_SIM2)
+	$(FW) demo build/bundles/sim2 --out build/reports/sequence/sim2 $(SEQUENCE_FLAGS)
+
+adapt: $(ADAPT_REPORT) $(ADAPT_SHARE) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
+	@$(BIN)/python -m export.adapt show $(ADAPT_REPORT) $(ADAPT_SHARE)
 
 # Measured: `make adapt` after `make demo` took 149 s on 2 cores (268 s with other jobs running);
 # `make all` (about 200 s before) stays far below 20 min, so it includes the loop.
-all: $(ADAPT_REPORT) $(EVALUATE_SIM2)
+all: $(ADAPT_REPORT) $(ADAPT_SHARE) $(EVALUATE_SIM2) $(SEQUENCE_SIM) $(SEQUENCE_SIM2)

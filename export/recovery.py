@@ -54,7 +54,7 @@ def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> dict[str,
     out: list[dict[str, Any]] = []
     for j, e in enumerate(events):
         start, end = (e.start_ns - t0) / 1e9, (e.end_ns - t0) / 1e9
-        released_ns = getattr(e, "released_ns", None)
+        released_ns = e.released_ns
         release = (released_ns - t0) / 1e9 if released_ns is not None else None
         span_end = (events[j + 1].start_ns - t0) / 1e9 if j + 1 < len(events) else duration
         hit = entries[(entries >= start) & (entries < end + DETECT_GRACE_S)]

@@ -2,7 +2,8 @@
 
 Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json,
 the demo's summary.json and, when present, `make evaluate`'s build/reports/evaluate/*.json and
-`make adapt`'s build/reports/adapt/comparison.json (no torch, no simulation).
+`make adapt`'s build/reports/adapt/comparison.json and share.json, and the `sequence` demos
+under build/reports/sequence (no torch, no simulation).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ def _fmt(value: Any, spec: str = ".0f", unit: str = "") -> str:
 
 ADAPT_COMPARISON = Path("build/reports/adapt/comparison.json")
 EVALUATE_DIR = Path("build/reports/evaluate")
+SEQUENCE_DIR = Path("build/reports/sequence")
 
 
 def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARISON) -> list[str]:
@@ -52,10 +54,11 @@ def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARI
                 lines.append(f"demo {ep['episode']}: simulation failed ({ep['error']})")
                 continue
             lines.append(
-                f"demo {ep['episode']}: ADAPTIVE after onset {'yes' if ep['detected'] else 'no'}"
-                f" (latency {_fmt(ep['latency_ms'], unit=' ms')}), false alarms "
-                f"{ep['false_alarms']}, min stiffness {ep['min_stiffness_scale']:.2f}, final "
-                f"mode {ep['final_mode']}"
+                f"demo {ep['episode']}: detected {'yes' if ep['detected'] else 'no'}"
+                f" (latency {_fmt(ep['latency_ms'], unit=' ms')}), back to NORMAL "
+                f"{'yes' if ep['back_to_normal'] else 'no'}, ADAPTIVE entries "
+                f"{ep['adaptive_entries']}, false alarms {ep['false_alarms']}, min stiffness "
+                f"{ep['min_stiffness_scale']:.2f}, final mode {ep['final_mode']}"
             )
     plots = (
         sorted(Path("build/reports/calibration").glob("*.png"))
@@ -72,10 +75,35 @@ def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARI
             lines.append(f"evaluate build/bundles/{name} on unseen episodes ({evaluated}):")
             lines += format_tables(json.loads(evaluated.read_text()))
     if adapt_file.is_file():
-        from export.adapt import report_lines
+        from export.adapt import report_lines, share_lines
 
         lines += report_lines(json.loads(adapt_file.read_text()))
         lines.append(f"adapt comparison {adapt_file}")
+        share_file = adapt_file.parent / "share.json"
+        if share_file.is_file():
+            lines += share_lines(json.loads(share_file.read_text())["shares"])
+    for summary_file in sorted(SEQUENCE_DIR.glob("*/summary.json")):
+        lines += sequence_lines(json.loads(summary_file.read_text()), summary_file)
+    return lines
+
+
+def sequence_lines(summary: dict[str, Any], path: Path) -> list[str]:
+    """One line per `sequence` episode of a demo summary: events detected and back in NORMAL,
+    ADAPTIVE entries, final mode and the Fig. 7 plot."""
+    lines = []
+    for ep in summary["episodes"]:
+        if "error" in ep:
+            lines.append(f"sequence {ep['episode']} ({path}): simulation failed ({ep['error']})")
+            continue
+        res = ep["event_results"]
+        judged = [v for v in res if v["judgeable"]]
+        lines.append(
+            f"sequence {ep['episode']} with {Path(summary['bundle']).name}: "
+            f"{ep['duration_s']:.0f} s, {sum(v['detected'] for v in res)}/{len(res)} events "
+            f"detected, {sum(bool(v['back_to_normal']) for v in judged)}/{len(judged)} back in "
+            f"NORMAL in time, {ep['adaptive_entries']} ADAPTIVE entries, final mode "
+            f"{ep['final_mode']}; Fig. 7 {ep.get('fig7', 'not drawn')}"
+        )
     return lines
 
 

@@ -79,7 +79,7 @@ def judge_stuck(episode: EpisodeLog, grace_s: float | None = None) -> dict[str, 
             verdict["reason"] = "no abnormal event, NORMAL throughout"
         return verdict
     # The disturbance's physical end (released_ns) when the simulator recorded it.
-    end = max((max(e.end_ns, getattr(e, "released_ns", None) or 0) - t0) / 1e9 for e in events)
+    end = max((max(e.end_ns, e.released_ns or 0) - t0) / 1e9 for e in events)
     verdict["event_end_s"] = end
     after = t_s > end
     if (out_of_normal & after).any():
