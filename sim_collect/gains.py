@@ -22,20 +22,37 @@ class GainLaw:
 
     alpha: 4.0 /s reaches 2 % of k_max 245 ms after entering ADAPTIVE (0 % at 250 ms).
     beta: 0.4 /s brings the gains from 0 back to k_max in 2.5 s (recovery is deliberately slow).
-    release_s: ADAPTIVE is left for RECOVERY only once the detector has said normal for this
-    long without a break (hysteresis: a flag that flickers at the end of an event would
-    otherwise start RECOVERY, raise the gains and re-enter ADAPTIVE, i.e. chatter).
+    release_s: ADAPTIVE is left for RECOVERY only once the detector has said normal, and the
+    tool has moved slower than `rest_speed` [m/s], for this long without a break. Hysteresis:
+    a flag that flickers at the end of an event, or clears while a person still moves the soft
+    arm, would otherwise start RECOVERY, raise the gains against the person and re-enter
+    ADAPTIVE (chatter).
+    release_backoff, release_max_s: each re-entry into ADAPTIVE from RECOVERY (the disturbance
+    was still there) multiplies the hold by release_backoff, up to release_max_s; back in
+    NORMAL it is release_s again. Fewer probes against an obstacle that stays a while.
+    These are departures from the paper's mode switch (RECOVERY as soon as the flag clears).
     """
 
     alpha: float = 4.0
     beta: float = 0.4
     release_s: float = 0.2
+    rest_speed: float = 0.03
+    release_backoff: float = 2.0
+    release_max_s: float = 1.6
 
     def __post_init__(self) -> None:
         if not (self.alpha > 0.0 and self.beta > 0.0):
             raise SimError(f"GainLaw: alpha ({self.alpha}) and beta ({self.beta}) must be > 0 /s")
-        if not self.release_s >= 0.0:
-            raise SimError(f"GainLaw: release_s ({self.release_s}) must be >= 0 s")
+        if not (0.0 <= self.release_s <= self.release_max_s):
+            raise SimError(
+                f"GainLaw: release_s ({self.release_s}) must be in [0, release_max_s "
+                f"({self.release_max_s})] s"
+            )
+        if not (self.rest_speed > 0.0 and self.release_backoff >= 1.0):
+            raise SimError(
+                f"GainLaw: rest_speed ({self.rest_speed}) must be > 0 m/s and release_backoff "
+                f"({self.release_backoff}) >= 1"
+            )
 
     def time_to_fraction(self, fraction: float) -> float:
         """Seconds from k_max to `fraction` of k_max in ADAPTIVE mode."""
@@ -45,13 +62,23 @@ class GainLaw:
 class GainSchedule:
     """The controller's mode machine and the gain scale sigma(t) it implies.
 
-    `update(t, abnormal)` is called every control step: NORMAL -> ADAPTIVE when abnormal;
-    ADAPTIVE -> RECOVERY once normal again for `law.release_s`; RECOVERY -> ADAPTIVE when
-    abnormal, -> NORMAL when the gains are back at k_max. With `abnormal=None` (no detector) the
-    mode never changes. `entries` counts the ADAPTIVE entries so far.
+    `update(t, abnormal, tool_speed)` is called every control step: NORMAL -> ADAPTIVE when
+    abnormal; ADAPTIVE -> RECOVERY once normal again and at rest for the current release hold
+    (`GainLaw`); RECOVERY -> ADAPTIVE when abnormal, -> NORMAL when the gains are back at k_max.
+    With `abnormal=None` (no detector) the mode never changes. `entries` counts the ADAPTIVE
+    entries so far.
     """
 
-    __slots__ = ("_law", "_mode", "_normal_since", "_sigma", "_sigma0", "_t0", "entries")
+    __slots__ = (
+        "_hold",
+        "_law",
+        "_mode",
+        "_normal_since",
+        "_sigma",
+        "_sigma0",
+        "_t0",
+        "entries",
+    )
 
     def __init__(self, law: GainLaw | None = None) -> None:
         self._law = law if law is not None else GainLaw()
@@ -60,6 +87,7 @@ class GainSchedule:
         self._sigma0 = 1.0
         self._sigma = 1.0
         self._normal_since: float | None = None
+        self._hold = self._law.release_s
         self.entries = 0
 
     @property
@@ -91,23 +119,30 @@ class GainSchedule:
             return min(self._sigma0 + self._law.beta * (t - self._t0), 1.0)
         return self._sigma
 
-    def update(self, t: float, abnormal: bool | None) -> float:
-        """Advance the mode machine to time t [s] given the detector's flag; return sigma."""
+    def update(self, t: float, abnormal: bool | None, tool_speed: float = 0.0) -> float:
+        """Advance the mode machine to time t [s] given the detector's flag and the tool's speed
+        [m/s]; return sigma."""
         mode = self._mode
+        law = self._law
         if abnormal is not None:
             if abnormal:
                 self._normal_since = None
                 if mode != Mode.ADAPTIVE:
+                    if mode == Mode.RECOVERY:  # still there: wait longer before the next try
+                        self._hold = min(self._hold * law.release_backoff, law.release_max_s)
                     self.enter(Mode.ADAPTIVE, t)
                     self.entries += 1
             elif mode == Mode.ADAPTIVE:
-                if self._normal_since is None:
+                if tool_speed > law.rest_speed:
+                    self._normal_since = None
+                elif self._normal_since is None:
                     self._normal_since = t
-                if t - self._normal_since >= self._law.release_s - 1e-9:
+                if self._normal_since is not None and t - self._normal_since >= self._hold - 1e-9:
                     self.enter(Mode.RECOVERY, t)
                     self._normal_since = None
         self._sigma = self.scale_at(t)
         if self._mode == Mode.RECOVERY and self._sigma >= 1.0:
             self._mode = Mode.NORMAL
             self._sigma = 1.0
+            self._hold = law.release_s
         return self._sigma

@@ -91,3 +91,31 @@ def test_a_flickering_flag_does_not_chatter() -> None:
 def test_release_must_not_be_negative() -> None:
     with pytest.raises(SimError, match="release_s"):
         GainLaw(release_s=-0.1)
+
+
+def test_release_waits_for_rest_and_backs_off_on_reentry() -> None:
+    law = GainLaw(release_s=0.2, rest_speed=0.03, release_backoff=2.0, release_max_s=1.6)
+    sched = GainSchedule(law)
+    _run(sched, 0.0, 0.1, True)
+    # Flag clear but the arm still moves (a person pulls it): no RECOVERY.
+    for i in range(500):
+        sched.update(0.1 + i * DT, False, 0.2)
+    assert int(sched.mode) == Mode.ADAPTIVE
+    # At rest: RECOVERY after the 0.2 s hold.
+    out = [sched.update(0.6 + i * DT, False, 0.0) for i in range(300)]
+    assert int(sched.mode) == Mode.RECOVERY and max(out[:199]) == 0.0
+    # Re-entry from RECOVERY: the next hold is 0.4 s, then 0.8 s.
+    for hold in (0.4, 0.8):
+        t = 2.0 + 10 * hold
+        _run(sched, t, t + 0.1, True)
+        _run(sched, t + 0.1, t + 0.1 + hold - 0.01, False)
+        assert int(sched.mode) == Mode.ADAPTIVE
+        _run(sched, t + 0.1 + hold - 0.01, t + 0.1 + hold + 0.02, False)
+        assert int(sched.mode) == Mode.RECOVERY
+    assert sched.entries == 3
+    # Back in NORMAL, the hold is release_s again.
+    _run(sched, 20.0, 23.0, False)
+    assert int(sched.mode) == Mode.NORMAL
+    _run(sched, 23.0, 23.1, True)
+    _run(sched, 23.1, 23.31, False)
+    assert int(sched.mode) == Mode.RECOVERY
