@@ -38,6 +38,10 @@ soft mode never slams the tool back onto its path:
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
   does not fling an undamped arm; above `max_adaptive_speed` an extra brake
   `speed_brake` (|v| - v_max) opposes the tool's motion. Stiffness still goes to 0 by eq. 7.
+- Joint-limit guard (out of NORMAL, i.e. ADAPTIVE or sigma < 1): within `limit_zone` [rad]
+  of a joint limit a spring-damper torque `limit_kp` (zone - margin) - `limit_kd` qd pushes the
+  joint back, so a person dragging the soft arm cannot drive it into a limit. Stiff wiping never
+  comes that close, so NORMAL mode (and the training data) is unchanged.
 - Always: the spring terms are bounded, |K_c (x_sp - x)| <= `max_spring_force` and
   |K_rot e_rot| <= `max_spring_torque` (error clipped), so a blocked or displaced tool is pushed
   with a bounded force at any stiffness; in normal wiping the bound is never reached.
@@ -54,7 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_collect.gains import GainLaw
-from sim_collect.scene import N_JOINTS, SPONGE_STIFFNESS, TIMESTEP
+from sim_collect.scene import JOINT_LOWER, JOINT_UPPER, N_JOINTS, SPONGE_STIFFNESS, TIMESTEP
 
 FloatArray = NDArray[np.float64]
 
@@ -101,6 +105,9 @@ class ControllerConfig:
     max_spring_force: float = 60.0  # N: bound of |K_c (x_sp - x)|
     max_spring_torque: float = 12.0  # N*m: bound of |K_rot e_rot|
     damping_floor: float = 0.2  # fraction of dc_trans / dc_rot kept at any sigma (not eq. 7)
+    limit_zone: float = 0.2  # rad: the joint-limit guard acts this close to a limit
+    limit_kp: float = 200.0  # N*m/rad
+    limit_kd: float = 10.0  # N*m*s/rad (toward the limit only)
     max_adaptive_speed: float = 0.25  # m/s: ADAPTIVE brakes the tool above this speed
     speed_brake: float = 400.0  # N*s/m: brake gain on the speed above max_adaptive_speed
     gain_law: GainLaw = field(default_factory=GainLaw)
@@ -190,6 +197,7 @@ class ReferenceController:
         self._rot_attached = True
         self.clipped_steps = 0  # steps where a spring bound was active
         self.braked_steps = 0  # ADAPTIVE steps where the speed brake was active
+        self.guarded_steps = 0  # steps where the joint-limit guard acted
         self.reset_reference()
 
     # ------------------------------------------------------------------ state
@@ -547,6 +555,25 @@ class ReferenceController:
             - self._null_kp @ self._qpos
             - self._null_kd @ qd
         )
+        if adaptive or sigma < 1.0:
+            self._limit_guard()
+
+    def _limit_guard(self) -> None:
+        """Add the joint-limit guard torque (module docstring) to data.ctrl where a joint is
+        within limit_zone of a limit."""
+        cfg = self.config
+        q = self._qpos
+        low = q - JOINT_LOWER
+        high = JOINT_UPPER - q
+        zone = cfg.limit_zone
+        if low.min() >= zone and high.min() >= zone:
+            return
+        qd = self._qvel
+        push = cfg.limit_kp * (np.maximum(zone - low, 0.0) - np.maximum(zone - high, 0.0))
+        near_low, near_high = low < zone, high < zone
+        damp = np.where((near_low & (qd < 0.0)) | (near_high & (qd > 0.0)), -cfg.limit_kd * qd, 0.0)
+        self._ctrl[:] += push + damp
+        self.guarded_steps += 1
 
     def _toward(
         self, gw: float, gx: float, gy: float, gz: float, fraction: float, max_angle: float

@@ -207,6 +207,7 @@ class EpisodeSim:
                 "friction_estimate": self.controller.mu,
                 "max_tool_speed_mps": float(np.sqrt((rec[:, 6:9] ** 2).sum(axis=1)).max()),
                 "braked_steps": self.controller.braked_steps,
+                "limit_guard_steps": self.controller.guarded_steps,
             },
             "versions": {
                 "forcewatch": forcewatch.__version__,
