@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from export.recovery import judge_events
 from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode
 from sim_collect.controller import ReferenceController
@@ -73,6 +74,12 @@ def test_recovery_is_gentle_and_returns_to_normal(kind: str, seed: int) -> None:
     assert mode[-1] == Mode.NORMAL and sigma[-1] == 1.0
     assert np.all(mode[-300:] == Mode.NORMAL)
     assert float(np.mean(f_n[-500:])) > 0.5 * float(np.mean(target[-500:]))
+    # In time: NORMAL at full stiffness from 1/beta + 1 s after the disturbance ended (the tray
+    # or forearm taken away, the pull released) to the end, and little chatter on the way.
+    (verdict,) = judge_events(ep)["events"]
+    assert verdict["released_s"] is not None and verdict["judgeable"]
+    assert verdict["detected"] and verdict["back_to_normal"], verdict
+    assert verdict["adaptive_entries"] <= 2, verdict
 
 
 def test_adaptive_set_point_follows_the_arm_and_returns_at_bounded_speed() -> None:
