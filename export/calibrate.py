@@ -52,6 +52,13 @@ class CalibrationSettings:
     reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
     feed_rate_hz: float = 1000.0
 
+    def __post_init__(self) -> None:
+        if not self.cap_factor > 1.0:
+            raise CalibrationError(
+                f"cap factor {self.cap_factor} must be > 1 (the cap of A is cap factor x "
+                "threshold, so A could never reach the threshold)"
+            )
+
 
 @dataclass
 class ScoredEpisode:

@@ -198,6 +198,7 @@ def run_demo(
         "plots": plots,
         "record": recording is not None,
     }
+    DetectorRuntime(bundle_dir)  # a bad bundle fails here, in one line, not in a worker
     args = (str(bundle_dir), str(out), settings)
     results: list[dict[str, Any]] = []
     try:

@@ -194,3 +194,12 @@ def test_cli_calibrate_without_normal_episodes_fails_in_one_line(
     )
     assert res.exit_code == 1
     assert "no episode files (*.mcap, *.parquet, *.bag, *.db3, *.csv) found" in res.output
+
+
+def test_cap_factor_must_exceed_one() -> None:
+    from export.calibrate import CalibrationSettings
+    from export.errors import CalibrationError
+
+    assert CalibrationSettings(cap_factor=1.25).cap_factor == 1.25
+    with pytest.raises(CalibrationError, match="cap factor 1.0 must be > 1"):
+        CalibrationSettings(cap_factor=1.0)

@@ -57,6 +57,13 @@ def calibrate(
     reflex_margin: Annotated[
         float, typer.Option(help="Relative margin on the reflex's conformal quantile.")
     ] = 0.25,
+    cap_factor: Annotated[
+        float,
+        typer.Option(
+            help="Cap of the abnormal score A as a multiple of the threshold (> 1): how long "
+            "the flag outlasts a disturbance."
+        ),
+    ] = 2.0,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
@@ -69,6 +76,7 @@ def calibrate(
             reference_quantile=reference_quantile,
             reflex=reflex,
             reflex_margin=reflex_margin,
+            cap_factor=cap_factor,
             feed_rate_hz=rate_hz,
         )
         with episode_progress("calibrate") as done:
