@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from export.bundle import CALIBRATION_FILE, load_bundle, register_file
+from export.contact_loss import MIN_THRESHOLD_S, ContactLossRule
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
@@ -50,6 +51,9 @@ class CalibrationSettings:
     stale_periods: int = 5
     reflex: bool = False  # calibrate a force-rate reflex OR'ed with the score (export.reflex)
     reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
+    # A contact-loss rule OR'ed with the score (export.contact_loss): its knobs, threshold unset.
+    contact_loss: ContactLossRule | None = None
+    contact_loss_margin: float = 0.25  # relative margin on its conformal quantile
     feed_rate_hz: float = 1000.0
 
 
@@ -215,6 +219,9 @@ def choose_calibration(
             "reference_quantile": settings.reference_quantile,
             "margin": settings.margin,
             "reflex_margin": settings.reflex_margin if settings.reflex else None,
+            "contact_loss_margin": settings.contact_loss_margin
+            if settings.contact_loss is not None
+            else None,
             "floor_ticks": settings.floor_ticks,
             "floor": floor,
             "cap_factor": settings.cap_factor,
@@ -297,6 +304,7 @@ def calibrate_scored(
     settings: CalibrationSettings,
     provenance: dict[str, Any] | None = None,
     reflex_normal: Sequence[NDArray[np.float64]] | None = None,
+    contact_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
@@ -304,8 +312,11 @@ def calibrate_scored(
     `forcewatch evaluate` sets its baselines' thresholds on. reflex_normal: with
     settings.reflex, the force-rate statistic (K_i,) [N/s] of every normal episode (as
     `export.baselines.force_rate_stream` gives it); the reflex threshold is their conformal
-    quantile at the same per-episode alpha, times 1 + reflex_margin. `figures` are the learned
-    score's alone; `forcewatch evaluate` judges the deployed OR.
+    quantile at the same per-episode alpha, times 1 + reflex_margin. contact_normal: with
+    settings.contact_loss, the never-firing contact-loss statistic (N_i,) [s] of every normal
+    episode (`export.contact_loss.contact_loss_stream` at threshold inf); its threshold is set
+    the same way, times 1 + contact_loss_margin. `figures` are the learned score's alone;
+    `forcewatch evaluate` judges the deployed OR.
     """
     if not events:
         raise CalibrationError("no event episodes to measure detection on")
@@ -324,6 +335,20 @@ def calibrate_scored(
             threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
             feed_rate_hz=settings.feed_rate_hz,
         )
+    contact_loss = None
+    extra: dict[str, Any] = {}
+    if settings.contact_loss is not None:
+        if not contact_normal:
+            raise CalibrationError(
+                "the contact-loss rule needs the normal episodes' unloaded-time statistic"
+            )
+        maxima = np.array([float(np.max(r, initial=0.0)) for r in contact_normal])
+        q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
+        contact_loss = settings.contact_loss.with_threshold(
+            max(q * (1.0 + settings.contact_loss_margin), MIN_THRESHOLD_S)
+        )
+        extra["contact_loss_q"] = q
+        extra["contact_loss_normal_max_s"] = [float(m) for m in maxima]
     cal = Calibration(
         rule=chosen.rule,
         threshold=chosen.threshold,
@@ -335,10 +360,12 @@ def calibrate_scored(
             **chosen.method,
             "normal": [e.name for e in normal],
             "events": [e.name for e in events],
+            **extra,
             **(provenance or {}),
         },
         figures=figures,
         reflex=reflex,
+        contact_loss=contact_loss,
     )
     cal.save(bundle_dir / CALIBRATION_FILE)
     register_file(bundle_dir, CALIBRATION_FILE)

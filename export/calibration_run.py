@@ -8,6 +8,7 @@ calibration with `export.calibrate`, writes it into the bundle and draws Fig. 6/
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -214,8 +215,31 @@ def calibrate_bundle(
     reflex_normal = [
         results[p].streams["force_rate"].s for p in normal_paths if not scored[p].events
     ]
+    contact_normal = None
+    if settings.contact_loss is not None:
+        from export.contact_loss import COMMAND_Z
+        from export.evaluate import contact_loss_statistic
+
+        # The rule reads the commanded force exactly when the runtime is fed it.
+        command = COMMAND_Z if COMMAND_Z in info.command_names else None
+        template = replace(
+            settings.contact_loss, command=command, feed_rate_hz=settings.feed_rate_hz
+        )
+        settings = replace(settings, contact_loss=template)
+        contact_normal = [
+            contact_loss_statistic(results[p], template)
+            for p in normal_paths
+            if not scored[p].events
+        ]
     cal = calibrate_scored(
-        root, info.rate_hz, normal_set, event_set, settings, provenance, reflex_normal
+        root,
+        info.rate_hz,
+        normal_set,
+        event_set,
+        settings,
+        provenance,
+        reflex_normal,
+        contact_normal,
     )
     plots: list[Path] = []
     if reports_dir is not None:

@@ -38,6 +38,7 @@ from export.baselines import (
     window_features,
 )
 from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
+from export.contact_loss import COMMAND_Z, FORCE_Z, ContactLossRule, contact_loss_stream
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
@@ -160,6 +161,16 @@ def latency_summary(events: Sequence[dict[str, Any]]) -> dict[str, Any]:
 # --- scoring files (worker side) ------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class ContactTrace:
+    """What the contact-loss rule reads of one episode: sample times tick_s (N,) [s from the
+    first sample], force_z (N,) [N] and command_z (N,) [N] (None: the bundle reads none)."""
+
+    tick_s: FloatArray
+    force_z: FloatArray
+    command_z: FloatArray | None
+
+
 @dataclass
 class EpisodeScores:
     """Everything evaluate needs of one file: the bundle's ticks and the baselines' streams."""
@@ -174,6 +185,7 @@ class EpisodeScores:
     streams: dict[str, Stream] = field(default_factory=dict)
     if_ticks: FloatArray = field(default_factory=lambda: np.zeros(0))
     if_features: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    contact: ContactTrace | None = None
 
 
 _WORKER: dict[str, Any] = {}
@@ -218,6 +230,13 @@ def _score_path(path: str) -> EpisodeScores:
     )
     reflex: ReflexRule = _WORKER["reflex"]
     base.streams = {"force_rate": force_rate_stream(log, reflex.lag_s, reflex.persist_s)}
+    if FORCE_Z in log.columns:
+        command = COMMAND_Z in runtime.bundle.command_names and COMMAND_Z in log.columns
+        base.contact = ContactTrace(
+            base.streams["force_rate"].tick_s,
+            np.asarray(log.columns[FORCE_Z], dtype=np.float64),
+            np.asarray(log.columns[COMMAND_Z], dtype=np.float64) if command else None,
+        )
     if _WORKER["baselines"]:
         res = residual_stream(log)
         if res is not None:
@@ -282,23 +301,54 @@ def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> 
     return FlaggedEpisode(ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag)
 
 
+def _contact_trace(ep: EpisodeScores) -> ContactTrace:
+    if ep.contact is None:
+        raise CalibrationError(f"episode {ep.name!r} has no channel {FORCE_Z!r} for contact_loss")
+    return ep.contact
+
+
+def contact_loss_statistic(ep: EpisodeScores, rule: ContactLossRule) -> FloatArray:
+    """The never-firing contact-loss statistic (N,) [s] on the feed's samples, 0 before the
+    bundle's first tick (the runtime arms the rule then): what calibration takes maxima of."""
+    tr = _contact_trace(ep)
+    stat, _ = contact_loss_stream(tr.force_z, tr.command_z, rule.with_threshold(math.inf))
+    first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
+    return np.where(tr.tick_s < first, 0.0, stat)
+
+
+def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bool_]:
+    """The contact-loss flag (N,) on the feed's samples as the runtime raises it: the rule
+    runs from the first sample, its flag counts from the bundle's first tick."""
+    tr = _contact_trace(ep)
+    _, flag = contact_loss_stream(tr.force_z, tr.command_z, rule)
+    first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
+    return flag & (tr.tick_s >= first)
+
+
 def deployed_flag(
-    ep: EpisodeScores, learned: NDArray[np.bool_], reflex: ReflexRule | None
+    ep: EpisodeScores,
+    learned: NDArray[np.bool_],
+    reflex: ReflexRule | None,
+    contact_loss: ContactLossRule | None = None,
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it.
 
-    learned (T,): the learned flag at the model ticks ep.bundle.tick_s. Without a reflex that
-    is the answer; with one, on the feed's sample times, the learned flag (held from each tick
-    to the next) OR the force-rate reflex.
+    learned (T,): the learned flag at the model ticks ep.bundle.tick_s. Without a reflex or a
+    contact-loss rule that is the answer; with one, on the feed's sample times, the learned
+    flag (held from each tick to the next) OR the force-rate reflex OR the contact-loss rule.
     """
-    if reflex is None:
+    if reflex is None and contact_loss is None:
         return ep.bundle.tick_s, learned
     fr = ep.streams["force_rate"]
     idx = np.searchsorted(ep.bundle.tick_s, fr.tick_s + 1e-9, side="right") - 1
-    held = np.zeros(fr.tick_s.shape, dtype=bool)
+    flag = np.zeros(fr.tick_s.shape, dtype=bool)
     on = idx >= 0
-    held[on] = learned[idx[on]]
-    return fr.tick_s, held | (fr.s >= reflex.threshold)
+    flag[on] = learned[idx[on]]
+    if reflex is not None:
+        flag |= fr.s >= reflex.threshold
+    if contact_loss is not None:
+        flag |= contact_loss_flag(ep, contact_loss)
+    return fr.tick_s, flag
 
 
 def judge(
@@ -311,22 +361,23 @@ def judge(
     """(reports by detector name, baseline thresholds by name) for the evaluated episodes.
 
     Baseline thresholds use the calibration's per-episode alpha on the normal calibration
-    episodes' statistics, with the smaller of the bundle's margins (learned, reflex), so no
-    baseline is held to a looser margin than a part of the bundle; a baseline the episodes
-    cannot feed is left out.
+    episodes' statistics, with the smallest of the bundle's margins (learned, reflex, contact
+    loss), so no baseline is held to a looser margin than a part of the bundle; a baseline the
+    episodes cannot feed is left out.
     """
     method = calibration.method
     alpha = float(method.get("alpha_episode_target", 0.01))
-    margins = [method.get("margin"), method.get("reflex_margin")]
+    margins = [method.get(k) for k in ("margin", "reflex_margin", "contact_loss_margin")]
     margin = min([float(m) for m in margins if m is not None] or [0.25])
     reports: dict[str, dict[str, Any]] = {}
     flagged, learned = [], []
     for ep in evaluated:
         _, flag = flags_of(ep.bundle, calibration.rule, calibration.threshold)
         learned.append(_flagged(ep, ep.bundle.tick_s, flag))
-        flagged.append(_flagged(ep, *deployed_flag(ep, flag, calibration.reflex)))
+        deployed = deployed_flag(ep, flag, calibration.reflex, calibration.contact_loss)
+        flagged.append(_flagged(ep, *deployed))
     reports[BUNDLE] = detector_report(flagged, grace_s)
-    if calibration.reflex is not None:
+    if calibration.reflex is not None or calibration.contact_loss is not None:
         reports[BUNDLE_LEARNED] = detector_report(learned, grace_s)
     thresholds: dict[str, Threshold] = {}
     streams: dict[str, list[Stream]] = {}
@@ -363,7 +414,10 @@ def judge(
             ],
             grace_s,
         )
-    return reports, {k: v.to_json() for k, v in thresholds.items()}
+    out = {k: v.to_json() for k, v in thresholds.items()}
+    if calibration.contact_loss is not None:  # the bundle's own, from calibration.json
+        out["contact_loss"] = calibration.contact_loss.to_json()
+    return reports, out
 
 
 def calibration_files(calibration: Calibration, bundle_dir: Path) -> list[Path]:

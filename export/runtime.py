@@ -10,7 +10,9 @@ average enters the last-L history, the window is scored once and the abnormal sc
 the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
 With a `reflex` in calibration.json, a model-free force-rate reflex (`export.reflex`) runs on
 every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired), from
-the moment the first window is full, like the learned flag.
+the moment the first window is full, like the learned flag. With a `contact_loss` rule
+(`export.contact_loss`) the same holds for it: it reads F_z and, when the rule names one, the
+commanded target force on every sample, and `contact_loss_on` tells when it fired.
 A bundle whose graph has a `command` input (bundle.json `inputs.command`) needs the controller's
 command (C,) with every sample, averaged like velocity and force; without it the sample faults.
 """
@@ -26,6 +28,7 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from export.bundle import BundleInfo, load_bundle
+from export.contact_loss import ContactLoss
 from export.errors import BundleError
 from export.reflex import ForceRateReflex
 from export.threshold import AbnormalIntegrator, Calibration
@@ -120,6 +123,11 @@ class DetectorRuntime:
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
         self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
+        self.contact_loss: ContactLoss | None = None
+        self._fz_index, self._cz_index = 0, -1
+        if calibration.contact_loss is not None:
+            self.contact_loss = ContactLoss(calibration.contact_loss)
+            self._fz_index, self._cz_index = self._contact_channels()
         self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
         self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
         self._cmd = np.zeros((1, self.L, self.n_commands), dtype=np.float32)
@@ -128,6 +136,25 @@ class DetectorRuntime:
             self._feed["command"] = self._cmd
         self._warm_up()
         self.reset()
+
+    def _contact_channels(self) -> tuple[int, int]:
+        """(force index, command index or -1) the contact-loss rule reads; BundleError if the
+        bundle lacks a channel the rule names."""
+        rule = self.calibration.contact_loss
+        assert rule is not None
+        targets, commands = list(self.bundle.target_names), list(self.bundle.command_names)
+        if rule.force not in targets:
+            raise BundleError(
+                f"{self.bundle.root}: contact_loss reads {rule.force!r}, not a force of {targets}"
+            )
+        if rule.command is None:
+            return targets.index(rule.force), -1
+        if rule.command not in commands:
+            raise BundleError(
+                f"{self.bundle.root}: contact_loss reads command {rule.command!r}, not a "
+                f"command input of the bundle ({commands})"
+            )
+        return targets.index(rule.force), commands.index(rule.command)
 
     def _warm_up(self) -> None:
         for _ in range(WARMUP_RUNS):
@@ -141,7 +168,10 @@ class DetectorRuntime:
         self._integrator.reset()
         if self.reflex is not None:
             self.reflex.reset()
+        if self.contact_loss is not None:
+            self.contact_loss.reset()
         self.reflex_on = False
+        self.contact_loss_on = False
         self._bin: int | None = None
         self._v_sum = np.zeros(self.n_inputs, dtype=np.float64)
         self._f_sum = np.zeros(self.n_targets, dtype=np.float64)
@@ -207,6 +237,8 @@ class DetectorRuntime:
                 self._refill_abnormal = True
                 if self.reflex is not None:
                     self.reflex.reset()
+                if self.contact_loss is not None:
+                    self.contact_loss.reset()
                 self.faults += 1
                 self.last_fault = f"no sample for {(t - self._last_t_ns) / 1e6:.1f} ms"
         self._last_t_ns = t
@@ -233,9 +265,13 @@ class DetectorRuntime:
             # Armed with the learned part: only once the window is full (the first L periods
             # hold the approach and touch-down, which neither part is judged on).
             self.reflex_on = self.reflex.update(f) and self._filled >= self.L
+        if self.contact_loss is not None:
+            cz = float(c[self._cz_index]) if self._cz_index >= 0 else None
+            fired = self.contact_loss.update(float(f[self._fz_index]), cz)
+            self.contact_loss_on = fired and self._filled >= self.L
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)
-        if self.reflex_on and not self._last.abnormal:
+        if (self.reflex_on or self.contact_loss_on) and not self._last.abnormal:
             return Detection(self._last.score, self._last.abnormal_score, True)
         return self._last
 

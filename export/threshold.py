@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from export.bundle import atomic_write_json, read_json
+from export.contact_loss import ContactLossRule
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 
@@ -92,6 +93,8 @@ class Calibration:
     """calibration.json: the rule, the threshold, controller laws (alpha, beta, k_max), figures.
 
     reflex: an optional force-rate reflex OR'ed with the learned flag (`export.reflex`).
+    contact_loss: an optional contact-loss rule OR'ed with it too (`export.contact_loss`); a
+    calibration.json without the key has none.
     """
 
     rule: IntegrationRule
@@ -103,6 +106,7 @@ class Calibration:
     method: dict[str, Any] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)
     reflex: ReflexRule | None = None
+    contact_loss: ContactLossRule | None = None
 
     @staticmethod
     def uncalibrated(rate_hz: float, stale_periods: int = 5) -> Calibration:
@@ -125,6 +129,7 @@ class Calibration:
             "method": self.method,
             "figures": self.figures,
             "reflex": None if self.reflex is None else self.reflex.to_json(),
+            "contact_loss": None if self.contact_loss is None else self.contact_loss.to_json(),
         }
 
     @staticmethod
@@ -149,6 +154,9 @@ class Calibration:
                 reflex=None
                 if data.get("reflex") is None
                 else ReflexRule.from_json(data["reflex"], source),
+                contact_loss=None
+                if data.get("contact_loss") is None
+                else ContactLossRule.from_json(data["contact_loss"], source),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -14,6 +14,9 @@ from training.artifacts import save_member
 from training.config import ModelConfig
 from training.mixture import entry_for, write_mixture
 from training.model import ForceMDN
+
+if TYPE_CHECKING:
+    from export.contact_loss import ContactLossRule
 
 NORMALIZATION = {
     "input_mean": [0.05, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -183,8 +186,10 @@ def calibrate_by_hand(
     cap_factor: float = 2.0,
     stale_periods: int = 5,
     reflex_threshold: float | None = None,
+    contact_loss: ContactLossRule | None = None,
 ) -> None:
-    """Write a hand-set calibration.json (optionally with a force-rate reflex [N/s])."""
+    """Write a hand-set calibration.json (optionally with a force-rate reflex [N/s] and a
+    contact-loss rule)."""
     import json
 
     from export.bundle import CALIBRATION_FILE, register_file
@@ -201,6 +206,7 @@ def calibrate_by_hand(
         k_max=1.0,
         method={"name": "hand-set for a test"},
         reflex=None if reflex_threshold is None else ReflexRule(reflex_threshold),
+        contact_loss=contact_loss,
     )
     cal.save(bundle / CALIBRATION_FILE)
     register_file(bundle, CALIBRATION_FILE)

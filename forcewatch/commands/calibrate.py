@@ -57,11 +57,33 @@ def calibrate(
     reflex_margin: Annotated[
         float, typer.Option(help="Relative margin on the reflex's conformal quantile.")
     ] = 0.25,
+    contact_loss: Annotated[
+        bool,
+        typer.Option(
+            help="Also calibrate a model-free contact-loss rule (unloaded too long while it "
+            "should press) that the runtime ORs with the learned score (same false-alarm "
+            "target)."
+        ),
+    ] = False,
+    contact_loss_margin: Annotated[
+        float, typer.Option(help="Relative margin on the contact-loss rule's conformal quantile.")
+    ] = 0.25,
+    contact_loss_fraction: Annotated[
+        float,
+        typer.Option(
+            help="Unloaded below this fraction of the commanded force (bundles fed a command)."
+        ),
+    ] = 0.3,
+    contact_loss_arm_s: Annotated[
+        float,
+        typer.Option(help="Loaded time that arms the contact-loss rule \\[s]."),
+    ] = 0.3,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
         from export.calibrate import CalibrationSettings
         from export.calibration_run import calibrate_bundle
+        from export.contact_loss import ContactLossRule
 
         settings = CalibrationSettings(
             target_far_per_hour=target_far,
@@ -69,6 +91,12 @@ def calibrate(
             reference_quantile=reference_quantile,
             reflex=reflex,
             reflex_margin=reflex_margin,
+            contact_loss=ContactLossRule(
+                unload_fraction=contact_loss_fraction, arm_s=contact_loss_arm_s
+            )
+            if contact_loss
+            else None,
+            contact_loss_margin=contact_loss_margin,
             feed_rate_hz=rate_hz,
         )
         with episode_progress("calibrate") as done:
@@ -112,6 +140,17 @@ def calibrate(
             typer.echo(
                 f"reflex: force rate >= {cal.reflex.threshold:.0f} N/s for "
                 f"{cal.reflex.persist_s * 1000:.0f} ms (OR'ed; figures above are the score's)"
+            )
+        cl = cal.contact_loss
+        if cl is not None:
+            below = (
+                f"F_z < {cl.unload_fraction:g} x {cl.command}"
+                if cl.command
+                else f"F_z < {cl.unload_n:g} N"
+            )
+            typer.echo(
+                f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms once loaded "
+                f"{cl.arm_s * 1000:.0f} ms, held {cl.hold_s * 1000:.0f} ms (OR'ed)"
             )
         typer.echo(f"wrote {Path(bundle) / 'calibration.json'}")
         for p in plots:

@@ -1,0 +1,260 @@
+"""Contact-loss rule: streaming equals batch, arming and hold-and-disarm, calibration, JSON,
+the runtime ORs it, and evaluate counts it in the deployed flag."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from export.baselines import Stream
+from export.calibrate import CalibrationSettings, ScoredEpisode, calibrate_scored
+from export.contact_loss import ContactLoss, ContactLossRule, contact_loss_stream
+from export.errors import BundleError, CalibrationError
+from export.evaluate import ContactTrace, EpisodeScores, judge
+from export.runtime import DetectorRuntime
+from export.threshold import Calibration, IntegrationRule
+from forcewatch.cli import build_app
+from pipeline.ingest import write_canonical
+from tests.bundle_factory import calibrate_by_hand, make_toy_bundle
+from tests.synthetic.generator import Anomaly, make_episode
+
+REPO = Path(__file__).resolve().parents[1]
+# Unloaded spans [ms] of the trace below: touch-down bounce (before arming), a normal 80 ms
+# step down, a 100 ms one soon after, and a 600 ms contact loss.
+APPROACH_MS = 50
+UNLOADED_MS = [(120, 300), (1000, 1080), (1400, 1500), (2000, 2600)]
+
+
+def _trace(seed: int = 0, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """(F_z (n,), command (n,)) [N] at 1 kHz: a 8-12 N commanded sine, pressed to within noise,
+    0.2 N (noise) during the approach and the UNLOADED_MS spans."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 1000.0
+    command = 10.0 + 2.0 * np.sin(2 * np.pi * 0.5 * t)
+    fz = command + rng.normal(0.0, 0.3, n)
+    fz[:APPROACH_MS] = 0.2
+    for a, b in UNLOADED_MS:
+        fz[a:b] = 0.2 + rng.normal(0.0, 0.05, b - a)
+    return fz, command
+
+
+def _stream(
+    rule: ContactLossRule, fz: np.ndarray, cmd: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(statistic, flag) of the streaming rule fed sample by sample."""
+    cl = ContactLoss(rule)
+    flags, stats = [], []
+    for i in range(fz.shape[0]):
+        flags.append(cl.update(float(fz[i]), None if cmd is None else float(cmd[i])))
+        stats.append(cl.statistic)
+    return np.array(stats), np.array(flags)
+
+
+@pytest.mark.parametrize("threshold", [math.inf, 0.05, 0.09, 0.15])
+@pytest.mark.parametrize("command", [True, False])
+def test_streaming_equals_batch(threshold: float, command: bool) -> None:
+    fz, cmd = _trace(1)
+    rule = ContactLossRule(threshold, command="target_force.z" if command else None)
+    feed = cmd if command else None
+    stat, flag = contact_loss_stream(fz, feed, rule)
+    s_stat, s_flag = _stream(rule, fz, feed)
+    assert np.array_equal(s_flag, flag)
+    assert np.array_equal(s_stat, stat)
+    if threshold == math.inf:
+        assert not flag.any()
+        # The bounce before arming never counts; each armed run is measured to its length.
+        assert stat[:600].max() == 0.0
+        assert stat[999:1100].max() == pytest.approx(0.080)
+        assert stat[1399:1510].max() == pytest.approx(0.100)
+        assert stat.max() == pytest.approx(0.600)
+
+
+def test_arming_hold_and_disarm() -> None:
+    fz, cmd = _trace(2)
+    rule = ContactLossRule(0.05, command="target_force.z")
+    _, flag = contact_loss_stream(fz, cmd, rule)
+    on = np.flatnonzero(flag)
+    # Fires on the 50th unloaded sample of the step down and holds 250 ms; the 100 ms dip at
+    # 1.4 s finds it disarmed (only 100 ms loaded since the hold ended); the contact loss fires
+    # at 2.049 s and clears after 250 ms although the tool is still unloaded.
+    expected = [*range(1049, 1299), *range(2049, 2299)]
+    assert on.tolist() == expected
+    # A higher threshold: the steps stay below it, the 1.4 s dip is armed but too short.
+    _, flag = contact_loss_stream(fz, cmd, rule.with_threshold(0.15))
+    assert np.flatnonzero(flag).tolist() == list(range(2149, 2399))
+
+
+def test_rule_json_round_trip_and_errors(tmp_path: Path) -> None:
+    rule = ContactLossRule(0.14, 0.25, 2.0, 0.4, 0.2, 500.0, command="target_force.z")
+    assert ContactLossRule.from_json(rule.to_json(), "x") == rule
+    assert (rule.arm, rule.hold) == (200, 100)
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss must be an object"):
+        ContactLossRule.from_json({"kind": "force_rate"}, "c.json")
+    bad = rule.to_json()
+    del bad["arm_s"]
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: bad or missing 'arm_s'"):
+        ContactLossRule.from_json(bad, "c.json")
+    bad = {**rule.to_json(), "hold_s": -1.0}
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: hold_s must be positive"):
+        ContactLossRule.from_json(bad, "c.json")
+    bad = {**rule.to_json(), "command": 3}
+    with pytest.raises(CalibrationError, match=r"contact_loss: bad or missing 'command'"):
+        ContactLossRule.from_json(bad, "c.json")
+    cal = Calibration(IntegrationRule(-5.0, 0.01, 2.0), 1.0, contact_loss=rule)
+    cal.save(tmp_path / "calibration.json")
+    assert Calibration.load(tmp_path / "calibration.json").contact_loss == rule
+    # An older calibration.json without the key has no rule.
+    data = json.loads((tmp_path / "calibration.json").read_text())
+    del data["contact_loss"]
+    assert Calibration.from_json(data, "old.json").contact_loss is None
+
+
+def _scored(name: str, duration_s: float = 20.0) -> ScoredEpisode:
+    tick = np.arange(0.2, duration_s, 0.01)
+    return ScoredEpisode(name, tick, np.zeros_like(tick), np.zeros(tick.shape, bool), duration_s)
+
+
+def test_calibration_sets_the_threshold_from_the_normal_maxima(tmp_path: Path) -> None:
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    maxima = np.linspace(0.03, 0.13, 20)
+    normal = [_scored(f"n{i}") for i in range(20)]
+    event = _scored("e")
+    event.events.append(("contact_loss", 5.0, 6.0))
+    contact = [np.array([0.0, m, 0.5 * m]) for m in maxima]
+    # 18 false alarms/h over 20 s episodes: alpha 0.1, the ceil(21 * 0.9) = 19th smallest.
+    settings = CalibrationSettings(
+        target_far_per_hour=18.0, contact_loss=ContactLossRule(), contact_loss_margin=0.5
+    )
+    cal = calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, contact)
+    assert cal.contact_loss is not None
+    assert cal.contact_loss.threshold == pytest.approx(maxima[18] * 1.5)
+    assert cal.method["contact_loss_margin"] == 0.5
+    assert Calibration.load(bundle / "calibration.json").contact_loss == cal.contact_loss
+    # A normal set that never unloads while armed gets the 20 ms floor, not a hair trigger.
+    zero = [np.zeros(3) for _ in range(20)]
+    cal = calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, zero)
+    assert cal.contact_loss is not None and cal.contact_loss.threshold == 0.02
+    with pytest.raises(CalibrationError, match="unloaded-time statistic"):
+        calibrate_scored(bundle, 100.0, normal, [event], settings)
+
+
+def test_runtime_ors_the_rule_from_the_first_full_window(tmp_path: Path) -> None:
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    rule = ContactLossRule(0.05)  # the toy bundle has no command input: F_z < 1.5 N
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, contact_loss=rule)
+    rt = DetectorRuntime(bundle)
+    fz, _ = _trace(3)
+    force = np.zeros((fz.shape[0], 3))
+    force[:, 2] = fz
+    t_ns = np.arange(fz.shape[0], dtype=np.int64) * 1_000_000
+    flags, parts = [], []
+    for i in range(fz.shape[0]):
+        flags.append(rt.update(int(t_ns[i]), np.zeros(6), force[i]).abnormal)
+        parts.append(rt.contact_loss_on)
+    _, batch = contact_loss_stream(fz, None, rule)
+    assert np.array_equal(np.array(flags), batch) and flags == parts
+    assert np.flatnonzero(flags)[0] == 1049
+    # Fired inside the first window (L = 4 periods of 10 ms), the rule's flag is not raised.
+    early = ContactLossRule(0.005, arm_s=0.005, hold_s=0.01)
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, contact_loss=early)
+    rt = DetectorRuntime(bundle)
+    dip = np.full(60, 10.0)
+    dip[10:30] = 0.0
+    got = [
+        rt.update(int(t_ns[i]), np.zeros(6), np.array([0, 0, dip[i]])).abnormal for i in range(60)
+    ]
+    _, unmasked = contact_loss_stream(dip, None, early)
+    assert unmasked[:30].any() and not any(got)
+    # A rule that reads a command the bundle is not fed cannot run.
+    calibrate_by_hand(
+        bundle, reference=-1e9, threshold=1.0, contact_loss=ContactLossRule(0.05, command="c")
+    )
+    with pytest.raises(BundleError, match="contact_loss reads command 'c'"):
+        DetectorRuntime(bundle)
+
+
+def _episode(name: str, fz: np.ndarray, events: list[tuple[str, float, float]]) -> EpisodeScores:
+    """An EpisodeScores at 1 kHz whose learned score never flags (ticks every 10 ms)."""
+    n = fz.shape[0]
+    sample_s = np.arange(n) / 1000.0
+    tick = np.arange(0.04, n / 1000.0, 0.01)
+    scored = ScoredEpisode(name, tick, np.zeros_like(tick), np.zeros(tick.shape, bool), n / 1e3)
+    scored.events.extend(events)
+    ep = EpisodeScores(name, name, name, "flat", n / 1e3, list(events), scored)
+    ep.streams = {"force_rate": Stream(sample_s, np.zeros(n))}
+    ep.contact = ContactTrace(sample_s, fz, None)
+    rng = np.random.default_rng(n)
+    ep.if_ticks, ep.if_features = tick, rng.normal(0.0, 1.0, (tick.shape[0], 27))
+    return ep
+
+
+def test_evaluate_counts_a_contact_loss_longer_than_the_threshold() -> None:
+    rule = ContactLossRule(0.12)
+    cal = Calibration(
+        IntegrationRule(-1e9, 0.01, 2.0),
+        1.0,
+        method={"alpha_episode_target": 0.1, "margin": 0.25, "contact_loss_margin": 0.25},
+        contact_loss=rule,
+    )
+    fz = np.full(4000, 10.0)
+    long_loss, short_loss = fz.copy(), fz.copy()
+    long_loss[2000:2200] = 0.0  # 200 ms unloaded
+    short_loss[2000:2100] = 0.0  # 100 ms unloaded
+    normal = fz.copy()
+    normal[1000:1100] = 0.0  # a 100 ms step down in a normal episode: no alarm
+    evaluated = [
+        _episode("long", long_loss, [("contact_loss", 2.0, 2.5)]),
+        _episode("short", short_loss, [("contact_loss", 2.0, 2.5)]),
+        _episode("normal", normal, []),
+    ]
+    reports, thresholds = judge(cal, evaluated, [_episode("cal", fz, [])])
+    by_episode = {e["episode"]: e for e in reports["bundle"]["events"]}
+    assert by_episode["long"]["detected"]
+    assert by_episode["long"]["latency_ms"] == pytest.approx(119.0)
+    assert not by_episode["short"]["detected"]
+    assert reports["bundle"]["normal"]["false_alarms"] == 0
+    assert reports["bundle_learned_only"]["summary"]["detected"] == 0
+    assert thresholds["contact_loss"]["threshold"] == 0.12
+
+
+def test_cli_calibrate_contact_loss_and_evaluate(tmp_path: Path) -> None:
+    from tests.bundle_factory import OracleScorer, make_module_bundle
+
+    bundle = make_module_bundle(tmp_path / "b", OracleScorer())
+    cal_dir, held = tmp_path / "cal", tmp_path / "held"
+    cal_dir.mkdir()
+    held.mkdir()
+    for seed in range(3):
+        ep = make_episode(seed, 3.0)
+        ep.columns["force.z"][1500 : 1540 + 10 * seed] = 0.0  # normal 40-60 ms step downs
+        ep.metadata.update(rate_hz=1000.0, scenario="step")
+        write_canonical(cal_dir / f"step_{seed}.parquet", ep)
+    ep = make_episode(9, 3.0, anomalies=[Anomaly("force_step", 1.5)])
+    write_canonical(cal_dir / "event.parquet", ep)
+    ep = make_episode(10, 3.0, anomalies=[Anomaly("contact_loss", 1.5, 0.3)])
+    write_canonical(held / "loss.parquet", ep)
+    recipe = str(REPO / "datasets" / "sim.yaml")
+    args = ["calibrate", str(bundle), "--normal", str(cal_dir), "--events", str(cal_dir)]
+    args += ["--recipe", recipe, "--reports", str(tmp_path / "r"), "--jobs", "1"]
+    res = CliRunner().invoke(build_app(), [*args, "--contact-loss"])
+    assert res.exit_code == 0, res.output
+    assert "contact loss: F_z < 1.5 N for >= 75 ms" in res.output
+    saved = json.loads((bundle / "calibration.json").read_text())
+    assert saved["contact_loss"]["command"] is None  # the bundle has no command input
+    assert saved["contact_loss"]["threshold"] == pytest.approx(0.060 * 1.25)
+    assert saved["method"]["contact_loss_normal_max_s"] == pytest.approx([0.04, 0.05, 0.06])
+    out = tmp_path / "e.json"
+    res = CliRunner().invoke(
+        build_app(),
+        ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe, "--jobs", "1"],
+    )
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    (event,) = data["detectors"]["bundle"]["events"]
+    assert event["detected"] and event["latency_ms"] <= 80.0
+    assert data["thresholds"]["contact_loss"]["threshold"] == pytest.approx(0.075)
