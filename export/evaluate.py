@@ -4,7 +4,10 @@
 does) to the bundle's `DetectorRuntime` under the bundle's own calibration.json, and computes the
 baselines of `export.baselines` on the same samples. Baseline thresholds are chosen on the
 bundle's calibration episodes (the normal files calibration.json records, or ones given) at the
-bundle's per-episode false-alarm target. Nothing is written into the bundle.
+bundle's per-episode false-alarm target. Nothing is written into the bundle. The `bundle` row
+is the flag as deployed: the learned flag OR the force-rate reflex OR the contact-loss rule
+(each when calibration.json has it, in batch form on the feed's samples, armed from the first
+tick like the runtime); `bundle_learned_only` is the learned flag alone.
 
 Judging rules (`detector_report`), per detector:
 - An abnormal event is detected when the flag is on at some tick in [start, end + grace); its
