@@ -201,5 +201,5 @@ def test_cap_factor_must_exceed_one() -> None:
     from export.errors import CalibrationError
 
     assert CalibrationSettings(cap_factor=1.25).cap_factor == 1.25
-    with pytest.raises(CalibrationError, match="cap factor 1.0 must be > 1"):
+    with pytest.raises(CalibrationError, match=r"cap factor 1\.0 must be > 1"):
         CalibrationSettings(cap_factor=1.0)
