@@ -117,8 +117,9 @@ SCORE_STEPS ?= 1
 # margin 0.6 on the learned threshold: with 0.25, step episodes of other seeds still alarmed.
 # cap 1.25 x threshold (was 2): A drains below the threshold about 1 s sooner after a disturbance
 # ends, which the closed loop needs to be back in NORMAL within 1/beta + 1 s (issue-10 note).
-# --contact-loss: the model-free contact-loss rule (export/contact_loss.py), OR'ed like the reflex.
-CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss
+# --contact-loss: the model-free contact-loss rule (export/contact_loss.py), OR'ed like the reflex;
+# margin 0.1 chosen on the tuning seeds 4 050 037- (0.25 caught 4 of 6 contact losses there).
+CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)
