@@ -14,7 +14,8 @@ Judging rules (`detector_report`), per detector:
   latency runs from the ground-truth start to the first such tick.
 - A false alarm is a rising edge of the flag in an episode without abnormal events
   (`normal.false_alarms`); its rate per hour has a one-sided 95 % Poisson upper bound.
-- `outside_event_alarms`: rising edges in event episodes outside every [start, end + grace).
+- `outside_event_alarms`: rising edges in event episodes outside every [start, end + grace);
+  `outside_alarms` lists them ({episode, scenario, t_s}) so that each can be looked at.
 """
 
 from __future__ import annotations
@@ -75,11 +76,9 @@ def match_events(
     tick_s (K,) [s] and flag (K,) are one detector's output on one episode; events hold
     (kind, start_s, end_s) of its abnormal events.
     """
-    inside = np.zeros(flag.shape[0], dtype=bool)
     rows: list[dict[str, Any]] = []
     for kind, start, end in events:
         span = (tick_s >= start) & (tick_s < end + grace_s)
-        inside |= span
         hits = np.flatnonzero(span & flag)
         latency = 1000.0 * float(tick_s[hits[0]] - start) if hits.size else None
         rows.append(
@@ -91,9 +90,26 @@ def match_events(
                 "latency_ms": latency,
             }
         )
+    return rows, len(outside_alarm_times(tick_s, flag, event_mask(tick_s, events, grace_s)))
+
+
+def outside_alarm_times(
+    tick_s: FloatArray, flag: NDArray[np.bool_], inside: NDArray[np.bool_]
+) -> list[float]:
+    """Times [s] (ticks tick_s (K,)) of the rising edges of flag (K,) where inside (K,) is
+    False: the alarms away from every event's [start, end + grace)."""
     edges = rising_edges(flag)
-    outside = int(np.sum(~inside[edges])) if edges.size else 0
-    return rows, outside
+    return [float(tick_s[i]) for i in edges if not inside[i]]
+
+
+def event_mask(
+    tick_s: FloatArray, events: Sequence[EventSpan], grace_s: float
+) -> NDArray[np.bool_]:
+    """(K,) True at ticks inside some event's [start, end + grace_s)."""
+    inside = np.zeros(tick_s.shape[0], dtype=bool)
+    for _, start, end in events:
+        inside |= (tick_s >= start) & (tick_s < end + grace_s)
+    return inside
 
 
 @dataclass(frozen=True)
@@ -114,11 +130,18 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
     outside = 0
     normal_n, normal_alarms, normal_s = 0, 0, 0.0
     per_scenario: dict[str, dict[str, Any]] = {}
+    outside_list: list[dict[str, Any]] = []
     for ep in episodes:
         if ep.events:
             rows, out = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
             events += [{"episode": ep.name, "scenario": ep.scenario, **r} for r in rows]
             outside += out
+            if out:
+                inside = event_mask(ep.tick_s, ep.events, grace_s)
+                outside_list += [
+                    {"episode": ep.name, "scenario": ep.scenario, "t_s": t}
+                    for t in outside_alarm_times(ep.tick_s, ep.flag, inside)
+                ]
             continue
         alarms = int(rising_edges(ep.flag).size)
         normal_n += 1
@@ -144,6 +167,7 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
             "per_hour_upper95": poisson_upper95(normal_alarms, hours),
         },
         "outside_event_alarms": outside,
+        "outside_alarms": outside_list,
         "summary": latency_summary(events),
         "per_kind": per_kind,
         "per_scenario": per_scenario,

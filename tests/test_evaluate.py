@@ -75,7 +75,13 @@ def test_detector_report_counts_rising_edges_on_normal_episodes() -> None:
         "minutes": pytest.approx(1 / 3),
         "false_alarms": 1,
     }
-    assert rep["outside_event_alarms"] == 0
+    assert rep["outside_event_alarms"] == 0 and rep["outside_alarms"] == []
+    late = FlaggedEpisode("e1", "blocking", 10.0, [("blocking", 2.0, 3.0)], T, _flag((7.5, 7.6)))
+    outside = detector_report([late])
+    assert outside["outside_event_alarms"] == 1
+    ((alarm,),) = [outside["outside_alarms"]]
+    assert alarm["episode"] == "e1" and alarm["scenario"] == "blocking"
+    assert alarm["t_s"] == pytest.approx(7.5, abs=0.011)
     ((row,),) = [rep["events"]]
     assert row["episode"] == "e0" and row["latency_ms"] == pytest.approx(30.0, abs=1e-6)
     assert rep["summary"] == {
