@@ -303,6 +303,16 @@ def gain_law_of(episodes: Sequence[ScoredEpisode]) -> tuple[float, float, float]
     return law.alpha, law.beta, 1.0
 
 
+def _maxima_quantile(
+    statistics: Sequence[NDArray[np.float64]], chosen: Calibration
+) -> tuple[float, NDArray[np.float64]]:
+    """(conformal quantile, per-episode maxima (E,)) of a model-free rule's statistic on the
+    normal episodes, at the chosen calibration's per-episode alpha (reflex, contact loss)."""
+    maxima = np.array([float(np.max(r, initial=0.0)) for r in statistics])
+    q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
+    return q, maxima
+
+
 def calibrate_scored(
     bundle_dir: Path,
     rate_hz: float,
@@ -336,8 +346,7 @@ def calibrate_scored(
     if settings.reflex:
         if not reflex_normal:
             raise CalibrationError("the reflex needs the normal episodes' force-rate statistic")
-        maxima = np.array([float(np.max(r, initial=0.0)) for r in reflex_normal])
-        q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
+        q, _ = _maxima_quantile(reflex_normal, chosen)
         reflex = ReflexRule(
             threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
             feed_rate_hz=settings.feed_rate_hz,
@@ -349,8 +358,7 @@ def calibrate_scored(
             raise CalibrationError(
                 "the contact-loss rule needs the normal episodes' unloaded-time statistic"
             )
-        maxima = np.array([float(np.max(r, initial=0.0)) for r in contact_normal])
-        q, _ = conformal_quantile(maxima, float(chosen.method["alpha_episode_target"]))
+        q, maxima = _maxima_quantile(contact_normal, chosen)
         contact_loss = settings.contact_loss.with_threshold(
             max(q * (1.0 + settings.contact_loss_margin), MIN_THRESHOLD_S)
         )

@@ -126,7 +126,10 @@ _WORKER: dict[str, Any] = {}
 
 def _init_worker(bundle_dir: str, out_dir: str, settings: dict[str, Any]) -> None:
     """One runtime per process (ONNX Runtime sessions are not shared across processes)."""
-    runtime = DetectorRuntime(bundle_dir)
+    _use_runtime(DetectorRuntime(bundle_dir), out_dir, settings)
+
+
+def _use_runtime(runtime: DetectorRuntime, out_dir: str, settings: dict[str, Any]) -> None:
     _WORKER.update(
         runtime=runtime, recorder=RecordingDetector(runtime), out=Path(out_dir), **settings
     )
@@ -198,12 +201,12 @@ def run_demo(
         "plots": plots,
         "record": recording is not None,
     }
-    DetectorRuntime(bundle_dir)  # a bad bundle fails here, in one line, not in a worker
+    runtime = DetectorRuntime(bundle_dir)  # a bad bundle fails here, in one line
     args = (str(bundle_dir), str(out), settings)
     results: list[dict[str, Any]] = []
     try:
         if jobs <= 1 or len(plan) <= 1:
-            _init_worker(*args)
+            _use_runtime(runtime, str(out), settings)
             done: Iterable[tuple[dict[str, Any], EpisodeLog | None]] = map(_run_one, plan)
             pool = None
         else:
@@ -291,9 +294,7 @@ def _plot(
     from export.plots import plot_closed_loop
 
     t0 = int(episode.t_ns[0])
-    spans = [
-        (e["kind"], (e["start_ns"] - t0) / 1e9, (e["end_ns"] - t0) / 1e9) for e in entry["events"]
-    ]
+    spans = _spans(episode, entry, to_release=False)
     return plot_closed_loop(
         out / f"{name}.png",
         (episode.t_ns - t0) / 1e9,
@@ -310,16 +311,17 @@ def _plot(
     )
 
 
-def _spans(episode: EpisodeLog, entry: dict[str, Any]) -> list[tuple[str, float, float]]:
+def _spans(
+    episode: EpisodeLog, entry: dict[str, Any], to_release: bool
+) -> list[tuple[str, float, float]]:
+    """(kind, start, end) [s from the first sample] of the entry's events; with to_release the
+    span ends at the physical end (`released_ns`) when it is known."""
     t0 = int(episode.t_ns[0])
-    return [
-        (
-            e["kind"],
-            (e["start_ns"] - t0) / 1e9,
-            (e.get("released_ns") or e["end_ns"]) / 1e9 - t0 / 1e9,
-        )
-        for e in entry["events"]
-    ]
+    out = []
+    for e in entry["events"]:
+        end = (e.get("released_ns") or e["end_ns"]) if to_release else e["end_ns"]
+        out.append((e["kind"], (e["start_ns"] - t0) / 1e9, (end - t0) / 1e9))
+    return out
 
 
 def _fig7(
@@ -346,6 +348,6 @@ def _fig7(
         runtime.calibration.threshold,
         episode.columns["mode"],
         episode.columns["stiffness_scale"],
-        _spans(episode, entry),
+        _spans(episode, entry, to_release=True),
         f"{name}: closed loop (Fig. 7), shaded from event start to release",
     )

@@ -133,15 +133,12 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
     outside_list: list[dict[str, Any]] = []
     for ep in episodes:
         if ep.events:
-            rows, out = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
+            rows, _ = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
             events += [{"episode": ep.name, "scenario": ep.scenario, **r} for r in rows]
-            outside += out
-            if out:
-                inside = event_mask(ep.tick_s, ep.events, grace_s)
-                outside_list += [
-                    {"episode": ep.name, "scenario": ep.scenario, "t_s": t}
-                    for t in outside_alarm_times(ep.tick_s, ep.flag, inside)
-                ]
+            inside = event_mask(ep.tick_s, ep.events, grace_s)
+            times = outside_alarm_times(ep.tick_s, ep.flag, inside)
+            outside += len(times)
+            outside_list += [{"episode": ep.name, "scenario": ep.scenario, "t_s": t} for t in times]
             continue
         alarms = int(rising_edges(ep.flag).size)
         normal_n += 1

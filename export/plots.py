@@ -60,15 +60,7 @@ def plot_force_band(
     fig, axes = plt.subplots(d, 1, figsize=(10, 2.2 * d), sharex=True, squeeze=False)
     for j in range(d):
         ax = axes[j, 0]
-        ax.fill_between(
-            t_s,
-            mean[:, j] - 3 * std[:, j],
-            mean[:, j] + 3 * std[:, j],
-            color="tab:blue",
-            alpha=0.25,
-            label="predicted mean ± 3σ",
-        )
-        ax.plot(t_s, mean[:, j], color="tab:blue", lw=1.0, label="predicted mean")
+        _band(ax, t_s, mean[:, j], std[:, j], 1.0)
         ax.plot(t_s, force[:, j], color="black", lw=0.8, label="measured")
         _shade(ax, events)
         ax.set_ylabel(f"{names[j]} [N]")
@@ -142,26 +134,58 @@ def plot_closed_loop(
     ax = axes[1]
     ax.plot(score_t_s, score, color="black", lw=0.8)
     ax.set_ylabel("score [nat]")
-    finite = score[np.isfinite(score)]
-    if finite.size:
-        top = float(finite.max())
-        med = float(np.median(finite))
-        ax.set_ylim(max(float(finite.min()), med - 4.0 * max(top - med, 1.0)) - 1.0, top + 1.0)
-    ax = axes[2]
-    ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="A")
-    ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
-    ax.set_ylabel("A [nat·s]")
-    ax.legend(loc="upper right", fontsize=7)
-    ax = axes[3]
-    ax.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
-    ax.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
-    ax.set_ylabel("scale")
-    ax.set_xlabel("time [s]")
-    ax.legend(loc="lower left", fontsize=7)
+    _score_limits(ax, score, 4.0)
+    _controller_panels(axes[2], axes[3], t_s, abnormal, threshold, mode, stiffness, "A")
     for a in axes:
         _shade(a, events)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _score_limits(ax: Any, score: NDArray[Any], spreads: float) -> None:
+    """Keep the normal score range readable: events drop the score by orders of magnitude, so
+    the axis stops `spreads` times (top - median) below the median."""
+    finite = score[np.isfinite(score)]
+    if finite.size:
+        top = float(finite.max())
+        med = float(np.median(finite))
+        low = max(float(finite.min()), med - spreads * max(top - med, 1.0))
+        ax.set_ylim(low - 1.0, top + 1.0)
+
+
+def _controller_panels(
+    ax_a: Any,
+    ax_mode: Any,
+    t_s: NDArray[np.float64],
+    abnormal: NDArray[Any],
+    threshold: float,
+    mode: NDArray[Any],
+    stiffness: NDArray[Any],
+    a_label: str,
+) -> None:
+    """A (N,) with the threshold on ax_a; stiffness scale and mode (N,) on ax_mode."""
+    ax_a.plot(t_s, abnormal, color="tab:purple", lw=1.0, label=a_label)
+    ax_a.axhline(threshold, color="tab:red", ls="--", label="threshold")
+    ax_a.set_ylabel("A [nat·s]")
+    ax_a.legend(loc="upper right", fontsize=7)
+    ax_mode.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
+    ax_mode.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
+    ax_mode.set_ylabel("scale")
+    ax_mode.set_xlabel("time [s]")
+    ax_mode.legend(loc="lower left", fontsize=7)
+
+
+def _band(ax: Any, t_s: NDArray[Any], mean: NDArray[Any], std: NDArray[Any], lw: float) -> None:
+    """Predicted mean and mean +- 3 std at times t_s."""
+    ax.fill_between(
+        t_s,
+        mean - 3 * std,
+        mean + 3 * std,
+        color="tab:blue",
+        alpha=0.25,
+        label="predicted mean ± 3σ",
+    )
+    ax.plot(t_s, mean, color="tab:blue", lw=lw, label="predicted mean")
 
 
 def plot_fig7(
@@ -185,16 +209,7 @@ def plot_fig7(
     plt = _pyplot()
     fig, axes = plt.subplots(4, 1, figsize=(12, 9), sharex=True)
     ax = axes[0]
-    mean, std = band[:, 0], band[:, 1]
-    ax.fill_between(
-        tick_s,
-        mean - 3 * std,
-        mean + 3 * std,
-        color="tab:blue",
-        alpha=0.25,
-        label="predicted mean ± 3σ",
-    )
-    ax.plot(tick_s, mean, color="tab:blue", lw=0.8, label="predicted mean")
+    _band(ax, tick_s, band[:, 0], band[:, 1], 0.8)
     ax.plot(tick_s, force_z, color="black", lw=0.7, label="F_z measured")
     ax.set_ylabel("F_z [N]")
     ax.legend(loc="upper right", fontsize=7, ncol=3)
@@ -203,24 +218,12 @@ def plot_fig7(
     for m in range(member_scores.shape[1]):
         ax.plot(tick_s, member_scores[:, m], lw=0.7, label=f"member {m + 1}")
     ax.plot(tick_s, score, color="black", lw=0.9, label="mixture (logsumexp)")
-    finite = score[np.isfinite(score)]
-    if finite.size:
-        top = float(finite.max())
-        med = float(np.median(finite))
-        ax.set_ylim(max(float(finite.min()), med - 6.0 * max(top - med, 1.0)) - 1.0, top + 1.0)
+    _score_limits(ax, score, 6.0)
     ax.set_ylabel("score [nat]")
     ax.legend(loc="lower left", fontsize=7, ncol=3)
-    ax = axes[2]
-    ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="abnormal score A")
-    ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
-    ax.set_ylabel("A [nat·s]")
-    ax.legend(loc="upper right", fontsize=7)
-    ax = axes[3]
-    ax.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
-    ax.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
-    ax.set_ylabel("scale")
-    ax.set_xlabel("time [s]")
-    ax.legend(loc="lower left", fontsize=7)
+    _controller_panels(
+        axes[2], axes[3], t_s, abnormal, threshold, mode, stiffness, "abnormal score A"
+    )
     for a in axes:
         _shade(a, events)
     fig.tight_layout()

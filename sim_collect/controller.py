@@ -197,6 +197,8 @@ class ReferenceController:
         self._rot_attached = True
         self.clipped_steps = 0  # steps where a spring bound was active
         self.braked_steps = 0  # ADAPTIVE steps where the speed brake was active
+        # Tool speed [m/s] of the last ADAPTIVE step (the mode machine's rest test reads it).
+        self.adaptive_speed = 0.0
         self.guarded_steps = 0  # steps where the joint-limit guard acted
         self.reset_reference()
 
@@ -516,6 +518,7 @@ class ReferenceController:
             # Damp toward rest (the held reference velocity would drive the soft arm), and brake
             # above max_adaptive_speed: the safe-compliance departure from eq. 7.
             speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            self.adaptive_speed = speed
             brake = 0.0
             if speed > cfg.max_adaptive_speed:
                 brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed

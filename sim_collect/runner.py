@@ -122,9 +122,8 @@ class EpisodeSim:
                 driver.before_step(i, k)
             mujoco.mj_step1(m, d)
             if detector is not None:
-                v = state[6:9]
-                speed = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
-                sigma = sched.update(t, abnormal, speed)
+                # The rest test only matters in ADAPTIVE, whose steps keep adaptive_speed fresh.
+                sigma = sched.update(t, abnormal, ctl.adaptive_speed)
                 mode_code = float(sched.mode)
             ref_pos = pos_list[k]
             ref_vel = vel_list[k]
