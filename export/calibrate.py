@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from export.bundle import CALIBRATION_FILE, load_bundle, register_file
-from export.contact_loss import MIN_THRESHOLD_S, ContactLossRule
+from export.contact_loss import MIN_DROP, MIN_THRESHOLD_S, ContactLossRule
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
@@ -54,6 +54,9 @@ class CalibrationSettings:
     # A contact-loss rule OR'ed with the score (export.contact_loss): its knobs, threshold unset.
     contact_loss: ContactLossRule | None = None
     contact_loss_margin: float = 0.25  # relative margin on its conformal quantile
+    # Calibrate the rule's drop trigger too (its drop_threshold), with this relative margin.
+    contact_loss_drop: bool = False
+    contact_loss_drop_margin: float = 0.25
     feed_rate_hz: float = 1000.0
 
     def __post_init__(self) -> None:
@@ -229,6 +232,9 @@ def choose_calibration(
             "contact_loss_margin": settings.contact_loss_margin
             if settings.contact_loss is not None
             else None,
+            "contact_loss_drop_margin": settings.contact_loss_drop_margin
+            if settings.contact_loss is not None and settings.contact_loss_drop
+            else None,
             "floor_ticks": settings.floor_ticks,
             "floor": floor,
             "cap_factor": settings.cap_factor,
@@ -322,6 +328,7 @@ def calibrate_scored(
     provenance: dict[str, Any] | None = None,
     reflex_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_normal: Sequence[NDArray[np.float64]] | None = None,
+    contact_drop_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
@@ -332,7 +339,10 @@ def calibrate_scored(
     quantile at the same per-episode alpha, times 1 + reflex_margin. contact_normal: with
     settings.contact_loss, the never-firing contact-loss statistic (N_i,) [s] of every normal
     episode (`export.contact_loss.contact_loss_stream` at threshold inf); its threshold is set
-    the same way, times 1 + contact_loss_margin. `figures` are the learned score's alone;
+    the same way, times 1 + contact_loss_margin. contact_drop_normal: with
+    settings.contact_loss_drop, the never-firing drop statistic (N_i,) of every normal episode
+    (`export.contact_loss.contact_loss_statistics`), for the drop threshold, times
+    1 + contact_loss_drop_margin. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
     if not events:
@@ -364,6 +374,18 @@ def calibrate_scored(
         )
         extra["contact_loss_q"] = q
         extra["contact_loss_normal_max_s"] = [float(m) for m in maxima]
+        if settings.contact_loss_drop:
+            if not contact_drop_normal:
+                raise CalibrationError(
+                    "the contact-loss drop trigger needs the normal episodes' drop statistic"
+                )
+            q_drop, drops = _maxima_quantile(contact_drop_normal, chosen)
+            contact_loss = contact_loss.with_threshold(
+                contact_loss.threshold,
+                max(q_drop * (1.0 + settings.contact_loss_drop_margin), MIN_DROP),
+            )
+            extra["contact_loss_drop_q"] = q_drop
+            extra["contact_loss_normal_max_drop"] = [float(m) for m in drops]
     cal = Calibration(
         rule=chosen.rule,
         threshold=chosen.threshold,

@@ -226,10 +226,10 @@ def calibrate_bundle(
     reflex_normal = [
         results[p].streams["force_rate"].s for p in normal_paths if not scored[p].events
     ]
-    contact_normal = None
+    contact_normal = contact_drop_normal = None
     if settings.contact_loss is not None:
         from export.contact_loss import COMMAND_Z
-        from export.evaluate import contact_loss_statistic
+        from export.evaluate import contact_loss_statistics
 
         # The rule reads the commanded force exactly when the runtime is fed it.
         command = COMMAND_Z if COMMAND_Z in info.command_names else None
@@ -237,11 +237,13 @@ def calibrate_bundle(
             settings.contact_loss, command=command, feed_rate_hz=settings.feed_rate_hz
         )
         settings = replace(settings, contact_loss=template)
-        contact_normal = [
-            contact_loss_statistic(results[p], template)
+        statistics = [
+            contact_loss_statistics(results[p], template)
             for p in normal_paths
             if not scored[p].events
         ]
+        contact_normal = [run for run, _ in statistics]
+        contact_drop_normal = [drop for _, drop in statistics]
     cal = calibrate_scored(
         root,
         info.rate_hz,
@@ -251,6 +253,7 @@ def calibrate_bundle(
         provenance,
         reflex_normal,
         contact_normal,
+        contact_drop_normal,
     )
     plots: list[Path] = []
     if reports_dir is not None:

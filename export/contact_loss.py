@@ -6,18 +6,26 @@ commanded target force, `command`, when the bundle is fed one) or else F_z < unl
 that is neither, a small command with a small force, counts for neither run).
 
 The rule is armed once the tool has been loaded continuously for `arm_s`: neither the start of
-an episode (approach and touch-down) nor the time after the rule fired counts. While armed, the
-statistic is the length [s] of the current unloaded run; the rule fires when it reaches
-`threshold` [s], stays on for `hold_s`, then clears and disarms until the tool has been loaded
-for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed loop the
-controller goes compliant on the alarm and may lift off, and a flag that stayed on while the
-tool is unloaded would keep it compliant for ever.
+an episode (approach and touch-down) nor the time after the rule fired counts. While armed it
+reads two statistics of an unloaded sample and fires when either reaches its threshold:
+- the length [s] of the current unloaded run (`threshold`): slow, but it catches any loss;
+- the *drop*: the force lost over the last `drop_window_s`, max(F_z over the window) - F_z, as a
+  fraction of max(command_z, drop_floor_n) (`drop_threshold`; inf: off). When the table falls
+  away the sponge unloads at once (about 30 % of the command per 10 ms in the simulated cell),
+  while sliding over a normal step edge unloads it gradually (measured on the calibration
+  normals: at most about 0.35 of the command per 20 ms). The drop fires 20-40 ms after the loss
+  starts; the run length, which must wait out the 1-2 cm step downs, about 175 ms.
+On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
+been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
+loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
+while the tool is unloaded would keep it compliant for ever.
 
-Why: when the surface drops away the force controller descends at most about 0.15 m/s, so the
-unloaded time grows with the drop depth, while a normal step down (1-2 cm) is found again within
-about 130 ms. The threshold is calibrated like the force-rate reflex (`export.reflex`): the
-split-conformal quantile of the normal calibration episodes' per-episode maxima of the
-statistic at the bundle's per-episode false-alarm target, times 1 + margin (`export.calibrate`).
+Why the run length at all: when the surface drops away the force controller descends at most
+about 0.15 m/s, so the unloaded time grows with the drop depth, while a normal step down
+(1-2 cm) is found again within about 130 ms. Both thresholds are calibrated like the force-rate
+reflex (`export.reflex`): the split-conformal quantile of the normal calibration episodes'
+per-episode maxima of the statistic at the bundle's per-episode false-alarm target, times
+1 + margin (`export.calibrate`).
 
 `ContactLoss` is the streaming form (one `update` per sample) and `contact_loss_stream` the
 batch form; they agree sample for sample on a uniform feed.
@@ -26,6 +34,7 @@ batch form; they agree sample for sample on a uniform feed.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -40,6 +49,8 @@ FloatArray = NDArray[np.float64]
 # Calibration never sets the threshold below this [s]: a normal set that never unloads while
 # armed (q = 0) must not give a rule that fires on the first unloaded sample.
 MIN_THRESHOLD_S = 0.02
+# Nor the drop threshold below this fraction of the command, for the same reason.
+MIN_DROP = 0.1
 
 
 @dataclass(frozen=True)
@@ -47,7 +58,9 @@ class ContactLossRule:
     """threshold [s] of unloaded time while armed; unload_fraction of command_z; unload_n [N]
     (fallback without a command, and the least force that counts as loaded); arm_s, hold_s [s];
     feed_rate_hz: the controller rate; force, command: the channels it reads (command None: a
-    velocity-only bundle, the absolute unload_n)."""
+    velocity-only bundle, the absolute unload_n); drop_threshold: the drop [fraction of
+    max(command_z, drop_floor_n)] over drop_window_s [s] that fires on an unloaded sample
+    (inf: the drop trigger is off)."""
 
     threshold: float = math.inf
     unload_fraction: float = 0.3
@@ -57,6 +70,9 @@ class ContactLossRule:
     feed_rate_hz: float = 1000.0
     force: str = FORCE_Z
     command: str | None = None
+    drop_threshold: float = math.inf
+    drop_window_s: float = 0.02
+    drop_floor_n: float = 5.0
 
     @property
     def arm(self) -> int:
@@ -68,9 +84,22 @@ class ContactLossRule:
         """Samples the flag stays on after firing (the firing sample included)."""
         return max(1, round(self.hold_s * self.feed_rate_hz))
 
-    def with_threshold(self, threshold: float) -> ContactLossRule:
-        """The same rule with another threshold [s]."""
-        return replace(self, threshold=threshold)
+    @property
+    def drop_window(self) -> int:
+        """Samples back the drop is measured over."""
+        return max(1, round(self.drop_window_s * self.feed_rate_hz))
+
+    def with_threshold(
+        self, threshold: float, drop_threshold: float | None = None
+    ) -> ContactLossRule:
+        """The same rule with another threshold [s] (and drop threshold, when given)."""
+        if drop_threshold is None:
+            return replace(self, threshold=threshold)
+        return replace(self, threshold=threshold, drop_threshold=drop_threshold)
+
+    def never_firing(self) -> ContactLossRule:
+        """Both thresholds inf: the rule whose statistics calibration takes maxima of."""
+        return replace(self, threshold=math.inf, drop_threshold=math.inf)
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (calibration.json `contact_loss`)."""
@@ -84,9 +113,14 @@ class ContactLossRule:
             "feed_rate_hz": self.feed_rate_hz,
             "force": self.force,
             "command": self.command,
+            "drop_threshold": self.drop_threshold if math.isfinite(self.drop_threshold) else None,
+            "drop_window_s": self.drop_window_s,
+            "drop_floor_n": self.drop_floor_n,
             "units": "s",
             "rule": "after arm_s loaded, on for hold_s once F_z < unload_fraction * command "
-            "(else < unload_n) for threshold s; then disarmed until loaded arm_s again",
+            "(else < unload_n) for threshold s, or once such a sample has lost drop_threshold "
+            "* max(command, drop_floor_n) within drop_window_s; then disarmed until loaded "
+            "arm_s again",
         }
 
     @staticmethod
@@ -112,16 +146,44 @@ class ContactLossRule:
                 feed_rate_hz=float(data["feed_rate_hz"]),
                 force=force,
                 command=command,
+                # Calibrations written before the drop trigger existed have none of its keys.
+                drop_threshold=math.inf
+                if data.get("drop_threshold") is None
+                else float(data["drop_threshold"]),
+                drop_window_s=float(data.get("drop_window_s", 0.02)),
+                drop_floor_n=float(data.get("drop_floor_n", 5.0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: contact_loss: bad or missing {exc}") from exc
-        for name in ("threshold", "unload_fraction", "unload_n", "arm_s", "hold_s", "feed_rate_hz"):
+        names = ("threshold", "unload_fraction", "unload_n", "arm_s", "hold_s", "feed_rate_hz")
+        for name in (*names, "drop_window_s", "drop_floor_n"):
             value = getattr(rule, name)
             if not (math.isfinite(value) and value > 0):
                 raise CalibrationError(
                     f"{source}: contact_loss: {name} must be positive and finite, got {value}"
                 )
+        if not rule.drop_threshold > 0:
+            raise CalibrationError(
+                f"{source}: contact_loss: drop_threshold must be positive, "
+                f"got {rule.drop_threshold}"
+            )
         return rule
+
+
+def drop_fraction(
+    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+) -> FloatArray:
+    """(N,) force lost over the last drop_window samples, max(F_z[i-W..i]) - F_z[i] >= 0, as a
+    fraction of max(command_z[i], drop_floor_n) (of drop_floor_n without a command)."""
+    fz = np.asarray(force_z, dtype=np.float64)
+    w = rule.drop_window
+    padded = np.concatenate([np.full(w, -np.inf), fz])
+    peak = np.lib.stride_tricks.sliding_window_view(padded, w + 1).max(axis=1)
+    if command_z is None or rule.command is None:
+        scale: FloatArray | float = rule.drop_floor_n
+    else:
+        scale = np.maximum(np.asarray(command_z, dtype=np.float64), rule.drop_floor_n)
+    return np.asarray((peak - fz) / scale, dtype=np.float64)
 
 
 def unloaded_loaded(
@@ -147,15 +209,36 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
 def contact_loss_stream(
     force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Batch form: (statistic (N,) [s], flag (N,)) for samples force_z, command_z (N,) [N].
+    """Batch form: (statistic (N,) [s], flag (N,)) for samples force_z, command_z (N,) [N];
+    the statistic is the unloaded run length while armed.
 
-    With threshold inf the rule never fires and the statistic is the one to calibrate on.
+    With both thresholds inf (`never_firing`) the rule never fires and the statistic is the one
+    to calibrate on (`contact_loss_statistics` gives the drop's too).
     """
+    stat, flag, _ = _stream(force_z, command_z, rule)
+    return stat, flag
+
+
+def contact_loss_statistics(
+    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+) -> tuple[FloatArray, FloatArray]:
+    """(unloaded run [s] (N,), drop (N,)) of the never-firing rule, 0 until it first arms and
+    the drop 0 on loaded samples: what calibration takes per-episode maxima of."""
+    stat, _, drop = _stream(force_z, command_z, rule.never_firing())
+    return stat, drop
+
+
+def _stream(
+    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
+    """(run statistic (N,) [s], flag (N,), drop statistic (N,)) of the batch rule."""
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
     n = unloaded.shape[0]
     run_u, run_l = _run_lengths(unloaded), _run_lengths(loaded)
+    drop_all = np.where(unloaded, drop_fraction(force_z, command_z, rule), 0.0)
     idx = np.arange(n, dtype=np.int64)
     stat = np.zeros(n, dtype=np.float64)
+    drop = np.zeros(n, dtype=np.float64)
     flag = np.zeros(n, dtype=bool)
     start = 0  # disarmed, nothing loaded counted before `start`
     while start < n:
@@ -165,14 +248,16 @@ def contact_loss_stream(
             break
         a = start + int(armed[0]) + 1  # first sample judged armed
         stat[a:] = run_u[a:] / rule.feed_rate_hz
-        fired = np.flatnonzero(stat[a:] >= rule.threshold)
+        drop[a:] = drop_all[a:]
+        fired = np.flatnonzero((stat[a:] >= rule.threshold) | (drop[a:] >= rule.drop_threshold))
         if fired.size == 0:
             break
         f = a + int(fired[0])
         stat[f + 1 :] = 0.0
+        drop[f + 1 :] = 0.0
         flag[f : f + rule.hold] = True
         start = f + rule.hold
-    return stat, flag
+    return stat, flag, drop
 
 
 class ContactLoss:
@@ -188,29 +273,39 @@ class ContactLoss:
         self._loaded = 0
         self._unloaded = 0
         self._hold = 0
+        self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
         self.statistic = 0.0  # [s] the current unloaded run while armed
+        self.drop = 0.0  # the drop of the current sample while armed and unloaded
 
     def update(self, force_z: float, command_z: float | None = None) -> bool:
-        """True on the sample the unloaded run reaches threshold and for hold_s after it."""
+        """True on the sample the unloaded run or the drop reaches its threshold and for hold_s
+        after it."""
         rule = self.rule
+        self._recent.append(force_z)
         if self._hold > 0:
             self._hold -= 1
             self.statistic = 0.0
+            self.drop = 0.0
             return True
         if command_z is None or rule.command is None:
             unloaded = force_z < rule.unload_n
+            scale = rule.drop_floor_n
         else:
             unloaded = force_z < rule.unload_fraction * command_z
+            scale = max(command_z, rule.drop_floor_n)
+        self.drop = 0.0
         if unloaded:
             self._loaded = 0
             self._unloaded = self._unloaded + 1 if self._armed else 0
+            if self._armed:
+                self.drop = (max(self._recent) - force_z) / scale
         else:
             self._unloaded = 0
             self._loaded = self._loaded + 1 if force_z >= rule.unload_n else 0
             if self._loaded >= rule.arm:
                 self._armed = True
         self.statistic = self._unloaded / rule.feed_rate_hz
-        if self.statistic >= rule.threshold:
+        if self.statistic >= rule.threshold or self.drop >= rule.drop_threshold:
             self._armed = False
             self._loaded = 0
             self._unloaded = 0

@@ -42,7 +42,13 @@ from export.baselines import (
     window_features,
 )
 from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
-from export.contact_loss import COMMAND_Z, FORCE_Z, ContactLossRule, contact_loss_stream
+from export.contact_loss import (
+    COMMAND_Z,
+    FORCE_Z,
+    ContactLossRule,
+    contact_loss_stream,
+)
+from export.contact_loss import contact_loss_statistics as contact_loss_statistics_of
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
@@ -331,13 +337,17 @@ def _contact_trace(ep: EpisodeScores) -> ContactTrace:
     return ep.contact
 
 
-def contact_loss_statistic(ep: EpisodeScores, rule: ContactLossRule) -> FloatArray:
-    """The never-firing contact-loss statistic (N,) [s] on the feed's samples, 0 before the
-    bundle's first tick (the runtime arms the rule then): what calibration takes maxima of."""
+def contact_loss_statistics(
+    ep: EpisodeScores, rule: ContactLossRule
+) -> tuple[FloatArray, FloatArray]:
+    """The never-firing contact-loss statistics on the feed's samples, (unloaded run [s] (N,),
+    drop (N,)), 0 before the bundle's first tick (the runtime arms the rule then): what
+    calibration takes maxima of."""
     tr = _contact_trace(ep)
-    stat, _ = contact_loss_stream(tr.force_z, tr.command_z, rule.with_threshold(math.inf))
+    run, drop = contact_loss_statistics_of(tr.force_z, tr.command_z, rule)
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
-    return np.where(tr.tick_s < first, 0.0, stat)
+    before = tr.tick_s < first
+    return np.where(before, 0.0, run), np.where(before, 0.0, drop)
 
 
 def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bool_]:
@@ -391,7 +401,8 @@ def judge(
     """
     method = calibration.method
     alpha = float(method.get("alpha_episode_target", 0.01))
-    margins = [method.get(k) for k in ("margin", "reflex_margin", "contact_loss_margin")]
+    keys = ("margin", "reflex_margin", "contact_loss_margin", "contact_loss_drop_margin")
+    margins = [method.get(k) for k in keys]
     margin = min([float(m) for m in margins if m is not None] or [0.25])
     reports: dict[str, dict[str, Any]] = {}
     flagged, learned = [], []

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,12 @@ from typer.testing import CliRunner
 
 from export.baselines import Stream
 from export.calibrate import CalibrationSettings, ScoredEpisode, calibrate_scored
-from export.contact_loss import ContactLoss, ContactLossRule, contact_loss_stream
+from export.contact_loss import (
+    ContactLoss,
+    ContactLossRule,
+    contact_loss_statistics,
+    contact_loss_stream,
+)
 from export.errors import BundleError, CalibrationError
 from export.evaluate import ContactTrace, EpisodeScores, judge
 from export.runtime import DetectorRuntime
@@ -258,3 +264,76 @@ def test_cli_calibrate_contact_loss_and_evaluate(tmp_path: Path) -> None:
     (event,) = data["detectors"]["bundle"]["events"]
     assert event["detected"] and event["latency_ms"] <= 80.0
     assert data["thresholds"]["contact_loss"]["threshold"] == pytest.approx(0.075)
+
+
+def _unloading(fall_ms: int, n: int = 3000, start: int = 1500) -> np.ndarray:
+    """F_z (n,) [N] at 1 kHz pressed at 10 N, falling linearly to 0.2 N over fall_ms from
+    `start`, unloaded for 300 ms, then pressed again."""
+    fz = np.full(n, 10.0)
+    fz[start : start + fall_ms] = np.linspace(10.0, 0.2, fall_ms)
+    fz[start + fall_ms : start + fall_ms + 300] = 0.2
+    return fz
+
+
+@pytest.mark.parametrize("fall_ms", [5, 15, 60])
+def test_drop_trigger_streaming_equals_batch(fall_ms: int) -> None:
+    fz = _unloading(fall_ms)
+    cmd = np.full_like(fz, 10.0)
+    rule = ContactLossRule(0.15, command="target_force.z", drop_threshold=0.5)
+    stat, flag = contact_loss_stream(fz, cmd, rule)
+    s_stat, s_flag = _stream(rule, fz, cmd)
+    assert np.array_equal(s_flag, flag) and np.array_equal(s_stat, stat)
+
+
+def test_a_fast_unloading_fires_on_the_drop_a_gradual_one_waits_for_the_run() -> None:
+    cmd = np.full(3000, 10.0)
+    rule = ContactLossRule(0.15, command="target_force.z", drop_threshold=0.5)
+    # Falls 9.8 N in 15 ms: the first unloaded sample (F_z < 3 N, about 10 ms in) has lost
+    # about 7 N, 0.7 of the command, within 20 ms: fires there.
+    fast_fz = _unloading(15)
+    first = int(np.flatnonzero(fast_fz < 3.0)[0])
+    _, fast = contact_loss_stream(fast_fz, cmd, rule)
+    assert first - 1500 in (10, 11) and np.flatnonzero(fast)[0] == first
+    # Falls over 60 ms: 20 ms lose 3.3 N < 0.5 x 10 N, so only the run length fires, on the
+    # 150th unloaded sample (the first is about 43 ms into the fall).
+    slow_fz = _unloading(60)
+    first = int(np.flatnonzero(slow_fz < 3.0)[0])
+    _, slow = contact_loss_stream(slow_fz, cmd, rule)
+    assert first - 1500 in (42, 43) and np.flatnonzero(slow)[0] == first + 149
+    # The never-firing statistics: the drop's maximum is what calibration reads.
+    run, drop = contact_loss_statistics(_unloading(15), cmd, rule)
+    assert drop.max() == pytest.approx(0.98, abs=0.01) and run.max() == pytest.approx(0.305)
+    assert drop[:1500].max() == 0.0  # loaded samples never count
+    # Without a command the drop is a fraction of drop_floor_n (5 N), unloaded below 1.5 N.
+    _, no_cmd = contact_loss_stream(_unloading(15), None, replace(rule, command=None))
+    assert no_cmd.any() and np.flatnonzero(no_cmd)[0] == 1500 + 13
+
+
+def test_drop_json_and_calibration(tmp_path: Path) -> None:
+    rule = ContactLossRule(0.14, command="target_force.z", drop_threshold=0.42)
+    assert ContactLossRule.from_json(rule.to_json(), "x") == rule
+    old = {k: v for k, v in rule.to_json().items() if not k.startswith("drop_")}
+    assert ContactLossRule.from_json(old, "old.json").drop_threshold == math.inf
+    assert ContactLossRule.from_json(ContactLossRule(0.1).to_json(), "x").drop_threshold == (
+        math.inf
+    )
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: drop_threshold must"):
+        ContactLossRule.from_json({**rule.to_json(), "drop_threshold": -0.1}, "c.json")
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    normal = [_scored(f"n{i}") for i in range(20)]
+    event = _scored("e")
+    event.events.append(("contact_loss", 5.0, 6.0))
+    runs = [np.array([0.0, 0.05]) for _ in range(20)]
+    drops = [np.array([0.0, d]) for d in np.linspace(0.1, 0.3, 20)]
+    settings = CalibrationSettings(
+        target_far_per_hour=18.0,
+        contact_loss=ContactLossRule(),
+        contact_loss_drop=True,
+        contact_loss_drop_margin=0.5,
+    )
+    cal = calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, runs, drops)
+    assert cal.contact_loss is not None
+    assert cal.contact_loss.drop_threshold == pytest.approx(np.linspace(0.1, 0.3, 20)[18] * 1.5)
+    assert cal.method["contact_loss_drop_margin"] == 0.5
+    with pytest.raises(CalibrationError, match="drop statistic"):
+        calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, runs)

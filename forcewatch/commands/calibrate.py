@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Annotated
@@ -85,6 +86,16 @@ def calibrate(
         float,
         typer.Option(help="Loaded time that arms the contact-loss rule \\[s]."),
     ] = 0.3,
+    contact_loss_drop: Annotated[
+        bool,
+        typer.Option(
+            help="Also fire the contact-loss rule on a fast unloading: the force lost within "
+            "20 ms as a fraction of the command, calibrated the same way (needs --contact-loss)."
+        ),
+    ] = False,
+    contact_loss_drop_margin: Annotated[
+        float, typer.Option(help="Relative margin on the drop trigger's conformal quantile.")
+    ] = 0.25,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
@@ -105,6 +116,8 @@ def calibrate(
             if contact_loss
             else None,
             contact_loss_margin=contact_loss_margin,
+            contact_loss_drop=contact_loss_drop,
+            contact_loss_drop_margin=contact_loss_drop_margin,
             feed_rate_hz=rate_hz,
         )
         with episode_progress("calibrate") as done:
@@ -156,9 +169,16 @@ def calibrate(
                 if cl.command
                 else f"F_z < {cl.unload_n:g} N"
             )
+            drop = (
+                f", or when such a sample lost >= {cl.drop_threshold:.2f} x "
+                f"max({cl.command or 0}, {cl.drop_floor_n:g} N) in "
+                f"{cl.drop_window_s * 1000:.0f} ms"
+                if math.isfinite(cl.drop_threshold)
+                else ""
+            )
             typer.echo(
-                f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms once loaded "
-                f"{cl.arm_s * 1000:.0f} ms, held {cl.hold_s * 1000:.0f} ms (OR'ed)"
+                f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms{drop}, once "
+                f"loaded {cl.arm_s * 1000:.0f} ms, held {cl.hold_s * 1000:.0f} ms (OR'ed)"
             )
         typer.echo(f"wrote {Path(bundle) / 'calibration.json'}")
         for p in plots:
