@@ -50,7 +50,9 @@ soft mode never slams the tool back onto its path:
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import asdict, dataclass, field
+from math import sqrt
 from typing import Any
 
 import mujoco
@@ -58,9 +60,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_collect.gains import GainLaw
+from sim_collect.nullspace import PostureProjector
 from sim_collect.scene import JOINT_LOWER, JOINT_UPPER, N_JOINTS, SPONGE_STIFFNESS, TIMESTEP
 
 FloatArray = NDArray[np.float64]
+# Python floats into float64 arrays in one call (numpy's per-element boxing costs more).
+_PACK6 = struct.Struct("6d").pack_into
+_PACK12 = struct.Struct("12d").pack_into
+_LOWER: list[float] = JOINT_LOWER.tolist()
+_UPPER: list[float] = JOINT_UPPER.tolist()
 
 
 @dataclass(frozen=True)
@@ -147,7 +155,11 @@ class ReferenceController:
         self._jac = np.zeros((6, model.nv))
         self._jacp = self._jac[:3]
         self._jacr = self._jac[3:]
+        self._jac_t = self._jac.T
         self._J = self._jac[:, :N_JOINTS]
+        self._twist = np.zeros(6)
+        self._tau = np.zeros(model.nv)
+        self._tau_arm = self._tau[:N_JOINTS]
         # Tool load below the sensor: its mass and centre of mass along the tool axis.
         mujoco.mj_forward(model, data)
         self._tool_mass = float(model.body_subtreemass[ft_body])
@@ -159,10 +171,11 @@ class ReferenceController:
         self._ff_gain = 1.0 / k_series if cfg.force_feedforward else 0.0
         self._a_ft = TIMESTEP / (cfg.ft_filter_tau + TIMESTEP)
         self._a_n = TIMESTEP / (cfg.normal_filter_tau + TIMESTEP)
-        self._lam = cfg.damping_lambda * np.eye(6)
         self._deadband = math.sin(math.radians(cfg.rot_deadband_deg))
         self._hold_err2 = cfg.force_hold_distance**2
         self._cos_max_tilt = math.cos(math.radians(cfg.max_tilt_deg))
+        self._max_force2 = cfg.max_spring_force * cfg.max_spring_force
+        self._max_torque2 = cfg.max_spring_torque * cfg.max_spring_torque
         self._z_start = [0.0, 0.0, -1.0]
         self.q_posture = data.qpos[:N_JOINTS].copy()
         # state = force_tool (3), torque_tool (3), velocity_tool (6): one row of the log.
@@ -170,28 +183,28 @@ class ReferenceController:
         self.force_tool = self.state[0:3]
         self.torque_tool = self.state[3:6]
         self.velocity_tool = self.state[6:12]
-        self._wrench = [0.0] * 6
+        self._state_mv = self.state.data  # writable buffers for _PACK*
+        self._wrench = (0.0,) * 6
         self.sample: tuple[float, ...] = (0.0,) * 24
         self.mu = cfg.friction_init
         self._p_rls = 10.0
-        self._offset = [0.0, 0.0, 0.0]
+        self._offset = (0.0, 0.0, 0.0)
         self._f_int = 0.0
         self._f_err_prev = 0.0
-        self._r_int = [0.0, 0.0, 0.0]
-        self._t_int = [0.0, 0.0]
-        self._n_hat = [0.0, 0.0, 1.0]
+        self._r_int = (0.0, 0.0, 0.0)
+        self._t_int = (0.0, 0.0)
+        self._n_hat = (0.0, 0.0, 1.0)
         self._quat_d = [1.0, 0.0, 0.0, 0.0]
         self._fm = np.zeros(6)
-        self._null_kp = np.zeros((N_JOINTS, N_JOINTS))
-        self._null_kd = np.zeros((N_JOINTS, N_JOINTS))
-        self._null_c = np.zeros(N_JOINTS)
+        self._fm_mv = self._fm.data
+        self._posture = PostureProjector(N_JOINTS, cfg.damping_lambda, cfg.null_kp, cfg.null_kd)
         self._steps = 0
         self._a_yield = TIMESTEP / (cfg.yield_tau + TIMESTEP)
         self._int_decay = math.exp(-TIMESTEP / cfg.integrator_decay_tau)
         self._ret_rot_step = cfg.return_rot_speed * TIMESTEP
         self._quat_meas = np.zeros(4)
         # Set-point deviation from the nominal (mode transitions, see the module docstring).
-        self._dev = [0.0, 0.0, 0.0]
+        self._dev = (0.0, 0.0, 0.0)
         self._attached = True
         self._q_sp = [1.0, 0.0, 0.0, 0.0]
         self._rot_attached = True
@@ -211,15 +224,16 @@ class ReferenceController:
         mujoco.mju_mat2Quat(quat, self._xmat)
         self._quat_d = quat.tolist()
         z = self._xmat.reshape(3, 3)[:, 2]
-        self._n_hat = (-z).tolist()
+        n0, n1, n2 = (-z).tolist()
+        self._n_hat = (n0, n1, n2)
         self._z_start = z.tolist()
-        self._offset = [0.0, 0.0, 0.0]
+        self._offset = (0.0, 0.0, 0.0)
         self._f_int = 0.0
-        self._r_int = [0.0, 0.0, 0.0]
-        self._t_int = [0.0, 0.0]
-        self._wrench = [0.0] * 6
+        self._r_int = (0.0, 0.0, 0.0)
+        self._t_int = (0.0, 0.0)
+        self._wrench = (0.0,) * 6
         self.state[:] = 0.0
-        self._dev = [0.0, 0.0, 0.0]
+        self._dev = (0.0, 0.0, 0.0)
         self._attached = True
         self._q_sp = list(self._quat_d)
         self._rot_attached = True
@@ -270,18 +284,18 @@ class ReferenceController:
         [m/s] the VMP reference in the world frame; sigma the gain scale in [0, 1]; noise (6,)
         [N, N*m] added to the raw F/T reading (sensor noise); adaptive: the mode is ADAPTIVE (the
         set-point yields). Small vectors are Python floats here: at 1 kHz numpy's per-call cost
-        would dominate.
+        would dominate. The matrix products stay numpy (BLAS) calls, into preallocated arrays,
+        so the numbers are the same as with plain numpy expressions; ndarray.dot rather than
+        np.dot / @ (the same products, without the ~0.7 us dispatch of the function forms).
         """
         cfg = self.config
         dt = TIMESTEP
         mujoco.mj_jacSite(self.m, self.d, self._jacp, self._jacr, self.site_id)
-        J = self._J
-        qd = self._qvel
         # R[i][j] = r[3 i + j]; column j is tool axis j in the world.
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = self._xmat.tolist()
         # World twist of the tool point; the full (contiguous) Jacobian has zero columns for the
         # dofs that do not move the tool (sponge slide, table, tray, forearm).
-        v0, v1, v2, w0, w1, w2 = (self._jac @ self._qvel_all).tolist()
+        v0, v1, v2, w0, w1, w2 = self._jac.dot(self._qvel_all, self._twist).tolist()
         tv = (
             r0 * v0 + r3 * v1 + r6 * v2,
             r1 * v0 + r4 * v1 + r7 * v2,
@@ -304,15 +318,16 @@ class ReferenceController:
         t0 += -c * g1 + L * f1
         t1 += c * g0 - L * f0
         a = self._a_ft
-        wr = self._wrench
-        wr[0] += a * (f0 - wr[0])
-        wr[1] += a * (f1 - wr[1])
-        wr[2] += a * (f2 - wr[2])
-        wr[3] += a * (t0 - wr[3])
-        wr[4] += a * (t1 - wr[4])
-        wr[5] += a * (t2 - wr[5])
-        self.state[:] = (*wr, *tv)
-        fx, fy, f_n = wr[0], wr[1], wr[2]
+        # The filtered wrench: force (fx, fy, f_n), torque (mx, my, mz), tool frame.
+        fx, fy, f_n, mx, my, mz = self._wrench
+        fx += a * (f0 - fx)
+        fy += a * (f1 - fy)
+        f_n += a * (f2 - f_n)
+        mx += a * (t0 - mx)
+        my += a * (t1 - my)
+        mz += a * (t2 - mz)
+        self._wrench = (fx, fy, f_n, mx, my, mz)
+        _PACK12(self._state_mv, 0, fx, fy, f_n, mx, my, mz, *tv)
         z0, z1, z2 = r2, r5, r8
 
         # V_f: force PID along the tool axis (+ feed-forward of the target's rate).
@@ -320,7 +335,8 @@ class ReferenceController:
         # Hold the force loop while the tool is far from its reference across the surface (it
         # was pushed or pulled away): pressing deeper then would only slam it in on return.
         x0, x1, x2 = self._x.tolist()
-        ex, ey, ez = ref_pos[0] - x0, ref_pos[1] - x1, ref_pos[2] - x2
+        p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
+        ex, ey, ez = p0 - x0, p1 - x1, p2 - x2
         en = ex * z0 + ey * z1 + ez * z2
         ex, ey, ez = ex - en * z0, ey - en * z1, ez - en * z2
         returning = not self._attached and f_n < cfg.contact_threshold
@@ -329,8 +345,14 @@ class ReferenceController:
         if adaptive:
             self._f_int *= self._int_decay
         elif sigma > 0.0:
+            # Clamps as comparisons: exactly min(max(x, lo), hi), without two calls.
             lim = cfg.force_int_limit
-            self._f_int = min(max(self._f_int + sigma * err * dt, -lim), lim)
+            f_int = self._f_int + sigma * err * dt
+            if f_int < -lim:
+                f_int = -lim
+            if f_int > lim:
+                f_int = lim
+            self._f_int = f_int
         d_err = (err - self._f_err_prev) / dt
         self._f_err_prev = err
         vf = sigma * (
@@ -339,15 +361,20 @@ class ReferenceController:
             + cfg.force_kd * d_err
             + self._ff_gain * target_rate
         )
-        vf = min(max(vf, -cfg.max_force_velocity), cfg.max_force_velocity)
-        off = self._offset
-        off[0] += vf * dt * z0
-        off[1] += vf * dt * z1
-        off[2] += vf * dt * z2
-        n_off = math.sqrt(off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+        lim = cfg.max_force_velocity
+        if vf < -lim:
+            vf = -lim
+        if vf > lim:
+            vf = lim
+        o0, o1, o2 = self._offset
+        o0 += vf * dt * z0
+        o1 += vf * dt * z1
+        o2 += vf * dt * z2
+        n_off = sqrt(o0 * o0 + o1 * o1 + o2 * o2)
         if n_off > cfg.max_force_offset:
             k = cfg.max_force_offset / n_off
-            off[0], off[1], off[2] = off[0] * k, off[1] * k, off[2] * k
+            o0, o1, o2 = o0 * k, o1 * k, o2 * k
+        self._offset = (o0, o1, o2)
 
         # V_r: align the tool axis with the contact normal estimated from force and friction,
         # updated only while sliding (static friction makes the force direction ambiguous).
@@ -355,10 +382,10 @@ class ReferenceController:
         qw, qx, qy, qz = self._quat_d
         if f_n > cfg.contact_threshold and sigma > 0.0:
             # Sliding velocity in the plane of the current normal estimate.
-            nh = self._n_hat
-            vn = v0 * nh[0] + v1 * nh[1] + v2 * nh[2]
-            vt0, vt1, vt2 = v0 - vn * nh[0], v1 - vn * nh[1], v2 - vn * nh[2]
-            speed = math.sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
+            n0, n1, n2 = self._n_hat
+            vn = v0 * n0 + v1 * n1 + v2 * n2
+            vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+            speed = sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
             # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
             # friction fit and the normal estimate.
             if speed > cfg.min_slide_speed and not adaptive:
@@ -372,50 +399,58 @@ class ReferenceController:
                 lam = cfg.friction_forgetting
                 p = self._p_rls
                 gain = p * f_n / (lam + f_n * p * f_n)
-                self.mu = min(max(self.mu + gain * (f_t - self.mu * f_n), 0.0), 1.5)
-                self._p_rls = min((p - gain * f_n * p) / lam, 10.0)
-                mf = self.mu * f_n
+                mu = self.mu + gain * (f_t - self.mu * f_n)
+                if mu < 0.0:
+                    mu = 0.0
+                if mu > 1.5:
+                    mu = 1.5
+                self.mu = mu
+                p = (p - gain * f_n * p) / lam
+                self._p_rls = 10.0 if p > 10.0 else p
+                mf = mu * f_n
                 e0, e1, e2 = e0 + mf * u0, e1 + mf * u1, e2 + mf * u2
-                nrm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                nrm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
                 an = self._a_n
-                nh[0] += an * (e0 / nrm - nh[0])
-                nh[1] += an * (e1 / nrm - nh[1])
-                nh[2] += an * (e2 / nrm - nh[2])
-            n0, n1, n2 = nh
+                n0 += an * (e0 / nrm - n0)
+                n1 += an * (e1 / nrm - n1)
+                n2 += an * (e2 / nrm - n2)
+                self._n_hat = (n0, n1, n2)
             # e = z x (-n_hat): the rotation taking the tool axis onto the inward normal.
             e0, e1, e2 = z2 * n1 - z1 * n2, z0 * n2 - z2 * n0, z1 * n0 - z0 * n1
             # Dead band: the estimate's noise (a few degrees at mu ~ 0.5) must not steer the tool.
-            e_norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            e_norm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
             if e_norm > self._deadband:
                 k = 1.0 - self._deadband / e_norm
                 e0, e1, e2 = e0 * k, e1 * k, e2 * k
             else:
                 e0 = e1 = e2 = 0.0
-            ri = self._r_int
+            ri0, ri1, ri2 = self._r_int
             if adaptive:
                 decay = self._int_decay
-                ri[0], ri[1], ri[2] = ri[0] * decay, ri[1] * decay, ri[2] * decay
-                ti = self._t_int
-                ti[0], ti[1] = ti[0] * decay, ti[1] * decay
+                ri0, ri1, ri2 = ri0 * decay, ri1 * decay, ri2 * decay
+                ti0, ti1 = self._t_int
+                self._t_int = (ti0 * decay, ti1 * decay)
             else:
-                ri[0] += e0 * dt
-                ri[1] += e1 * dt
-                ri[2] += e2 * dt
+                ri0 += e0 * dt
+                ri1 += e1 * dt
+                ri2 += e2 * dt
+            self._r_int = (ri0, ri1, ri2)
             kp, ki = sigma * cfg.rot_kp, sigma * cfg.rot_ki
-            wr0, wr1, wr2 = kp * e0 + ki * ri[0], kp * e1 + ki * ri[1], kp * e2 + ki * ri[2]
+            wr0, wr1, wr2 = kp * e0 + ki * ri0, kp * e1 + ki * ri1, kp * e2 + ki * ri2
             if cfg.torque_kp or cfg.torque_ki:
-                ti = self._t_int
+                ti0, ti1 = self._t_int
                 if not adaptive:
-                    ti[0] += wr[3] * dt
-                    ti[1] += wr[4] * dt
-                a0 = -sigma * (cfg.torque_kp * wr[3] + cfg.torque_ki * ti[0])
-                a1 = -sigma * (cfg.torque_kp * wr[4] + cfg.torque_ki * ti[1])
+                    ti0 += mx * dt
+                    ti1 += my * dt
+                    self._t_int = (ti0, ti1)
+                a0 = -sigma * (cfg.torque_kp * mx + cfg.torque_ki * ti0)
+                a1 = -sigma * (cfg.torque_kp * my + cfg.torque_ki * ti1)
                 wr0, wr1, wr2 = (
                     wr0 + r0 * a0 + r1 * a1,
                     wr1 + r3 * a0 + r4 * a1,
                     wr2 + r6 * a0 + r7 * a1,
                 )
-            w_norm = math.sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
+            w_norm = sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
             if w_norm > cfg.max_rot_velocity:
                 k = cfg.max_rot_velocity / w_norm
                 wr0, wr1, wr2 = wr0 * k, wr1 * k, wr2 * k
@@ -427,7 +462,7 @@ class ReferenceController:
                 qy + h * (wr1 * qw + wr2 * qx - wr0 * qz),
                 qz + h * (wr2 * qw + wr0 * qy - wr1 * qx),
             )
-            qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qn = 1.0 / sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
             qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
             # Keep the reference's tool axis within max_tilt of the start axis (a safety bound:
             # an obstacle's push must not steer the tool into the arm's joint limits).
@@ -443,37 +478,39 @@ class ReferenceController:
                 qw, qx, qy, qz = self._quat_d
 
         # Set-point deviation: yield in ADAPTIVE, bounded return otherwise (module docstring).
-        dev = self._dev
+        d0, d1, d2 = self._dev
         rv0 = rv1 = rv2 = 0.0  # return velocity of the set-point [m/s]
         if adaptive:
             b = self._a_yield
-            dev[0] += b * (x0 - ref_pos[0] - off[0] - dev[0])
-            dev[1] += b * (x1 - ref_pos[1] - off[1] - dev[1])
-            dev[2] += b * (x2 - ref_pos[2] - off[2] - dev[2])
+            d0 += b * (x0 - p0 - o0 - d0)
+            d1 += b * (x1 - p1 - o1 - d1)
+            d2 += b * (x2 - p2 - o2 - d2)
+            self._dev = (d0, d1, d2)
             self._attached = False
             mujoco.mju_mat2Quat(self._quat_meas, self._xmat)
-            mw, mx, my, mz = self._quat_meas.tolist()
-            self._q_sp = self._toward(mw, mx, my, mz, b, 0.0)
+            mw, mx_, my_, mz_ = self._quat_meas.tolist()
+            self._q_sp = self._toward(mw, mx_, my_, mz_, b, 0.0)
             self._rot_attached = False
         else:
             if not self._attached:
                 # Slow in contact and within approach_distance of the nominal depth along the
                 # tool axis: the surface is near, the tool must touch down gently.
-                above = -(dev[0] * z0 + dev[1] * z1 + dev[2] * z2)
+                above = -(d0 * z0 + d1 * z1 + d2 * z2)
                 speed = (
                     cfg.return_speed_contact
                     if f_n > cfg.contact_threshold or above < cfg.approach_distance
                     else cfg.return_speed
                 )
-                n_dev = math.sqrt(dev[0] * dev[0] + dev[1] * dev[1] + dev[2] * dev[2])
+                n_dev = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
                 if n_dev <= speed * dt:
-                    dev[0] = dev[1] = dev[2] = 0.0
+                    d0 = d1 = d2 = 0.0
                     self._attached = True
                 else:
                     k = 1.0 - speed * dt / n_dev
-                    dev[0], dev[1], dev[2] = dev[0] * k, dev[1] * k, dev[2] * k
+                    d0, d1, d2 = d0 * k, d1 * k, d2 * k
                     k = -speed / n_dev
-                    rv0, rv1, rv2 = dev[0] * k, dev[1] * k, dev[2] * k
+                    rv0, rv1, rv2 = d0 * k, d1 * k, d2 * k
+                self._dev = (d0, d1, d2)
             if not self._rot_attached:
                 self._q_sp = self._toward(qw, qx, qy, qz, 0.0, self._ret_rot_step)
                 self._rot_attached = self._q_sp == [qw, qx, qy, qz]
@@ -481,50 +518,52 @@ class ReferenceController:
             qw, qx, qy, qz = self._q_sp
 
         # Orientation error: vee of the skew part of R_d R^T (world), R_d from the quaternion.
-        d0 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        d1 = 2.0 * (qx * qy - qz * qw)
-        d2 = 2.0 * (qx * qz + qy * qw)
-        d3 = 2.0 * (qx * qy + qz * qw)
-        d4 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        d5 = 2.0 * (qy * qz - qx * qw)
-        d6 = 2.0 * (qx * qz - qy * qw)
-        d7 = 2.0 * (qy * qz + qx * qw)
-        d8 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        eo0 = 0.5 * ((d6 * r3 + d7 * r4 + d8 * r5) - (d3 * r6 + d4 * r7 + d5 * r8))
-        eo1 = 0.5 * ((d0 * r6 + d1 * r7 + d2 * r8) - (d6 * r0 + d7 * r1 + d8 * r2))
-        eo2 = 0.5 * ((d3 * r0 + d4 * r1 + d5 * r2) - (d0 * r3 + d1 * r4 + d2 * r5))
+        c0 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        c1 = 2.0 * (qx * qy - qz * qw)
+        c2 = 2.0 * (qx * qz + qy * qw)
+        c3 = 2.0 * (qx * qy + qz * qw)
+        c4 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        c5 = 2.0 * (qy * qz - qx * qw)
+        c6 = 2.0 * (qx * qz - qy * qw)
+        c7 = 2.0 * (qy * qz + qx * qw)
+        c8 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        eo0 = 0.5 * ((c6 * r3 + c7 * r4 + c8 * r5) - (c3 * r6 + c4 * r7 + c5 * r8))
+        eo1 = 0.5 * ((c0 * r6 + c1 * r7 + c2 * r8) - (c6 * r0 + c7 * r1 + c8 * r2))
+        eo2 = 0.5 * ((c3 * r0 + c4 * r1 + c5 * r2) - (c0 * r3 + c1 * r4 + c2 * r5))
 
         # Impedance at the tool point (world coordinates).
         # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
-        self.sample = (*wr, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
+        self.sample = (fx, fy, f_n, mx, my, mz, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
         kt, kr = sigma * cfg.kc_trans, sigma * cfg.kc_rot
         s_d = sigma if sigma >= cfg.damping_floor else cfg.damping_floor
         dtr, drr = s_d * cfg.dc_trans, s_d * cfg.dc_rot
-        ep0 = ref_pos[0] + off[0] + dev[0] - x0
-        ep1 = ref_pos[1] + off[1] + dev[1] - x1
-        ep2 = ref_pos[2] + off[2] + dev[2] - x2
+        ep0 = p0 + o0 + d0 - x0
+        ep1 = p1 + o1 + d1 - x1
+        ep2 = p2 + o2 + d2 - x2
         # Bounded spring terms: clip the errors so that |K e| stays below the limits.
         e2 = (ep0 * ep0 + ep1 * ep1 + ep2 * ep2) * kt * kt
-        if e2 > cfg.max_spring_force * cfg.max_spring_force:
-            k = cfg.max_spring_force / math.sqrt(e2)
+        if e2 > self._max_force2:
+            k = cfg.max_spring_force / sqrt(e2)
             ep0, ep1, ep2 = ep0 * k, ep1 * k, ep2 * k
             self.clipped_steps += 1
         e2 = (eo0 * eo0 + eo1 * eo1 + eo2 * eo2) * kr * kr
-        if e2 > cfg.max_spring_torque * cfg.max_spring_torque:
-            k = cfg.max_spring_torque / math.sqrt(e2)
+        if e2 > self._max_torque2:
+            k = cfg.max_spring_torque / sqrt(e2)
             eo0, eo1, eo2 = eo0 * k, eo1 * k, eo2 * k
             self.clipped_steps += 1
         if adaptive:
             # Damp toward rest (the held reference velocity would drive the soft arm), and brake
             # above max_adaptive_speed: the safe-compliance departure from eq. 7.
-            speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            speed = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
             self.adaptive_speed = speed
             brake = 0.0
             if speed > cfg.max_adaptive_speed:
                 brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
                 self.braked_steps += 1
             c = dtr + brake
-            self._fm[:] = (
+            _PACK6(
+                self._fm_mv,
+                0,
                 kt * ep0 - c * v0,
                 kt * ep1 - c * v1,
                 kt * ep2 - c * v2,
@@ -533,7 +572,9 @@ class ReferenceController:
                 kr * eo2 - drr * w2,
             )
         else:
-            self._fm[:] = (
+            _PACK6(
+                self._fm_mv,
+                0,
                 kt * ep0 + dtr * (ref_vel[0] + vf * z0 + rv0 - v0),
                 kt * ep1 + dtr * (ref_vel[1] + vf * z1 + rv1 - v1),
                 kt * ep2 + dtr * (ref_vel[2] + vf * z2 + rv2 - v2),
@@ -541,23 +582,16 @@ class ReferenceController:
                 kr * eo1 + drr * (wr1 - w1),
                 kr * eo2 + drr * (wr2 - w2),
             )
-        # Null-space posture torque, projected out of the task space (projector every 5 ms).
+        # tau = J^T F_m + qfrc_bias + tau_posture, the posture torque projected out of the task
+        # space (projector every 5 ms): tau_posture = c - (N kp) q - (N kd) qd.
+        posture = self._posture
         if self._steps % 5 == 0:
-            A = J @ J.T + self._lam
-            null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(A, J)
-            # tau_posture = N (kp (q0 - q) - kd qd) = c - N kp q - N kd qd.
-            self._null_kp = cfg.null_kp * null
-            self._null_kd = cfg.null_kd * null
-            self._null_c = self._null_kp @ self.q_posture
+            posture.update(self._J, self.q_posture)
         self._steps += 1
-        tau = self._jac.T @ self._fm
-        self._ctrl[:] = (
-            tau[:N_JOINTS]
-            + self._bias
-            + self._null_c
-            - self._null_kp @ self._qpos
-            - self._null_kd @ qd
-        )
+        ctrl = self._ctrl
+        self._jac_t.dot(self._fm, self._tau)
+        np.add(self._tau_arm, self._bias, ctrl)
+        posture.add_torque(ctrl, self._qpos, self._qvel)
         if adaptive or sigma < 1.0:
             self._limit_guard()
 
@@ -565,10 +599,17 @@ class ReferenceController:
         """Add the joint-limit guard torque (module docstring) to data.ctrl where a joint is
         within limit_zone of a limit."""
         cfg = self.config
+        zone = cfg.limit_zone
+        # The common case, in floats: every joint at least `zone` from both limits (a NaN
+        # joint fails the test and goes on to the array code, as before).
+        for qj, lo, hi in zip(self._qpos.tolist(), _LOWER, _UPPER, strict=True):
+            if not (qj - lo >= zone and hi - qj >= zone):
+                break
+        else:
+            return
         q = self._qpos
         low = q - JOINT_LOWER
         high = JOINT_UPPER - q
-        zone = cfg.limit_zone
         if low.min() >= zone and high.min() >= zone:
             return
         qd = self._qvel
@@ -598,5 +639,5 @@ class ReferenceController:
         qx = px + fraction * (gx - px)
         qy = py + fraction * (gy - py)
         qz = pz + fraction * (gz - pz)
-        qn = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qn = 1.0 / sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         return [qw * qn, qx * qn, qy * qn, qz * qn]

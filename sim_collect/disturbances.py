@@ -20,6 +20,7 @@ force. `events()` turns that record into `pipeline.episode.Event`s, in time orde
 from __future__ import annotations
 
 import math
+import struct
 
 import mujoco
 import numpy as np
@@ -57,6 +58,8 @@ PLACE_CLEARANCE = 0.2  # m: the forearm is put down at least this far from the t
 CONTACT_ONSET_N = 1.0  # N: robot-obstacle contact counts for the event above this normal force
 HAND_LIFT = 0.15  # m: the forearm is lifted this high when the person takes it away
 TABLE_DROP_S = 0.06  # s: the table drops within this time
+_PACK3 = struct.Struct("3d").pack_into  # 3 Python floats into a float64 array in one call
+_HAND_HOME: list[float] = list(HAND_HOME)
 __all__ = ["HAND_SPEED", "HAND_TRAVEL", "DisturbanceDriver"]
 
 
@@ -77,7 +80,9 @@ class _Action:
         )
         self.obstacle = -1
         self.hand_from = self.hand_to = np.zeros(3)
-        self.drag_goal = self.tool_prev = np.zeros(3)
+        # The same as floats for the per-step servo target: hand_from, hand_to - hand_from.
+        self.hand_base = self.hand_way = [0.0, 0.0, 0.0]
+        self.drag_goal = self.tool_prev = [0.0, 0.0, 0.0]
         self.touching: list[int] = []
         self.lost_at = self.regained_at = -1
 
@@ -148,6 +153,11 @@ class DisturbanceDriver:
         bodies |= {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in ("ft_body", "sponge")}
         self.robot_geoms = {i for i in range(m.ngeom) if int(m.geom_bodyid[i]) in bodies}
         self.wrist = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, DRAG_BODY)
+        # Views into data written every step (a fresh view per access costs as much as the write).
+        self._ctrl = data.ctrl
+        self._pull_force = data.xfrc_applied[self.wrist, :3]
+        servo = data.ctrl[self.hand_ctrl : self.hand_ctrl + 3] if self.hand_ctrl >= 0 else None
+        self._hand_servo = servo.data if servo is not None else None
         self._force6 = np.zeros(6)
         # idle: no action but at `start` (the common case); records: after_step has work to do.
         self.idle = (
@@ -166,14 +176,13 @@ class DisturbanceDriver:
                 self._begin(a, k)
         if self.idle:
             return
-        d = self.d
         if self.table_ctrl >= 0:
             if self.spec.surface.drive_axis == "y":
                 amp = self.spec.surface.drive_amplitude
-                d.ctrl[self.table_ctrl] = amp * math.sin(self.drive_w * i * TIMESTEP)
+                self._ctrl[self.table_ctrl] = amp * math.sin(self.drive_w * i * TIMESTEP)
             elif self.drop is not None:
                 s = min((i - self.drop.start) * TIMESTEP / TABLE_DROP_S, 1.0)
-                d.ctrl[self.table_ctrl] = -self.drop.dist.magnitude * s
+                self._ctrl[self.table_ctrl] = -self.drop.dist.magnitude * s
         for a in self.actions:
             if i < a.start:
                 continue
@@ -182,7 +191,7 @@ class DisturbanceDriver:
             elif a.kind == "blocking" and i < a.stop:
                 self._move_hand(a, i)
             elif a.kind == "dragging" and i <= a.drag_end:
-                d.xfrc_applied[self.wrist, :3] = self._pull(a, i) if i < a.drag_end else 0.0
+                self._pull_force[:] = self._pull(a, i) if i < a.drag_end else 0.0
 
     def after_step(self, i: int, target_force: float, normal_force: float) -> None:
         """Record the ground truth of step i (normal force [N] along the tool axis); only needed
@@ -219,9 +228,10 @@ class DisturbanceDriver:
         elif a.kind == "blocking":
             a.hand_to = self._hand_rest(self._place_point(k, dist.lead_s))
             a.hand_from = self._hand_start(a.hand_to)
+            a.hand_base, a.hand_way = a.hand_from.tolist(), (a.hand_to - a.hand_from).tolist()
         elif a.kind == "dragging":
-            a.drag_goal = np.array(self.tool) + DRAG_DISTANCE * np.asarray(dist.direction)
-            a.tool_prev = np.array(self.tool)
+            goal = np.array(self.tool) + DRAG_DISTANCE * np.asarray(dist.direction)
+            a.drag_goal, a.tool_prev = goal.tolist(), self.tool.tolist()
         elif a.kind == "contact_loss":
             self.drop = a
 
@@ -235,9 +245,11 @@ class DisturbanceDriver:
             back = (i - a.remove_at) * TIMESTEP * HAND_SPEED
             s = min(s, max(1.0 - back / HAND_TRAVEL, -1.0))
             lift = min(back, HAND_LIFT)
-        target = a.hand_from + s * (a.hand_to - a.hand_from)
-        target[2] += lift
-        self.d.ctrl[self.hand_ctrl : self.hand_ctrl + 3] = target - np.asarray(HAND_HOME)
+        # target = hand_from + s (hand_to - hand_from), lifted; in floats, the same operations.
+        (b0, b1, b2), (w0, w1, w2), (h0, h1, h2) = a.hand_base, a.hand_way, _HAND_HOME
+        servo = self._hand_servo
+        assert servo is not None
+        _PACK3(servo, 0, b0 + s * w0 - h0, b1 + s * w1 - h1, b2 + s * w2 + lift - h2)
 
     def _park_tray(self) -> None:
         """The person takes the tray away: back to its parking pose, at rest."""
@@ -253,12 +265,18 @@ class DisturbanceDriver:
         dist = a.dist
         tau = (i - a.start) * TIMESTEP
         ramp = min(tau / dist.ramp_s, 1.0, max((a.drag_end - i) * TIMESTEP / dist.ramp_s, 0.0))
-        tool = np.array(self.tool)
-        pull: FloatArray = (
-            DRAG_KP * (a.drag_goal - tool) - DRAG_KD * (tool - a.tool_prev) / TIMESTEP
+        # pull = KP (goal - tool) - KD (tool - tool_prev) / dt, per component in floats.
+        t0, t1, t2 = tool = self.tool.tolist()
+        (g0, g1, g2), (p0, p1, p2) = a.drag_goal, a.tool_prev
+        pull = np.array(
+            [
+                DRAG_KP * (g0 - t0) - DRAG_KD * (t0 - p0) / TIMESTEP,
+                DRAG_KP * (g1 - t1) - DRAG_KD * (t1 - p1) / TIMESTEP,
+                DRAG_KP * (g2 - t2) - DRAG_KD * (t2 - p2) / TIMESTEP,
+            ]
         )
         a.tool_prev = tool
-        size = float(np.linalg.norm(pull))
+        size = math.sqrt(float(pull.dot(pull)))  # np.linalg.norm's own computation, less its checks
         limit = dist.magnitude * ramp
         if size > limit:
             pull *= limit / size
@@ -267,9 +285,8 @@ class DisturbanceDriver:
     def _robot_touches(self, geom: int) -> bool:
         """Whether a robot geom presses on obstacle `geom` with more than CONTACT_ONSET_N."""
         m, d, robot = self.m, self.d, self.robot_geoms
-        for k in range(d.ncon):
-            c = d.contact[k]
-            g1, g2 = int(c.geom1), int(c.geom2)
+        # The geom pairs in one array read (a contact struct view per contact costs ~5 us).
+        for k, (g1, g2) in enumerate(d.contact.geom.tolist()):
             if (g1 == geom and g2 in robot) or (g2 == geom and g1 in robot):
                 mujoco.mj_contactForce(m, d, k, self._force6)
                 if self._force6[0] > CONTACT_ONSET_N:

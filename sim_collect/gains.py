@@ -15,6 +15,10 @@ from dataclasses import dataclass
 from pipeline.schema import Mode
 from sim_collect.errors import SimError
 
+# The members as module constants: an Enum attribute read costs ~0.25 us, and update() runs at
+# 1 kHz.
+_NORMAL, _ADAPTIVE, _RECOVERY = Mode.NORMAL, Mode.ADAPTIVE, Mode.RECOVERY
+
 
 @dataclass(frozen=True)
 class GainLaw:
@@ -82,7 +86,7 @@ class GainSchedule:
 
     def __init__(self, law: GainLaw | None = None) -> None:
         self._law = law if law is not None else GainLaw()
-        self._mode = Mode.NORMAL
+        self._mode = _NORMAL
         self._t0 = 0.0
         self._sigma0 = 1.0
         self._sigma = 1.0
@@ -113,9 +117,9 @@ class GainSchedule:
 
     def scale_at(self, t: float) -> float:
         """Gain scale at t [s] under the current mode (eq. 7 in ADAPTIVE, eq. 8 in RECOVERY)."""
-        if self._mode == Mode.ADAPTIVE:
+        if self._mode == _ADAPTIVE:
             return max(self._sigma0 - self._law.alpha * (t - self._t0), 0.0)
-        if self._mode == Mode.RECOVERY:
+        if self._mode == _RECOVERY:
             return min(self._sigma0 + self._law.beta * (t - self._t0), 1.0)
         return self._sigma
 
@@ -127,22 +131,22 @@ class GainSchedule:
         if abnormal is not None:
             if abnormal:
                 self._normal_since = None
-                if mode != Mode.ADAPTIVE:
-                    if mode == Mode.RECOVERY:  # still there: wait longer before the next try
+                if mode != _ADAPTIVE:
+                    if mode == _RECOVERY:  # still there: wait longer before the next try
                         self._hold = min(self._hold * law.release_backoff, law.release_max_s)
-                    self.enter(Mode.ADAPTIVE, t)
+                    self.enter(_ADAPTIVE, t)
                     self.entries += 1
-            elif mode == Mode.ADAPTIVE:
+            elif mode == _ADAPTIVE:
                 if tool_speed > law.rest_speed:
                     self._normal_since = None
                 elif self._normal_since is None:
                     self._normal_since = t
                 if self._normal_since is not None and t - self._normal_since >= self._hold - 1e-9:
-                    self.enter(Mode.RECOVERY, t)
+                    self.enter(_RECOVERY, t)
                     self._normal_since = None
         self._sigma = self.scale_at(t)
-        if self._mode == Mode.RECOVERY and self._sigma >= 1.0:
-            self._mode = Mode.NORMAL
+        if self._mode == _RECOVERY and self._sigma >= 1.0:
+            self._mode = _NORMAL
             self._sigma = 1.0
             self._hold = law.release_s
         return self._sigma

@@ -52,15 +52,16 @@ class ForceLimitDetector:
     ) -> Detection:
         """Take one sample (command is ignored); NaN input counts as abnormal (the safe side is
         soft)."""
-        f = np.asarray(force_tool, dtype=np.float64)
+        # Python floats: at 1 kHz, numpy's per-call cost on 3 and 6 values would dominate.
+        f = np.asarray(force_tool, dtype=np.float64).ravel().tolist()
         dt = 0.0 if self._t_prev is None else (t_ns - self._t_prev) * 1e-9
         self._t_prev = t_ns
-        if not np.all(np.isfinite(f)) or not np.all(np.isfinite(velocity_tool)):
+        if not (_finite(f) and _finite(np.asarray(velocity_tool).ravel().tolist())):
             self._abnormal = True
             self._last_bad = t_ns
             return Detection(math.nan, math.inf, True)
-        lateral = math.hypot(float(f[0]), float(f[1]))
-        normal = float(f[2])
+        lateral = math.hypot(f[0], f[1])
+        normal = f[2]
         excess = max(
             lateral - self.lateral_limit, normal - self.normal_high, self.normal_low - normal, 0.0
         )
@@ -79,3 +80,8 @@ class ForceLimitDetector:
                 self._abnormal = False
                 self._score = 0.0
         return Detection(-excess, self._score, self._abnormal)
+
+
+def _finite(values: list[float]) -> bool:
+    """Whether every value is finite (np.all(np.isfinite(...)) on a flat list of floats)."""
+    return all(map(math.isfinite, values))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import platform
+import struct
 from typing import Any
 
 import mujoco
@@ -50,6 +51,9 @@ POS_NAMES = ("pos.x", "pos.y", "pos.z")
 QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
 # Recorded row: wrench (6), twist (6), pos (3), xmat (9), target, sigma, mode, score.
 _ROW = 28
+# One row into the preallocated log in one call (numpy's per-element boxing costs more).
+_PACK_ROW = struct.Struct(f"{_ROW}d").pack_into
+_ROW_BYTES = 8 * _ROW
 ADAPTIVE = float(Mode.ADAPTIVE)
 MAX_JOINT_SPEED = 8.0  # rad/s: beyond this the episode counts as unstable
 MAX_TOOL_FORCE = 400.0  # N: a contact explosion
@@ -92,6 +96,7 @@ class EpisodeSim:
         ctl, sched, tracks = self.controller, self.schedule, self.tracks
         n = self.n_steps
         rec = np.zeros((n, _ROW))
+        rec_mv = rec.data  # writable buffer for _PACK_ROW
         noise = (
             self.rng.normal(size=(n, 6)) * np.repeat(np.asarray(spec.sensor_noise), 3)
         ).tolist()
@@ -116,11 +121,12 @@ class EpisodeSim:
         idle, begin = driver.idle, driver.start
         watch_from = driver.start if driver.records else n + 1
         mode_code = float(sched.mode)
+        step1, step2, control = mujoco.mj_step1, mujoco.mj_step2, ctl.step
         for i in range(n):
             t = i * TIMESTEP
             if not idle or i == begin:
                 driver.before_step(i, k)
-            mujoco.mj_step1(m, d)
+            step1(m, d)
             if detector is not None:
                 # The rest test only matters in ADAPTIVE, whose steps keep adaptive_speed fresh.
                 sigma = sched.update(t, abnormal, ctl.adaptive_speed)
@@ -139,8 +145,8 @@ class EpisodeSim:
                     ref_vel[2],
                 ]
             target = force_list[k]
-            ctl.step(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
-            mujoco.mj_step2(m, d)
+            control(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
+            step2(m, d)
             if mode_code != ADAPTIVE:
                 k += 1
             if detector is not None:
@@ -149,9 +155,10 @@ class EpisodeSim:
                 )
                 abnormal = bool(det.abnormal)
                 score = float(det.abnormal_score)
-            rec[i] = (*ctl.sample, target, sigma, mode_code, score)
+            sample = ctl.sample
+            _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score)
             if i >= watch_from:
-                driver.after_step(i, target, ctl.sample[2])
+                driver.after_step(i, target, sample[2])
             if i % 100 == 0:
                 fmax = float(np.abs(state[:3]).max())
                 max_force = max(max_force, fmax)

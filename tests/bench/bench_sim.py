@@ -1,6 +1,7 @@
 """Benchmark of the simulator and reference controller (one core); prints figures and ratios.
 
-1. Real-time factor of the controlled 1 kHz simulation vs raw mj_step on the same cell, and ratio.
+1. Real-time factor of the controlled 1 kHz simulation vs raw mj_step on the same cell and vs
+   the physics of the same episode alone, the ratios, and where a controlled step's time goes.
 2. Normal-force RMSE in steady wiping with the sine target on flat, 15-degree slope, concave and
    convex surfaces (target <= 0.5 N; the paper's real robot: 1.047 N).
 3. Time from ADAPTIVE entry to 2 % stiffness, closed loop with the limit detector (dragging).
@@ -13,10 +14,18 @@ Run: .venv/bin/python tests/bench/bench_sim.py [--seeds 100] [--episode-s 3.0]
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread, set before numpy loads (later it has no effect): the figures are for one core,
+# and on a busy machine OpenBLAS threads make the episode set-up (VMP fit, tables) 2-4x slower.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import argparse
 import math
-import os
+import struct
 import time
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
@@ -26,26 +35,60 @@ from pipeline.schema import Mode
 from sim_collect.errors import SimulationError
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import EpisodeSim, run_episode
-from sim_collect.scenarios import SINGLE_SCENARIOS, make_scenario
+from sim_collect.scenarios import SINGLE_SCENARIOS, ScenarioSpec, make_scenario
+from sim_collect.scene import N_JOINTS
+
+_PACK_ARM = struct.Struct(f"{N_JOINTS}d").pack_into
+
+
+def _recorded_torques(spec: ScenarioSpec) -> tuple[list[tuple[float, ...]], np.ndarray]:
+    """The arm torques (N_JOINTS,) of every step of `spec`'s controlled episode, and its final
+    qpos (the replays check they retrace it)."""
+    sim = EpisodeSim(spec)
+    ctl, arm = sim.controller, sim.data.ctrl[:N_JOINTS]
+    step = ctl.step
+    torques: list[tuple[float, ...]] = []
+
+    def recording(*args: Any) -> None:
+        step(*args)
+        torques.append(tuple(arm.tolist()))
+
+    ctl.step = recording  # type: ignore[method-assign, assignment]
+    sim.run()
+    return torques, sim.data.qpos.copy()
 
 
 def real_time_factor(duration_s: float = 6.0, repeats: int = 3) -> None:
-    """Controlled episode loop vs raw mj_step on the same model and start state.
+    """Controlled episode loop vs physics alone on the same cell, and the parts of a step.
 
-    Interleaved `repeats` times; the best of each is reported (other processes on a shared
-    machine only ever make a run slower), by wall clock and by this process's CPU time (what one
-    dedicated core would give).
+    Runs, interleaved `repeats` times, best of each (other processes on a shared machine only
+    ever make a run slower), by wall clock and by this process's CPU time (what one dedicated
+    core would give), all on the flat cell with the sine target and circles:
+    - controlled: `EpisodeSim.run`, the 1 kHz loop (controller, physics, log);
+    - whole: `run_episode`, also the scene build, IK, references and the log's assembly;
+    - setup: `EpisodeSim(spec)` alone (scene build, IK, references, controller);
+    - raw: mj_step from the same start with the torques holding gravity and no controller (the
+      tool hangs 8 mm above the surface: free space, no contact);
+    - replay: mj_step fed the controlled episode's own torques, the same trajectory bit for bit,
+      in contact: the physics the controlled loop cannot avoid;
+    - stub: the runner's loop with that replay in place of the controller.
+    Parts of a controlled step: physics = replay, runner loop (references, log, checks) =
+    stub - replay, controller = controlled - stub.
     """
     n = round(duration_s * 1000)
-    runs: dict[str, list[tuple[float, float]]] = {"controlled": [], "whole": [], "raw": []}
+    spec = make_scenario("flat", 1, duration_s, target="sine", shape="circles")
+    torques, q_end = _recorded_torques(spec)
+    runs: dict[str, list[tuple[float, float]]] = {
+        k: [] for k in ("controlled", "whole", "setup", "raw", "replay", "stub")
+    }
+    retraced = True
 
-    def timed(key: str, fn: Any) -> None:
+    def timed(key: str, fn: Callable[[], object]) -> None:
         w0, c0 = time.perf_counter(), time.process_time()
         fn()
         runs[key].append((time.perf_counter() - w0, time.process_time() - c0))
 
     for _ in range(repeats):
-        spec = make_scenario("flat", 1, duration_s, target="sine", shape="circles")
         sim = EpisodeSim(spec)
         m, d = sim.model, sim.data
         d2 = mujoco.MjData(m)
@@ -61,11 +104,34 @@ def real_time_factor(duration_s: float = 6.0, repeats: int = 3) -> None:
         timed("controlled", sim.run)
         timed("raw", raw_steps)
         timed("whole", lambda: run_episode("flat", 1, duration_s, target="sine", shape="circles"))
+        timed("setup", lambda: EpisodeSim(spec))
+        replay = EpisodeSim(spec)  # the same deterministic start state as the controlled run
+        m, d = replay.model, replay.data
+        arm = d.ctrl[:N_JOINTS].data
+
+        def replay_steps(m: Any = m, d: Any = d, arm: memoryview = arm) -> None:
+            for u in torques:
+                _PACK_ARM(arm, 0, *u)
+                mujoco.mj_step(m, d)
+
+        timed("replay", replay_steps)
+        retraced &= bool(np.array_equal(d.qpos, q_end))
+        stub = EpisodeSim(spec)
+        arm = stub.data.ctrl[:N_JOINTS].data
+        feed = iter(torques)
+
+        def replayed(*_args: Any, arm: memoryview = arm, feed: Any = feed) -> None:
+            _PACK_ARM(arm, 0, *next(feed))
+
+        stub.controller.step = replayed  # type: ignore[method-assign, assignment]
+        timed("stub", stub.run)
+        retraced &= bool(np.array_equal(stub.data.qpos, q_end))
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in runs.items()}
     labels = {
         "controlled": "controlled 1 kHz loop",
         "whole": "whole run_episode (scene build, IK, references, log)",
-        "raw": "raw mj_step, same cell",
+        "raw": "raw mj_step, same cell (free space)",
+        "replay": "physics alone: mj_step replaying the controlled episode (in contact)",
     }
     for key, label in labels.items():
         wall, cpu = best[key]
@@ -73,9 +139,18 @@ def real_time_factor(duration_s: float = 6.0, repeats: int = 3) -> None:
             f"[rtf] {label}: {1e6 * wall / n:.1f} us/step wall, real-time factor "
             f"{duration_s / wall:.1f}x wall, {duration_s / cpu:.1f}x per CPU-second"
         )
+    for key, label in (("raw", "raw mj_step"), ("replay", "physics alone")):
+        print(
+            f"[rtf] ratio controlled / {label}: {best['controlled'][0] / best[key][0]:.2f} wall, "
+            f"{best['controlled'][1] / best[key][1]:.2f} CPU"
+        )
+    us = {k: 1e6 * cpu / n for k, (_, cpu) in best.items()}
     print(
-        f"[rtf] ratio controlled / raw stepping time: {best['controlled'][0] / best['raw'][0]:.2f}"
-        f" wall, {best['controlled'][1] / best['raw'][1]:.2f} CPU"
+        f"[rtf] controlled step, CPU us (best of {repeats}): physics {us['replay']:.1f}, "
+        f"runner loop {us['stub'] - us['replay']:.1f}, controller "
+        f"{us['controlled'] - us['stub']:.1f}, total {us['controlled']:.1f}; set-up "
+        f"{1e3 * best['setup'][1]:.0f} ms per episode (replays retrace the episode: "
+        f"{'yes' if retraced else 'NO'})"
     )
 
 
@@ -196,7 +271,6 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=100, help="random episodes for stability")
     parser.add_argument("--episode-s", type=float, default=3.0, help="their duration [s]")
     args = parser.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     print(
         f"[load] load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
         "(timings are for one core and shrink under load)"
