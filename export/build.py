@@ -1,5 +1,9 @@
 """Build a detector bundle from mixture.json: ONNX + TorchScript + parity + bundle.json.
 
+Every file holds the fused mixture (`export.fused`): one GRU per layer and one density for all
+members. Parity compares each file with the per-member PyTorch `MixtureScorer`, so it checks
+the fusion and the export together.
+
 The bundle is assembled in a temporary sibling folder and renamed into place, so an interrupted
 export never leaves a bundle that looks complete; an existing bundle (and its calibration, which
 no longer fits the new graph) is replaced.
@@ -32,6 +36,7 @@ from export.bundle import (
     sha256_file,
 )
 from export.errors import ExportError
+from export.fused import FusedMixtureScorer, FusedScoreOnly, GruLayout, describe, gru_groups
 from export.onnx_export import export_onnx, extract_score_graph
 from export.parity import check_parity
 from export.scorer import ScorerSpec, load_scorer
@@ -154,6 +159,7 @@ def export_bundle(
     *,
     data_dir: Path | str | None = None,
     score_steps: int | None = None,
+    gru: GruLayout = "shared",
 ) -> dict[str, Any]:
     """Export mixture.json to a bundle folder at `out_dir`; return bundle.json's content.
 
@@ -162,6 +168,8 @@ def export_bundle(
     member's normalisation statistics and says so in bundle.json. Members conditioned on
     command channels give the graph a third input, `command` [B, L, C]. score_steps: the
     graph's score sums the log-density of the newest score_steps steps only (None: all L).
+    gru: "shared" (members of equal depth share one GRU per layer) or "per_member" (one GRU per
+    member; head and density stay fused).
     """
     mix_path = Path(mixture_path)
     out = Path(out_dir)
@@ -206,26 +214,35 @@ def export_bundle(
             ]
         ),
     }
+    groups = gru_groups(scorer.member_list(), gru)
+    fused = FusedMixtureScorer(scorer, groups).eval()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = staging_dir(out)
     try:
         if K:
             metadata["forcewatch.command_channels"] = json.dumps(spec.channels(spec.command_names))
         facts = export_onnx(
-            scorer,
-            tmp / ONNX_FILE,
-            L=L,
-            n_inputs=C,
-            n_targets=D,
-            metadata=metadata,
-            n_commands=K,
+            fused, tmp / ONNX_FILE, L=L, n_inputs=C, n_targets=D, metadata=metadata, n_commands=K
         )
-        score_facts = extract_score_graph(
-            tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE, SCORE_OUTPUT_NAMES
-        )
+        facts["fused"] = describe(fused)
+        if score_steps is None:  # FusedScoreOnly would be this graph minus mean and std
+            score_facts = extract_score_graph(
+                tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE, SCORE_OUTPUT_NAMES
+            )
+        else:  # its own graph: the last backward GRU pass, head and density on the newest steps
+            score_facts = export_onnx(
+                FusedScoreOnly(scorer, groups).eval(),
+                tmp / SCORE_ONNX_FILE,
+                L=L,
+                n_inputs=C,
+                n_targets=D,
+                metadata=metadata,
+                output_names=SCORE_OUTPUT_NAMES,
+                n_commands=K,
+            )
         facts["score_graph"] = {"file": SCORE_ONNX_FILE, **score_facts}
         export_torchscript(
-            scorer, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D, n_commands=K
+            fused, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D, n_commands=K
         )
         parity = check_parity(
             scorer,
@@ -236,6 +253,7 @@ def export_bundle(
             val_c,
         )
         parity["validation_source"] = source
+        parity["reference"] = "per-member PyTorch MixtureScorer (float32), not the fused module"
         files = {
             name: sha256_file(tmp / name) for name in (ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE)
         }

@@ -3,8 +3,10 @@
 Inputs `velocity` [B, L, 6], `force` [B, L, D] and, for a scorer conditioned on command
 channels, `command` [B, L, C], all in raw units; outputs `score` [B],
 `member_scores` [B, M], `mean` and `std` [B, L, D]. The dynamo exporter is tried first, the
-legacy TorchScript-based exporter only if it fails. Whatever exported it, every GRU node must
-carry linear_before_reset=1 (what nn.GRU computes): onnxscript 0.5.7-0.7.0 dropped it silently.
+legacy TorchScript-based exporter only if it fails. The exported graph is then cleaned up
+(`export.graph_passes`: constants folded, exact removals of nodes ONNX Runtime would run for
+nothing). Whatever exported it, every GRU node must carry linear_before_reset=1 (what nn.GRU
+computes): onnxscript 0.5.7-0.7.0 dropped it silently.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from torch import nn
 
 from export.bundle import INPUT_NAMES, OUTPUT_NAMES, atomic_write_bytes, input_names_for
 from export.errors import ExportError
+from export.graph_passes import simplify
 
 OPSET = 18
 EXAMPLE_BATCH = 2  # a batch of 1 can freeze the batch axis
@@ -183,6 +186,7 @@ def export_onnx(
         model = onnx.load(str(tmp))
     finally:
         tmp.unlink(missing_ok=True)
+    model, cleaned = simplify(model)
     gru_nodes = check_gru_nodes(model, path.name)
     check_interface(model, path.name, output_names, input_names)
     del model.metadata_props[:]
@@ -199,7 +203,9 @@ def export_onnx(
         "exporter": exporter,
         "opset": int(opset),
         "gru_nodes": gru_nodes,
+        "nodes": len(model.graph.node),
         "example_batch": EXAMPLE_BATCH,
+        "simplified": cleaned,
     }
 
 

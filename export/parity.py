@@ -1,11 +1,13 @@
 """Parity of the exported files against PyTorch: scores on batches 1, 2, 8 and decisions.
 
-ONNX Runtime and TorchScript must give the PyTorch score within `atol` (nats) on batches 1, 2
-and 8, and the same above/below-threshold decision on every window of a validation set (at the
-1 % and 50 % quantiles of PyTorch's scores, which put many windows near the threshold) except
-numerical ties: windows whose PyTorch score is within `atol` of the threshold are counted and
-reported, as float rounding alone may put them on either side. A graph with a `command` input
-is fed the same command windows as the PyTorch scorer.
+ONNX Runtime and TorchScript must give the PyTorch score within atol + rtol |score| (nats) on
+batches 1, 2 and 8 and on every window of a validation set, and the same above/below-threshold
+decision on every validation window (at the 1 % and 50 % quantiles of PyTorch's scores, which
+put many windows near the threshold) except numerical ties: windows whose PyTorch score is within
+that tolerance of the threshold are counted and reported, as float rounding alone may put them on
+either side. rtol (a few float32 ulps) is there for scores of hundreds of nats, whose float32
+resolution alone is about 1e-5 |score|/100. A graph with a `command` input is fed the same
+command windows as the PyTorch scorer.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from export.runtime import open_session
 from export.torchscript_export import load_torchscript
 
 BATCHES = (1, 2, 8)
-ATOL = 1e-3
+ATOL = 1e-4  # nat
+RTOL = 2e-6  # of |score|: 17 to 34 float32 ulps
 DECISION_QUANTILES = (0.01, 0.5)
 
 
@@ -94,6 +97,7 @@ def check_parity(
     command: NDArray[np.float32] | None = None,
     *,
     atol: float = ATOL,
+    rtol: float = RTOL,
 ) -> dict[str, Any]:
     """Compare each exported file with `scorer` on windows velocity (W, L, 6), force (W, L, D)
     and, for a graph with a `command` input, command (W, L, C) [raw units].
@@ -112,8 +116,10 @@ def check_parity(
         raise ExportError(f"parity needs at least {max(BATCHES)} windows, got {velocity.shape[0]}")
     scorer.eval()
     ref_all = _torch_scores(scorer, velocity, force, command)
+    tol_all = atol + rtol * np.abs(ref_all)
     report: dict[str, Any] = {
         "atol": atol,
+        "rtol": rtol,
         "validation_windows": int(ref_all.shape[0]),
         "files": {},
     }
@@ -123,20 +129,31 @@ def check_parity(
             got = fn(velocity[:b], force[:b], None if command is None else command[:b])
             if got.shape != (b,):
                 raise ExportError(f"{name}: batch {b} gave a score of shape {got.shape}")
-            diff = float(np.abs(got - ref_all[:b]).max())
+            err = np.abs(got - ref_all[:b])
+            diff = float(err.max())
             entry["batches"][str(b)] = {"max_abs_diff": diff}
-            if not diff <= atol:
+            if not np.all(err <= tol_all[:b]):
+                worst = int(np.argmax(err - tol_all[:b]))
                 raise ExportError(
-                    f"{name}: score parity failed on batch {b} ({diff:.3g} nats > atol {atol})"
+                    f"{name}: score parity failed on batch {b} ({err[worst]:.3g} nats > "
+                    f"{tol_all[worst]:.3g} = atol {atol} + rtol {rtol} |score|)"
                 )
         got_all = fn(velocity, force, command)
-        entry["validation_max_abs_diff"] = float(np.abs(got_all - ref_all).max())
+        err_all = np.abs(got_all - ref_all)
+        entry["validation_max_abs_diff"] = float(err_all.max())
+        entry["validation_max_rel_diff"] = float(np.max(err_all / np.maximum(np.abs(ref_all), 1.0)))
+        if not np.all(err_all <= tol_all):
+            bad = int(np.sum(err_all > tol_all))
+            raise ExportError(
+                f"{name}: score parity failed on {bad} of {ref_all.shape[0]} validation windows "
+                f"(max {err_all.max():.3g} nats; tolerance atol {atol} + rtol {rtol} |score|)"
+            )
         entry["decisions"] = []
         for q in DECISION_QUANTILES:
             thr = float(np.quantile(ref_all, q))
-            # Windows within atol of the threshold are numerical ties: their decision may
-            # flip with float rounding, so they are counted, not required to agree.
-            clear = np.abs(ref_all - thr) > atol
+            # Windows within the tolerance of the threshold are numerical ties: their decision
+            # may flip with float rounding, so they are counted, not required to agree.
+            clear = np.abs(ref_all - thr) > tol_all
             flips = (got_all < thr) != (ref_all < thr)
             mismatches = int(np.sum(flips & clear))
             entry["decisions"].append(

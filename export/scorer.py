@@ -1,7 +1,8 @@
 """The scorer to export: a mixture (or one model) with normalisation inside, raw units in/out.
 
-`training.scorer.MixtureScorer` is the module; this file loads it from mixture.json and gathers
-what the bundle records about it (L, dataset rate, channels and units, members and hashes).
+`training.scorer.MixtureScorer` is the per-member module (the parity reference; the graphs hold
+its fused twin, `export.fused`); this file loads it from mixture.json and gathers what the
+bundle records about it (L, dataset rate, channels and units, members and hashes).
 """
 
 from __future__ import annotations
@@ -12,34 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-from torch import Tensor, nn
-
 from export.errors import ExportError
 from pipeline.schema import CHANNELS_BY_NAME
 from training.mixture import Mixture, load_mixture
 from training.scorer import MixtureScorer
-
-
-class ScoreOnly(nn.Module):
-    """The same mixture with only `score` (B,) and `member_scores` (B, M): the runtime's graph.
-
-    ONNX Runtime runs every node of a graph whatever outputs are fetched, so the per-tick graph
-    leaves out the predicted mean and std (about half of the nodes of the full graph).
-    """
-
-    def __init__(self, mixture: MixtureScorer) -> None:
-        super().__init__()
-        self.mixture = mixture
-
-    def forward(
-        self, velocity: Tensor, force: Tensor, command: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """(score (B,), member_scores (B, M)) for raw velocity (B, L, 6), force (B, L, D) and
-        command (B, L, C) when the members have command channels."""
-        member_scores = self.mixture.member_step_log_probs(velocity, force, command).sum(dim=1)
-        log_w: Tensor = self.mixture.log_weights
-        return torch.logsumexp(member_scores + log_w, dim=-1), member_scores
 
 
 @dataclass(frozen=True)

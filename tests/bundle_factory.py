@@ -65,20 +65,23 @@ def make_mixture(
     normalization: dict[str, list[float]] | None = None,
     models: list[ForceMDN] | None = None,
     commands: Sequence[str] = (),
+    normalizations: Sequence[dict[str, list[float]]] | None = None,
 ) -> Path:
     """Write mixture.json with `members` members (deterministic random weights); return it.
 
     commands: command channels every member is conditioned on (input_dim 6 + C); their
-    statistics default to COMMAND_NORMALIZATION (one channel's, repeated).
+    statistics default to COMMAND_NORMALIZATION (one channel's, repeated). normalizations:
+    one per member instead of `normalization` for all.
     """
     root.mkdir(parents=True, exist_ok=True)
-    norm = dict(normalization or NORMALIZATION)
-    if commands and "command_mean" not in norm:
-        c = len(commands)
-        norm["command_mean"] = COMMAND_NORMALIZATION["command_mean"] * c
-        norm["command_std"] = COMMAND_NORMALIZATION["command_std"] * c
+    norms = [dict(n) for n in normalizations or [normalization or NORMALIZATION] * members]
+    for norm in norms:
+        if commands and "command_mean" not in norm:
+            c = len(commands)
+            norm["command_mean"] = COMMAND_NORMALIZATION["command_mean"] * c
+            norm["command_std"] = COMMAND_NORMALIZATION["command_std"] * c
     entries = []
-    for i in range(members):
+    for i, norm in zip(range(members), norms, strict=True):
         if models is not None:
             model = models[i]
         else:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
@@ -23,6 +23,13 @@ def export(
             help="Score the newest K steps of each window instead of all L (faster onsets)."
         ),
     ] = None,
+    gru: Annotated[
+        Literal["shared", "per_member"],
+        typer.Option(
+            help="shared: members of equal depth share one GRU per layer; per_member: one GRU "
+            "per member (head and density stay fused; cheaper per call for large members)."
+        ),
+    ] = "shared",
 ) -> None:
     """Export the mixture as one ONNX graph plus TorchScript, check parity, write bundle.json."""
     with user_errors():
@@ -31,12 +38,17 @@ def export(
         from export.build import export_bundle
 
         torch.set_num_threads(1)
-        manifest = export_bundle(mixture, out, data_dir=data, score_steps=score_steps)
+        manifest = export_bundle(mixture, out, data_dir=data, score_steps=score_steps, gru=gru)
         facts = manifest["export"]
         parity = manifest["parity"]
         typer.echo(
             f"exporter: {facts['exporter']} (opset {facts['opset']}, "
             f"{facts['gru_nodes']} GRU nodes with linear_before_reset=1)"
+        )
+        score_graph = facts["score_graph"]
+        typer.echo(
+            f"fused graph: GRU groups {facts['fused']['gru_groups']}; score graph "
+            f"{score_graph['nodes']} nodes, {score_graph['gru_nodes']} GRU"
         )
         command = manifest["inputs"].get("command")
         if command is not None:
