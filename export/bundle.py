@@ -5,7 +5,8 @@ A bundle is a folder (DESIGN.md contract 5)::
     detector.onnx       the whole mixture as one ONNX graph (normalisation inside)
     detector.pt         TorchScript file of the same scorer
     detector_score.onnx the same mixture with only score and member_scores, which the runtime
-                        runs every tick (ONNX Runtime runs all nodes whatever is fetched)
+                        runs every tick (ONNX Runtime runs all nodes whatever is fetched);
+                        with a score of the newest K steps it computes no more than those need
     bundle.json         input/output names and shapes, L, rate, channels, units, members, and the
                         sha256 of every other file of the bundle; `inputs.command.channels`
                         names the conditioning input when the graph has one

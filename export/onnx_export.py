@@ -214,8 +214,9 @@ def extract_score_graph(
 ) -> dict[str, object]:
     """Cut the graph of `full_path` down to the nodes `output_names` need; write it to `path`.
 
-    The runtime's per-tick graph is thus the very same graph as detector.onnx, minus the nodes
-    of the outputs it does not fetch (ONNX Runtime runs every node whatever is fetched).
+    With a score over all L steps the runtime's per-tick graph is thus the very same graph as
+    detector.onnx, minus the nodes of the outputs it does not fetch (ONNX Runtime runs every
+    node whatever is fetched).
     """
     full = onnx.load(str(full_path))
     input_names = [i.name for i in full.graph.input]

@@ -1,8 +1,8 @@
 """The detector runtime: ONNX Runtime and numpy only (never torch), fed 1 kHz controller samples.
 
 `DetectorRuntime(bundle_dir)` implements `sim_collect.detection.Detector`. It verifies every
-bundle file's sha256, opens the bundle's score graph (detector_score.onnx: detector.onnx cut to
-`score` and `member_scores`) with one intra-op and one inter-op thread, sequential execution and
+bundle file's sha256, opens the bundle's score graph (detector_score.onnx: `score` and
+`member_scores` only) with one intra-op and one inter-op thread, sequential execution and
 no spinning, and warms the session up. Samples are averaged over each dataset period centred on
 the grid k * P (a simple anti-alias filter before decimation, aligned with the pipeline's
 zero-phase resampling); when a period is complete (the first sample of the next one arrives) its
@@ -43,6 +43,9 @@ def session_options() -> ort.SessionOptions:
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    # Bundles come with constants folded (export.graph_passes), so every level runs the same
+    # nodes per call; an ORT-optimised copy saved at export shortened a session start by 0.8 of
+    # 3.8 ms only, not worth an ORT-version-bound file in the bundle.
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
