@@ -159,7 +159,7 @@ def export_bundle(
     *,
     data_dir: Path | str | None = None,
     score_steps: int | None = None,
-    gru: GruLayout = "shared",
+    gru: GruLayout = "per_member",
 ) -> dict[str, Any]:
     """Export mixture.json to a bundle folder at `out_dir`; return bundle.json's content.
 
@@ -168,8 +168,11 @@ def export_bundle(
     member's normalisation statistics and says so in bundle.json. Members conditioned on
     command channels give the graph a third input, `command` [B, L, C]. score_steps: the
     graph's score sums the log-density of the newest score_steps steps only (None: all L).
-    gru: "shared" (members of equal depth share one GRU per layer) or "per_member" (one GRU per
-    member; head and density stay fused).
+    gru: "per_member" (one GRU per member; head and density stay fused) or "shared" (members
+    of equal depth share one block-diagonal GRU per layer). per_member is the default by
+    measurement (tests/bench/bench_detector.py): a shared GRU costs (sum H)^2 per step, so with
+    48-unit members and newest-1 scoring 2 members ran at 1.37x the bare graph shared and 1.26x
+    per member, 4 members at 3.2x shared and 2.0x per member.
     """
     mix_path = Path(mixture_path)
     out = Path(out_dir)

@@ -38,10 +38,14 @@ soft mode never slams the tool back onto its path:
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
   does not fling an undamped arm; above `max_adaptive_speed` an extra brake
   `speed_brake` (|v| - v_max) opposes the tool's motion. Stiffness still goes to 0 by eq. 7.
-- Joint-limit guard (out of NORMAL, i.e. ADAPTIVE or sigma < 1): within `limit_zone` [rad]
-  of a joint limit a spring-damper torque `limit_kp` (zone - margin) - `limit_kd` qd pushes the
-  joint back, so a person dragging the soft arm cannot drive it into a limit. Stiff wiping never
-  comes that close, so NORMAL mode (and the training data) is unchanged.
+- Joint-limit guard: within `limit_zone` [rad] of a joint limit (out of NORMAL, i.e. ADAPTIVE
+  or sigma < 1) or `normal_limit_zone` (in NORMAL) a spring-damper torque
+  `limit_kp` (zone - margin) - `limit_kd` qd pushes the joint back, so a person dragging the
+  soft arm cannot drive it into a limit, nor an obstacle that blocks the stiff arm (seed
+  4 100 166 of the test suite: blocking on a 17-degree slope drove a joint into its limit in
+  NORMAL before the guard acted there). Normal wiping never comes within normal_limit_zone
+  (checked on the 160 training and 242 calibration episodes: the guard adds nothing outside
+  its zone), so normal episodes and the training data are unchanged.
 - Always: the spring terms are bounded, |K_c (x_sp - x)| <= `max_spring_force` and
   |K_rot e_rot| <= `max_spring_torque` (error clipped), so a blocked or displaced tool is pushed
   with a bounded force at any stiffness; in normal wiping the bound is never reached.
@@ -114,6 +118,9 @@ class ControllerConfig:
     max_spring_torque: float = 12.0  # N*m: bound of |K_rot e_rot|
     damping_floor: float = 0.2  # fraction of dc_trans / dc_rot kept at any sigma (not eq. 7)
     limit_zone: float = 0.2  # rad: the joint-limit guard acts this close to a limit
+    # rad: the zone in NORMAL (stiff wiping): 0.2 rad is entered by one of the 160 normal
+    # training episodes (slope seed 97), which must stay as they were.
+    normal_limit_zone: float = 0.05
     limit_kp: float = 200.0  # N*m/rad
     limit_kd: float = 10.0  # N*m*s/rad (toward the limit only)
     max_adaptive_speed: float = 0.25  # m/s: ADAPTIVE brakes the tool above this speed
@@ -592,14 +599,12 @@ class ReferenceController:
         self._jac_t.dot(self._fm, self._tau)
         np.add(self._tau_arm, self._bias, ctrl)
         posture.add_torque(ctrl, self._qpos, self._qvel)
-        if adaptive or sigma < 1.0:
-            self._limit_guard()
+        self._limit_guard(cfg.limit_zone if adaptive or sigma < 1.0 else cfg.normal_limit_zone)
 
-    def _limit_guard(self) -> None:
+    def _limit_guard(self, zone: float) -> None:
         """Add the joint-limit guard torque (module docstring) to data.ctrl where a joint is
         within limit_zone of a limit."""
         cfg = self.config
-        zone = cfg.limit_zone
         # The common case, in floats: every joint at least `zone` from both limits (a NaN
         # joint fails the test and goes on to the array code, as before).
         for qj, lo, hi in zip(self._qpos.tolist(), _LOWER, _UPPER, strict=True):

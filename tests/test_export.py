@@ -76,7 +76,9 @@ def test_onnx_graph_checks_and_metadata(two_member_bundle: Path) -> None:
     onnx.checker.check_model(model, full_check=True)
     assert [i.name for i in model.graph.input] == ["velocity", "force"]
     assert [o.name for o in model.graph.output] == ["score", "member_scores", "mean", "std"]
-    assert check_gru_nodes(model, "detector.onnx") == 1  # one GRU layer shared by both members
+    # The default layout: one GRU per member, one fused head and density (test_fused covers
+    # the shared layout's single GRU).
+    assert check_gru_nodes(model, "detector.onnx") == 2
     for node in model.graph.node:
         if node.op_type == "GRU":
             attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}

@@ -198,7 +198,7 @@ def three_member_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
         commands=COMMAND,
         normalizations=[normalization(i, COMMAND) for i in range(3)],
     )
-    export_bundle(mixture, root / "bundle", score_steps=2)
+    export_bundle(mixture, root / "bundle", score_steps=2, gru="shared")
     return root / "bundle"
 
 

@@ -26,10 +26,10 @@ def export(
     gru: Annotated[
         Literal["shared", "per_member"],
         typer.Option(
-            help="shared: members of equal depth share one GRU per layer; per_member: one GRU "
-            "per member (head and density stay fused; cheaper per call for large members)."
+            help="per_member: one GRU per member, head and density fused (faster for 48-unit "
+            "members); shared: members of equal depth share one block-diagonal GRU per layer."
         ),
-    ] = "shared",
+    ] = "per_member",
 ) -> None:
     """Export the mixture as one ONNX graph plus TorchScript, check parity, write bundle.json."""
     with user_errors():
