@@ -122,3 +122,17 @@ def test_soft_arm_yields_to_the_pull() -> None:
 
     assert travel(soft) > travel(stiff) + 0.03
     assert math.isfinite(travel(soft))
+
+
+def test_a_blocked_stiff_arm_is_kept_off_its_joint_limits() -> None:
+    """Open loop (stiff NORMAL, no detector): the forearm blocks the arm on a 17-degree slope
+    and the pattern drives a joint toward its limit; the NORMAL-mode guard (0.05 rad zone)
+    holds it off, where without the guard the episode failed as unstable at 9.3 s."""
+    from sim_collect.runner import EpisodeSim
+    from sim_collect.scenarios import make_scenario
+
+    sim = EpisodeSim(make_scenario("blocking", 4_100_166, 12.0))
+    ep = sim.run(None)
+    assert sim.controller.guarded_steps > 0
+    assert [e.kind for e in ep.events] == ["blocking"]
+    assert set(np.unique(ep.columns["mode"])) == {float(Mode.NORMAL)}
