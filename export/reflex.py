@@ -14,7 +14,9 @@ rate cannot see (a slow pull, a lost contact, a force that is wrong for the moti
 
 from __future__ import annotations
 
+import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,15 +86,26 @@ class ForceRateReflex:
 
     def reset(self) -> None:
         """Forget the history (start of an episode, or after stale data)."""
-        self._past: deque[NDArray[np.float64]] = deque(maxlen=self.rule.lag + 1)
+        self._past: deque[list[float]] = deque(maxlen=self.rule.lag + 1)
         self._run = 0
 
-    def update(self, force: NDArray[np.float64]) -> bool:
-        """True while the force rate stayed above threshold for the last `persist` samples."""
-        self._past.append(np.array(force, dtype=np.float64))
-        if len(self._past) <= self.rule.lag:
+    def update(self, force: Sequence[float] | NDArray[np.float64]) -> bool:
+        """True while the force rate stayed above threshold for the last `persist` samples;
+        force (D,) [N].
+
+        In Python floats, not numpy: a call per 1 kHz sample, where numpy's per-call overhead
+        on 3-vectors cost about 25 us. The squares are summed in channel order, the same IEEE
+        sequence as the batch form's np.linalg.norm(axis=1) (`export.baselines`).
+        """
+        past = self._past
+        past.append(force.tolist() if isinstance(force, np.ndarray) else [float(x) for x in force])
+        if len(past) <= self.rule.lag:
             self._run = 0
             return False
-        rate = float(np.linalg.norm(self._past[-1] - self._past[0])) * self._scale
+        sq = 0.0
+        for new, old in zip(past[-1], past[0], strict=True):
+            d = new - old
+            sq += d * d
+        rate = math.sqrt(sq) * self._scale
         self._run = self._run + 1 if rate >= self.rule.threshold else 0
         return self._run >= self.rule.persist

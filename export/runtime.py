@@ -20,6 +20,7 @@ command (C,) with every sample, averaged like velocity and force; without it the
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +82,12 @@ def decimate(
     means = sums / counts[:, None]
     stamps = bins[starts] * period_ns
     return stamps[:-1].astype(np.int64), means[:-1]
+
+
+def _floats(x: NDArray[np.float64] | Sequence[float]) -> list[float]:
+    """A sample (N,) (any shape that flattens to N values) as Python floats."""
+    values: list[float] = np.asarray(x, dtype=np.float64).reshape(-1).tolist()
+    return values
 
 
 class DetectorRuntime:
@@ -176,10 +183,7 @@ class DetectorRuntime:
         self.reflex_on = False
         self.contact_loss_on = False
         self._bin: int | None = None
-        self._v_sum = np.zeros(self.n_inputs, dtype=np.float64)
-        self._f_sum = np.zeros(self.n_targets, dtype=np.float64)
-        self._c_sum = np.zeros(self.n_commands, dtype=np.float64)
-        self._count = 0
+        self._clear_sums()
         self._filled = 0
         self._last_t_ns: int | None = None
         self._refill_abnormal = False
@@ -189,6 +193,13 @@ class DetectorRuntime:
         self.last_tick_ns: int | None = None  # stamp of the sample whose arrival scored
         self.last_window_ns: int | None = None  # grid time of the window's last period
         self._last = Detection(score=math.nan, abnormal_score=0.0, abnormal=False)
+
+    def _clear_sums(self) -> None:
+        """Start a new period's sums of velocity (6), force (D) and command (C) samples."""
+        self._v_sum = [0.0] * self.n_inputs
+        self._f_sum = [0.0] * self.n_targets
+        self._c_sum = [0.0] * self.n_commands
+        self._count = 0
 
     def _fault(self, reason: str) -> Detection:
         self.faults += 1
@@ -205,24 +216,26 @@ class DetectorRuntime:
         """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame;
         command (C,) in raw units (e.g. target_force.z [N]) when the bundle has a command input
         (missing, wrongly shaped or non-finite: a fault); ignored by a velocity-only bundle."""
-        v = np.asarray(velocity_tool, dtype=np.float64).reshape(-1)
-        f = np.asarray(force_tool, dtype=np.float64).reshape(-1)
-        if v.shape[0] != self.n_inputs or f.shape[0] != self.n_targets:
+        # Per sample in Python floats: numpy's per-call overhead on 3- and 6-vectors was most
+        # of the runtime's cost per 1 kHz sample (about 45 us). The sums are the same float64
+        # additions in the same order as before.
+        v = _floats(velocity_tool)
+        f = _floats(force_tool)
+        if len(v) != self.n_inputs or len(f) != self.n_targets:
             return self._fault(
-                f"sample shape ({v.shape[0]}, {f.shape[0]}) is not "
-                f"({self.n_inputs}, {self.n_targets})"
+                f"sample shape ({len(v)}, {len(f)}) is not ({self.n_inputs}, {self.n_targets})"
             )
-        if not (np.isfinite(v).all() and np.isfinite(f).all()):
+        if not (all(map(math.isfinite, v)) and all(map(math.isfinite, f))):
             return self._fault("non-finite input sample")
-        c = self._c_sum  # unused placeholder (0,) for a velocity-only bundle
+        c: list[float] = []
         if self.n_commands:
             if command is None:
                 names = list(self.bundle.command_names)
                 return self._fault(f"no command sample; the bundle needs {names}")
-            c = np.asarray(command, dtype=np.float64).reshape(-1)
-            if c.shape[0] != self.n_commands:
-                return self._fault(f"command shape ({c.shape[0]},) is not ({self.n_commands},)")
-            if not np.isfinite(c).all():
+            c = _floats(command)
+            if len(c) != self.n_commands:
+                return self._fault(f"command shape ({len(c)},) is not ({self.n_commands},)")
+            if not all(map(math.isfinite, c)):
                 return self._fault("non-finite command sample")
         t = int(t_ns)
         if self._last_t_ns is not None:
@@ -233,10 +246,7 @@ class DetectorRuntime:
                 # stay abnormal until L new periods have refilled it.
                 self._filled = 0
                 self._bin = None
-                self._count = 0
-                self._v_sum[:] = 0.0
-                self._f_sum[:] = 0.0
-                self._c_sum[:] = 0.0
+                self._clear_sums()
                 self._refill_abnormal = True
                 if self.reflex is not None:
                     self.reflex.reset()
@@ -247,30 +257,31 @@ class DetectorRuntime:
         self._last_t_ns = t
         b = (t + self._half_ns) // self.period_ns
         if self._bin is not None and b != self._bin:
+            n = self._count
             self._push(
-                self._v_sum / self._count,
-                self._f_sum / self._count,
-                self._c_sum / self._count,
+                np.array(self._v_sum) / n,
+                np.array(self._f_sum) / n,
+                np.array(self._c_sum) / n,
                 self._bin * self.period_ns,
                 t,
             )
-            self._count = 0
-            self._v_sum[:] = 0.0
-            self._f_sum[:] = 0.0
-            self._c_sum[:] = 0.0
+            self._clear_sums()
         self._bin = b
-        self._v_sum += v
-        self._f_sum += f
-        if self.n_commands:
-            self._c_sum += c
+        vs, fs, cs = self._v_sum, self._f_sum, self._c_sum
+        for i, x in enumerate(v):
+            vs[i] += x
+        for i, x in enumerate(f):
+            fs[i] += x
+        for i, x in enumerate(c):
+            cs[i] += x
         self._count += 1
         if self.reflex is not None:
             # Armed with the learned part: only once the window is full (the first L periods
             # hold the approach and touch-down, which neither part is judged on).
             self.reflex_on = self.reflex.update(f) and self._filled >= self.L
         if self.contact_loss is not None:
-            cz = float(c[self._cz_index]) if self._cz_index >= 0 else None
-            fired = self.contact_loss.update(float(f[self._fz_index]), cz)
+            cz = c[self._cz_index] if self._cz_index >= 0 else None
+            fired = self.contact_loss.update(f[self._fz_index], cz)
             self.contact_loss_on = fired and self._filled >= self.L
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)
