@@ -7,12 +7,12 @@
      in, head out, exported with torch.onnx (dynamo) like the bundles;
    - the bundle's score graph (detector_score.onnx) of mixtures of 1, 2 and 4 members of the
      default architecture (Bi-GRU 48, 4 components), for the score over all L steps and over
-     the newest step (`--score-steps 1`, what `make all` exports), with the members' GRUs
-     shared ("shared", one GRU per layer: the default) and one GRU per member ("per_member",
-     head and density still fused);
+     the newest step (`--score-steps 1`, what `make all` exports), with one GRU per member
+     ("per_member", head and density still fused: the export default, faster by this
+     benchmark) and the members' GRUs shared ("shared", one block-diagonal GRU per layer);
    - with --pre-fusion, the graph in its layout before the fusion (each member's own subgraph,
      exported today, so with the graph clean-ups of export.graph_passes);
-   - `DetectorRuntime.update` per 1 kHz sample for the default 2-member bundle, newest step.
+   - `DetectorRuntime.update` per 1 kHz sample for a 2-member bundle (shared), newest step.
    p50 and p99 of the wall time, the ratios to bare, and the CPU time of the calling thread
    (what a busy machine does not inflate). Targets: 2 members p50 <= 1.5 x bare and p99 <= 150
    us, 4 members p50 <= 2.5 x bare.
@@ -201,10 +201,12 @@ def print_latency(calls: int, graphs_dir: Path | None, pre_fusion: bool) -> None
         print(
             f"  runtime.update, 2 members, newest 1, {name:13s} median {med:6.1f} us p99 {p99:6.1f}"
         )
-    for tag in ("all L", "newest 1"):
-        two, four = res[f"2 member(s), {tag}, shared"], res[f"4 member(s), {tag}, shared"]
+    for tag, layout in (
+        (tag, layout) for tag in ("all L", "newest 1") for layout in ("per_member", "shared")
+    ):
+        two, four = res[f"2 member(s), {tag}, {layout}"], res[f"4 member(s), {tag}, {layout}"]
         print(
-            f"  targets ({tag}, shared GRU): 2 members p50 {two['p50'] / bare['p50']:.2f} x bare "
+            f"  targets ({tag}, {layout}): 2 members p50 {two['p50'] / bare['p50']:.2f} x bare "
             f"(<= 1.5: {'met' if two['p50'] <= 1.5 * bare['p50'] else 'NOT met'}), p99 "
             f"{two['p99']:.0f} us (<= 150: {'met' if two['p99'] <= 150 else 'NOT met'}); "
             f"4 members p50 {four['p50'] / bare['p50']:.2f} x bare (<= 2.5: "
