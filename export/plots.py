@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from export.bundle import atomic_write_bytes
+from pipeline.schema import Mode
 
 Spans = Sequence[tuple[str, float, float]]
 
@@ -169,10 +170,15 @@ def _controller_panels(
     ax_a.set_ylabel("A [nat·s]")
     ax_a.legend(loc="upper right", fontsize=7)
     ax_mode.plot(t_s, stiffness, color="tab:green", lw=1.0, label="stiffness scale")
-    ax_mode.plot(t_s, mode / 2.0, color="tab:gray", lw=1.0, label="mode / 2 (0 N, 0.5 A, 1 R)")
-    ax_mode.set_ylabel("scale")
+    ax_mode.set_ylabel("stiffness scale")
     ax_mode.set_xlabel("time [s]")
     ax_mode.legend(loc="lower left", fontsize=7)
+    # The controller mode on its own axis, named: a step plot with one tick per mode.
+    ax_state = ax_mode.twinx()
+    ax_state.step(t_s, mode, where="post", color="tab:gray", lw=1.0)
+    ax_state.set_yticks([m.value for m in Mode], [m.name for m in Mode], fontsize=7)
+    ax_state.set_ylim(-0.2, len(Mode) - 0.8)
+    ax_state.set_ylabel("mode", color="tab:gray")
 
 
 def _band(ax: Any, t_s: NDArray[Any], mean: NDArray[Any], std: NDArray[Any], lw: float) -> None:

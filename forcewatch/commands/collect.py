@@ -13,7 +13,8 @@ from forcewatch.commands._common import user_errors
 
 def collect(
     out: Annotated[
-        Path | None, typer.Option(help="Folder for <episode>.mcap files and manifest.json.")
+        Path | None,
+        typer.Option(help="Folder for <episode>.mcap files and manifest.json (required)."),
     ] = None,
     scenario: Annotated[
         str | None,
