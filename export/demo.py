@@ -307,8 +307,17 @@ def _plot(
         episode.columns["mode"],
         episode.columns["stiffness_scale"],
         spans,
-        f"{name}: closed loop",
+        plot_title(f"{name}: closed loop", entry),
     )
+
+
+def plot_title(title: str, entry: dict[str, Any]) -> str:
+    """The plot title, with a second line "STUCK: <reason>" when the episode got stuck (the
+    episodes `adapt` trains the next member on are the ones to look at)."""
+    if not entry.get("stuck"):
+        return title
+    reason = str(entry.get("stuck_check", {}).get("reason", "not back in NORMAL"))
+    return f"{title}\nSTUCK: {reason}"
 
 
 def _spans(
@@ -349,5 +358,5 @@ def _fig7(
         episode.columns["mode"],
         episode.columns["stiffness_scale"],
         _spans(episode, entry, to_release=True),
-        f"{name}: closed loop (Fig. 7), shaded from event start to release",
+        plot_title(f"{name}: closed loop (Fig. 7), shaded from event start to release", entry),
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from export.demo import counts_of, summarize
+from export.demo import counts_of, plot_title, summarize
 from export.recovery import judge_events
 from pipeline.episode import EpisodeLog, Event
 from pipeline.schema import Mode
@@ -90,3 +90,12 @@ def test_missed_event_and_one_too_short_to_judge() -> None:
     (e,) = judge_events(ep)["events"]
     assert e["released_s"] is None and not e["judgeable"] and e["back_s"] is None
     assert summarize(ep, "y")["back_to_normal"] is False
+
+
+def test_stuck_episodes_are_marked_in_plot_titles() -> None:
+    stuck = {"stuck": True, "stuck_check": {"reason": "final mode ADAPTIVE, 3.00 s after"}}
+    assert plot_title("demo_x: closed loop", stuck) == (
+        "demo_x: closed loop\nSTUCK: final mode ADAPTIVE, 3.00 s after"
+    )
+    assert plot_title("demo_x: closed loop", {"stuck": False}) == "demo_x: closed loop"
+    assert plot_title("t", {"stuck": True}) == "t\nSTUCK: not back in NORMAL"
