@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -68,3 +69,16 @@ def test_datasets_folder_does_not_shadow() -> None:
     )
     origin = proc.stdout.strip()
     assert origin == "None" or "site-packages" in origin, origin
+
+
+def test_unit_brackets_in_help_texts_are_escaped_for_rich() -> None:
+    """Rich reads "[s]" as markup and drops it ("Episode length ."): every unit in a help
+    text must be written "\\[s]"."""
+    unit = re.compile(r"(?<!\\)\[(s|ms|N|N/s|Hz|m|rad|m/s)\]")
+    bad = [
+        f"{path.name}:{i}"
+        for path in sorted((ROOT / "forcewatch" / "commands").glob("*.py"))
+        for i, line in enumerate(path.read_text().splitlines(), start=1)
+        if unit.search(line)
+    ]
+    assert bad == []

@@ -19,7 +19,7 @@ def demo(
     scenarios: Annotated[
         str, typer.Option(help="Comma-separated scenarios, cycled over the episodes.")
     ] = "collision,blocking,dragging,contact_loss,flat",
-    duration: Annotated[float, typer.Option(help="Episode length [s].")] = 10.0,
+    duration: Annotated[float, typer.Option(help="Episode length \\[s].")] = 10.0,
     seed: Annotated[int, typer.Option(help="Seed of the first episode (then seed + 1, ...).")] = 7,
     episodes: Annotated[
         int | None,
@@ -27,7 +27,9 @@ def demo(
     ] = None,
     event_start: Annotated[
         float | None,
-        typer.Option(help="Event onset [s] in every episode; default: the scenario's random one."),
+        typer.Option(
+            help="Event onset \\[s] in every episode; default: the scenario's random one."
+        ),
     ] = None,
     record: Annotated[
         Path | None,
@@ -39,7 +41,7 @@ def demo(
     grace: Annotated[
         float | None,
         typer.Option(
-            help="Stuck if out of NORMAL later than this after the event ended [s]; "
+            help="Stuck if out of NORMAL later than this after the event ended \\[s]; "
             "default 1/beta + 1 s."
         ),
     ] = None,
