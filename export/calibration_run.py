@@ -229,7 +229,7 @@ def calibrate_bundle(
     contact_normal = contact_drop_normal = None
     if settings.contact_loss is not None:
         from export.contact_loss import COMMAND_Z
-        from export.evaluate import contact_loss_statistics
+        from export.evaluate import episode_contact_statistics
 
         # The rule reads the commanded force exactly when the runtime is fed it.
         command = COMMAND_Z if COMMAND_Z in info.command_names else None
@@ -238,7 +238,7 @@ def calibrate_bundle(
         )
         settings = replace(settings, contact_loss=template)
         statistics = [
-            contact_loss_statistics(results[p], template)
+            episode_contact_statistics(results[p], template)
             for p in normal_paths
             if not scored[p].events
         ]

@@ -265,6 +265,8 @@ class ContactLoss:
 
     def __init__(self, rule: ContactLossRule) -> None:
         self.rule = rule
+        # Without a drop trigger (the default) no window of past forces is kept per sample.
+        self._drop_on = math.isfinite(rule.drop_threshold)
         self.reset()
 
     def reset(self) -> None:
@@ -275,13 +277,14 @@ class ContactLoss:
         self._hold = 0
         self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
         self.statistic = 0.0  # [s] the current unloaded run while armed
-        self.drop = 0.0  # the drop of the current sample while armed and unloaded
+        self.drop = 0.0  # the drop of the current sample while armed and unloaded (0: off)
 
     def update(self, force_z: float, command_z: float | None = None) -> bool:
         """True on the sample the unloaded run or the drop reaches its threshold and for hold_s
         after it."""
         rule = self.rule
-        self._recent.append(force_z)
+        if self._drop_on:
+            self._recent.append(force_z)
         if self._hold > 0:
             self._hold -= 1
             self.statistic = 0.0
@@ -297,7 +300,7 @@ class ContactLoss:
         if unloaded:
             self._loaded = 0
             self._unloaded = self._unloaded + 1 if self._armed else 0
-            if self._armed:
+            if self._armed and self._drop_on:
                 self.drop = (max(self._recent) - force_z) / scale
         else:
             self._unloaded = 0

@@ -46,9 +46,9 @@ from export.contact_loss import (
     COMMAND_Z,
     FORCE_Z,
     ContactLossRule,
+    contact_loss_statistics,
     contact_loss_stream,
 )
-from export.contact_loss import contact_loss_statistics as contact_loss_statistics_of
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
@@ -337,14 +337,14 @@ def _contact_trace(ep: EpisodeScores) -> ContactTrace:
     return ep.contact
 
 
-def contact_loss_statistics(
+def episode_contact_statistics(
     ep: EpisodeScores, rule: ContactLossRule
 ) -> tuple[FloatArray, FloatArray]:
     """The never-firing contact-loss statistics on the feed's samples, (unloaded run [s] (N,),
     drop (N,)), 0 before the bundle's first tick (the runtime arms the rule then): what
     calibration takes maxima of."""
     tr = _contact_trace(ep)
-    run, drop = contact_loss_statistics_of(tr.force_z, tr.command_z, rule)
+    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule)
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
     return np.where(before, 0.0, run), np.where(before, 0.0, drop)

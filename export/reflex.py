@@ -98,7 +98,7 @@ class ForceRateReflex:
         sequence as the batch form's np.linalg.norm(axis=1) (`export.baselines`).
         """
         past = self._past
-        past.append(force.tolist() if isinstance(force, np.ndarray) else [float(x) for x in force])
+        past.append(force.tolist() if isinstance(force, np.ndarray) else list(force))
         if len(past) <= self.rule.lag:
             self._run = 0
             return False

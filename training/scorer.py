@@ -155,12 +155,6 @@ class MixtureScorer(nn.Module):
         """The members, typed."""
         return list(self._typed_members)
 
-    def member_step_log_probs(
-        self, velocity: Tensor, force: Tensor, command: Tensor | None = None
-    ) -> Tensor:
-        """(B, L, M) per-step log-density of every member in raw units."""
-        return torch.stack([m(velocity, force, command) for m in self.member_list()], dim=-1)
-
     def forward(
         self, velocity: Tensor, force: Tensor, command: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
