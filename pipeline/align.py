@@ -20,10 +20,14 @@ from typing import BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.errors import SchemaError
 from pipeline.recipe import AntiAliasSpec
 
 I64 = NDArray[np.int64]
 F64 = NDArray[np.float64]
+MAX_TAPS = 1 << 16  # 100 kHz -> 100 Hz needs ~18 000
+MAX_UPSAMPLE = 100  # grid samples per source sample; check_rate refuses far fewer later
+GRID_BLOCK = 1 << 18  # grid samples interpolated at once, so memory per push is bounded
 
 
 def design_anti_alias(source_hz: float, rate_hz: float, spec: AntiAliasSpec) -> F64 | None:
@@ -41,6 +45,11 @@ def design_anti_alias(source_hz: float, rate_hz: float, spec: AntiAliasSpec) -> 
     width = spec.transition * nyq_out / nyq_in  # transition width, fraction of input Nyquist
     numtaps = math.ceil((a - 7.95) / (2.285 * math.pi * width)) + 1
     numtaps |= 1  # odd: a whole-sample centre, so the delay compensation is exact
+    if numtaps > MAX_TAPS:  # a stamp unit taken wrongly; the taps would not fit in memory
+        raise SchemaError(
+            f"decimating {source_hz:.3g} Hz to {rate_hz:g} Hz needs {numtaps} filter taps "
+            f"(more than {MAX_TAPS}): check the stamps' unit"
+        )
     if a > 50:
         beta = 0.1102 * (a - 8.7)
     elif a > 21:
@@ -193,8 +202,10 @@ class StreamResampler:
         *,
         hold: bool = False,
         store: GridStore | None = None,
+        label: str = "stream",
     ) -> None:
         self.period_ns = period_ns
+        self.label = label  # names file, topic and stamp in errors
         self.width = width
         self.taps = None if hold else taps
         self.hold = hold  # zero-order hold (integer codes such as the controller mode)
@@ -202,6 +213,8 @@ class StreamResampler:
         self.store = store if store is not None else GridStore(width)  # the resampled output
         self._active = False
         self._emitted_k: int | None = None  # last grid index given out, over all segments
+        self._samples = 0  # source samples interpolated and grid samples given out, for the
+        self._grid_rows = 0  # bound on the grid (MAX_UPSAMPLE)
 
     def start_segment(self) -> None:
         """Begin a new segment (flushing the current one)."""
@@ -258,6 +271,7 @@ class StreamResampler:
     def _interpolate(self, t_ns: I64, y: F64) -> None:
         if len(t_ns) == 0:
             return
+        self._samples += len(t_ns)
         P = self.period_ns
         if self._anchor_t is None:
             self._origin = int(t_ns[0])
@@ -274,16 +288,26 @@ class StreamResampler:
         assert self._next_k is not None
         last_k = int(t_ns[-1]) // P
         if last_k >= self._next_k:
-            k = np.arange(self._next_k, last_k + 1, dtype=np.int64)
-            tq = (k * P - self._origin).astype(np.float64)
+            count = last_k - self._next_k + 1
+            if self._grid_rows + count > MAX_UPSAMPLE * self._samples + GRID_BLOCK:
+                span = (int(tt[-1]) - int(tt[0])) / 1e9
+                raise SchemaError(
+                    f"{self.label}: {len(tt)} samples spanning {span:.6g} s would give "
+                    f"{count} grid samples at {1e9 / P:g} Hz (more than {MAX_UPSAMPLE} per "
+                    "sample): check the stamps' unit and quality.gap_tolerance_s"
+                )
+            self._grid_rows += count
             tx = (tt - self._origin).astype(np.float64)
-            if self.hold:
-                out = np.asarray(yy[np.searchsorted(tx, tq, side="right") - 1], np.float64)
-            else:
-                out = np.empty((len(k), self.width), np.float64)
-                for j in range(self.width):
-                    out[:, j] = np.interp(tq, tx, yy[:, j])
-            self.store.append(k, out)
+            for k0 in range(self._next_k, last_k + 1, GRID_BLOCK):
+                k = np.arange(k0, min(k0 + GRID_BLOCK, last_k + 1), dtype=np.int64)
+                tq = (k * P - self._origin).astype(np.float64)
+                if self.hold:
+                    out = np.asarray(yy[np.searchsorted(tx, tq, side="right") - 1], np.float64)
+                else:
+                    out = np.empty((len(k), self.width), np.float64)
+                    for j in range(self.width):
+                        out[:, j] = np.interp(tq, tx, yy[:, j])
+                self.store.append(k, out)
             self._next_k = last_k + 1
             self._emitted_k = last_k
         self._anchor_t = int(t_ns[-1])

@@ -53,6 +53,7 @@ from pipeline.frames import (
 )
 from pipeline.quality import Piece, StreamCounts, StreamGuard, check_rate, total_counts
 from pipeline.readers import DEFAULT_CHUNK_SIZE, LogReader, open_log
+from pipeline.readers.stamps import MAX_SOURCE_HZ, parse_stamp_arg
 from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, load_recipe
 
 INGEST_VERSION = "2"  # bump when the output of ingest changes for the same inputs
@@ -182,6 +183,13 @@ class _Orientation:
         return np.concatenate(parts, axis=1) if parts else values
 
 
+def _stamp_label(group: _Group) -> str:
+    """The stamp of a group as the recipe names it (a table's column, or header/log/a path)."""
+    if group.topic == "" and group.stamp not in ("header", "log"):
+        return parse_stamp_arg(group.stamp, "").label
+    return group.stamp
+
+
 def _median_rate(pieces: list[Piece]) -> float | None:
     diffs = [np.diff(p.t_ns) for p in pieces if len(p.t_ns) > 1]
     if not diffs:
@@ -220,13 +228,24 @@ def _stream_group(
     def start() -> StreamResampler:
         nonlocal source_hz
         source_hz = _median_rate(probe)
+        if source_hz is not None and source_hz > MAX_SOURCE_HZ:
+            raise SchemaError(
+                f"{source}: topic {group.topic or '(table)'} stamp {_stamp_label(group)}: "
+                f"samples {1e9 / source_hz:.4g} ns apart ({source_hz:.4g} Hz), faster than "
+                f"any sensor ({MAX_SOURCE_HZ:g} Hz): the stamps are not in the unit they are "
+                "read in; give the unit (stamp: {column: ..., unit: ...}: s, ms, us, ns, "
+                "or index with rate_hz)"
+            )
         taps = (
             None
             if source_hz is None
             else design_anti_alias(source_hz, recipe.rate_hz, recipe.anti_alias)
         )
         store = GridStore(width, spill)
-        return StreamResampler(recipe.period_ns, width, taps, hold=group.hold, store=store)
+        label = f"{source}: topic {group.topic or '(table)'} stamp {_stamp_label(group)}"
+        return StreamResampler(
+            recipe.period_ns, width, taps, hold=group.hold, store=store, label=label
+        )
 
     def take(pieces: list[Piece]) -> None:
         nonlocal resampler, probed
@@ -480,6 +499,14 @@ def _plan(
         streams[group.label] = (group, store)
         per_topic[group.label] = counts
         source_rates[group.label] = source_hz
+    units: dict[str, str] = getattr(reader, "stamp_units", {})  # tables: unit of each column
+    stamp_units = {
+        group.label: {"stamp_unit": units[col]}
+        for group, _ in streams.values()
+        if group.topic == ""
+        and group.stamp not in ("header", "log")
+        and (col := parse_stamp_arg(group.stamp, "").columns[0]) in units
+    }
     runs = intersect_runs([store for _, store in streams.values()])
     if not runs:
         spans = ", ".join(f"{lbl} {c.first_ns}..{c.last_ns} ns" for lbl, c in per_topic.items())
@@ -512,6 +539,7 @@ def _plan(
                 "source_rate_hz": source_rates[lbl],
                 # resampled samples of this topic; those outside the common grid are left out
                 "grid_samples": streams[lbl][1].rows,
+                **stamp_units.get(lbl, {}),
             }
             for lbl, c in per_topic.items()
         },

@@ -39,19 +39,33 @@ EXTRA_CHANNELS: dict[str, str] = {
 }
 
 
+STAMP_UNITS = ("s", "ms", "us", "ns", "index")
+"""Units of a stamp column; `index` is a sample counter and needs the stamp's `rate_hz`."""
+
+
 @dataclass(frozen=True)
 class ColumnStamp:
-    """Stamps of a table: one `column` (float seconds or int nanoseconds) or `secs` + `nsecs`."""
+    """Stamps of a table: one `column` or `secs` + `nsecs` columns.
+
+    unit: one of STAMP_UNITS for `column`; None infers it (float: s; int: ns, or the unit in which
+    the first stamp is a date in 2000-2100 at a plausible rate). rate_hz: samples per second of
+    an `index` column.
+    """
 
     secs: str | None = None
     nsecs: str | None = None
     column: str | None = None
+    unit: str | None = None
+    rate_hz: float | None = None
 
     def reader_arg(self) -> str:
         """The `stamp` argument of `LogReader.read_fields` for this stamp."""
-        if self.column is not None:
+        if self.column is None:
+            return f"secs+nsecs:{self.secs},{self.nsecs}"
+        if self.unit is None:
             return self.column
-        return f"secs+nsecs:{self.secs},{self.nsecs}"
+        rate = f"@{self.rate_hz!r}" if self.rate_hz is not None else ""
+        return f"unit={self.unit}{rate}:{self.column}"
 
 
 Stamp = StampMode | ColumnStamp
@@ -178,6 +192,12 @@ class Recipe:
         data.pop("path")
         if not data["command"]:  # absent when none, so recipes without it keep their hash
             data.pop("command")
+        for group in ("channels", "extras"):  # likewise keys added later, when unset
+            for spec in data[group].values():
+                stamp = spec["stamp"]
+                for key in ("unit", "rate_hz"):
+                    if isinstance(stamp, dict) and stamp[key] is None:
+                        stamp.pop(key)
         return cast(dict[str, Any], json.loads(json.dumps(data, default=str)))
 
     @property
@@ -291,6 +311,20 @@ class _Parser:
             raise self.fail(where, f"must be >= {lo}, got {value!r}")
         return value
 
+    def column_name(self, value: Any, where: str) -> str:
+        """A table column: a name, or a 0-based index (an int) for a table without header."""
+        if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+            return str(value)
+        return self.string(value, where)
+
+    def field_list(self, value: Any, where: str) -> list[str]:
+        """Field paths (or table columns, names or 0-based indices)."""
+        if not isinstance(value, list) or not all(
+            isinstance(f, str) or (isinstance(f, int) and not isinstance(f, bool)) for f in value
+        ):
+            raise self.fail(where, "must be a list of field names")
+        return [self.column_name(f, where) for f in value]
+
     def string(self, value: Any, where: str, choices: tuple[str, ...] | None = None) -> str:
         if not isinstance(value, str):
             raise self.fail(where, f"must be a string, got {value!r}")
@@ -301,11 +335,23 @@ class _Parser:
     def stamp(self, value: Any, where: str) -> Stamp:
         if isinstance(value, str):
             return cast(StampMode, self.string(value, where, ("header", "log")))
-        d = self.mapping(value, where, {"secs", "nsecs", "column"})
+        d = self.mapping(value, where, {"secs", "nsecs", "column", "unit", "rate_hz"})
         if "column" in d:
             if "secs" in d or "nsecs" in d:
                 raise self.fail(where, "give either column or secs+nsecs, not both")
-            return ColumnStamp(column=self.string(d["column"], f"{where}.column"))
+            unit = self.string(d["unit"], f"{where}.unit", STAMP_UNITS) if "unit" in d else None
+            rate = (
+                self.number(d["rate_hz"], f"{where}.rate_hz", positive=True)
+                if "rate_hz" in d
+                else None
+            )
+            if (unit == "index") != (rate is not None):
+                raise self.fail(where, "unit index needs rate_hz (and rate_hz needs unit index)")
+            return ColumnStamp(
+                column=self.column_name(d["column"], f"{where}.column"), unit=unit, rate_hz=rate
+            )
+        if "unit" in d or "rate_hz" in d:
+            raise self.fail(where, "secs + nsecs stamps have no unit or rate_hz")
         if "secs" not in d or "nsecs" not in d:
             raise self.fail(where, "needs column, or both secs and nsecs")
         return ColumnStamp(
@@ -319,9 +365,7 @@ class _Parser:
         if "fields" not in d:
             raise self.fail(where, "missing key 'fields'")
         topic = self.string(d.get("topic", ""), f"{where}.topic")
-        fields = d["fields"]
-        if not isinstance(fields, list) or not all(isinstance(f, str) for f in fields):
-            raise self.fail(f"{where}.fields", "must be a list of field names")
+        fields = self.field_list(d["fields"], f"{where}.fields")
         if name == "orientation":
             kind = self.string(
                 d.get("kind", "quat_wxyz"), f"{where}.kind", tuple(ORIENTATION_KINDS)
@@ -374,7 +418,7 @@ class _Parser:
         )
         stamp, rate = self.stamp_and_rate(d, where, topic)
         return ChannelSpec(
-            topic, (self.string(d["field"], f"{where}.field"),), "tool", stamp, kind, rate
+            topic, (self.column_name(d["field"], f"{where}.field"),), "tool", stamp, kind, rate
         )
 
     def recipe(self, data: Any) -> Recipe:
@@ -611,6 +655,7 @@ def load_recipe(path: str | Path) -> Recipe:
 
 __all__ = [
     "EXTRA_CHANNELS",
+    "STAMP_UNITS",
     "AntiAliasSpec",
     "ChannelSpec",
     "ColumnStamp",

@@ -1,9 +1,10 @@
 """CSV (pandas, in chunks) and Parquet (pyarrow, by record batch) tables as one-topic logs.
 
-A table's only topic is "". Fields are column names. The stamp is a column (int nanoseconds or
-float seconds), "secs+nsecs:<secs col>,<nsecs col>" for stamps split in two integer columns, or
-"header": the first pair of columns named like `[prefix]header.stamp.secs/nsecs` (or
-`sec/nanosec`), which is how ROS tools flatten a message's header when they export CSV.
+A table's only topic is "". Fields are column names. The stamp is a column (its unit declared
+or inferred, see `pipeline.readers.stamps`), "secs+nsecs:<secs col>,<nsecs col>" for stamps
+split in two integer columns, or "header": the first pair of columns named like
+`[prefix]header.stamp.secs/nsecs` (or `sec/nanosec`), which is how ROS tools flatten a
+message's header when they export CSV.
 """
 
 from __future__ import annotations
@@ -20,11 +21,18 @@ import pyarrow.parquet as pq  # type: ignore[import-untyped]
 from pipeline.errors import ReaderError
 from pipeline.readers.base import DEFAULT_CHUNK_SIZE, FieldChunk, TopicInfo
 from pipeline.readers.guards import check_file, truncated
+from pipeline.readers.stamps import (
+    SPLIT_PREFIX,
+    StampColumns,
+    infer_int_unit,
+    parse_stamp_arg,
+    to_ns,
+)
 
-_SPLIT_PREFIX = "secs+nsecs:"
 _NS = 1_000_000_000
 _PAIRS = (("secs", "nsecs"), ("sec", "nanosec"))
-_MAX_SECONDS = 1e11  # float stamps beyond year 5138 are not seconds
+I64 = npt.NDArray[np.int64]
+F64 = npt.NDArray[np.float64]
 
 
 class TableLogReader:
@@ -34,6 +42,7 @@ class TableLogReader:
         self.path = path
         check_file(path)
         self._parquet = path.suffix.lower() in (".parquet", ".pq")
+        self.stamp_units: dict[str, str] = {}  # stamp column -> unit used (declared or inferred)
         self._columns, self._rows, self._metadata = self._read_header()
 
     def _read_header(self) -> tuple[list[str], int | None, dict[str, dict[str, str]]]:
@@ -79,12 +88,12 @@ class TableLogReader:
         kind = "parquet" if self._parquet else "csv"
         return {"": TopicInfo(name="", msgtype="table", count=self._rows, encoding=kind)}
 
-    def _stamp_columns(self, stamp: str) -> tuple[str, ...]:
-        """The one or two columns that hold the stamp; ReaderError when they are absent."""
+    def _stamp_columns(self, stamp: str) -> StampColumns:
+        """The one or two columns that hold the stamp and its unit; ReaderError when absent."""
         if stamp == "log":
             raise ReaderError(
                 f"table {self.path.name} has no log time; give a stamp column or "
-                f"'{_SPLIT_PREFIX}<secs col>,<nsecs col>'"
+                f"'{SPLIT_PREFIX}<secs col>,<nsecs col>'"
             )
         if stamp == "header":
             have = set(self._columns)
@@ -93,20 +102,12 @@ class TableLogReader:
                     if column.endswith(f"header.stamp.{sec}"):
                         other = column[: -len(sec)] + nsec
                         if other in have:
-                            return (column, other)
+                            return StampColumns((column, other))
             raise ReaderError(
                 f"table {self.path.name} has no header.stamp.secs/nsecs columns; give stamp "
-                f"as a column or '{_SPLIT_PREFIX}<secs col>,<nsecs col>'"
+                f"as a column or '{SPLIT_PREFIX}<secs col>,<nsecs col>'"
             )
-        if stamp.startswith(_SPLIT_PREFIX):
-            parts = tuple(p.strip() for p in stamp[len(_SPLIT_PREFIX) :].split(","))
-            if len(parts) != 2 or not all(parts):
-                raise ReaderError(
-                    f"malformed stamp {stamp!r} for {self.path.name} "
-                    f"(expected '{_SPLIT_PREFIX}<secs col>,<nsecs col>')"
-                )
-            return parts
-        return (stamp,)
+        return parse_stamp_arg(stamp, self.path.name)
 
     def _check_columns(self, names: Sequence[str]) -> None:
         for name in names:
@@ -142,26 +143,24 @@ class TableLogReader:
             )
         return column.to_numpy(dtype=np.float64, na_value=np.nan)
 
-    def _stamps(
-        self, frame: pd.DataFrame, columns: tuple[str, ...], row0: int
-    ) -> npt.NDArray[np.int64]:
-        if len(columns) == 2:
-            secs = self._integral(frame, columns[0], row0)
-            nsecs = self._integral(frame, columns[1], row0)
+    def _stamps(self, frame: pd.DataFrame, stamp: StampColumns, row0: int) -> I64:
+        if len(stamp.columns) == 2:
+            secs = self._integral(frame, stamp.columns[0], row0)
+            nsecs = self._integral(frame, stamp.columns[1], row0)
             return secs * _NS + nsecs
-        name = columns[0]
+        name = stamp.columns[0]
         column = frame[name]
+        unit = stamp.unit or self.stamp_units.get(name)
+        raw: I64 | F64
         if pd.api.types.is_integer_dtype(column.dtype):
-            return column.to_numpy(dtype=np.int64)
-        seconds = self._numeric(frame, name, row0)
-        if not np.all(np.isfinite(seconds)):
-            raise ReaderError(f"stamp column {name} of {self.path.name} has empty or NaN values")
-        if np.any(np.abs(seconds) > _MAX_SECONDS):
-            raise ReaderError(
-                f"stamp column {name} of {self.path.name} holds floats like {seconds.max():.4g}: "
-                "not seconds (store nanoseconds as integers)"
-            )
-        return np.round(seconds * _NS).astype(np.int64)
+            ints: I64 = column.to_numpy(dtype=np.int64)
+            unit = unit or infer_int_unit(ints, name, self.path.name)
+            raw = ints
+        else:
+            raw = self._numeric(frame, name, row0)
+            unit = unit or "s"
+        self.stamp_units[name] = unit  # the first chunk decides for the whole column
+        return to_ns(raw, unit, stamp.rate_hz, name, self.path.name)
 
     def _integral(self, frame: pd.DataFrame, name: str, row0: int) -> npt.NDArray[np.int64]:
         column = frame[name]
@@ -194,19 +193,19 @@ class TableLogReader:
             raise ReaderError(f"chunk_size must be >= 1 (got {chunk_size})")
         fields = list(fields)
         stamp_columns = self._stamp_columns(stamp)
-        self._check_columns([*fields, *stamp_columns])
+        self._check_columns([*fields, *stamp_columns.columns])
         return self._chunks(fields, stamp_columns, chunk_size)
 
     def _chunks(
-        self, fields: list[str], stamp_columns: tuple[str, ...], chunk_size: int
+        self, fields: list[str], stamp: StampColumns, chunk_size: int
     ) -> Iterator[FieldChunk]:
-        wanted = list(dict.fromkeys([*fields, *stamp_columns]))
+        wanted = list(dict.fromkeys([*fields, *stamp.columns]))
         row0 = 0
         for frame in self._frames(wanted, chunk_size):
             if len(frame) == 0:
                 continue
             values = np.stack([self._numeric(frame, f, row0) for f in fields], axis=1)
-            yield FieldChunk(t_ns=self._stamps(frame, stamp_columns, row0), values=values)
+            yield FieldChunk(t_ns=self._stamps(frame, stamp, row0), values=values)
             row0 += len(frame)
 
     def read_json(self, topic: str) -> Iterator[tuple[int, dict[str, object]]]:

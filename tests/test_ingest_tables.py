@@ -1,0 +1,185 @@
+"""Tables from other labs read or fail cleanly (issue 12): stamp units, degenerate channels,
+CSV layouts a recipe describes, and the order of errors. Every file is generated here."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from pipeline.align import design_anti_alias
+from pipeline.errors import ReaderError, SchemaError
+from pipeline.ingest import ingest_file
+from pipeline.recipe import AntiAliasSpec, Recipe, load_recipe
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 3000  # samples at 1 kHz: 3 s
+AXES = "xyz"
+CHANNELS = ("force", "lin_vel", "ang_vel")
+EPOCH_MS = 1_700_000_000_000
+
+
+def signals(n: int = N) -> dict[str, np.ndarray]:
+    """Slow sines on force.*, lin_vel.*, ang_vel.* (n,) at 1 kHz."""
+    i = np.arange(n)
+    names = [f"{c}.{a}" for c in CHANNELS for a in AXES]
+    return {name: np.sin(2 * np.pi * 0.5 * i / 1000.0 + j) for j, name in enumerate(names)}
+
+
+def recipe(folder: Path, stamp: Any, **top: Any) -> Recipe:
+    """A table recipe mapping force.*, lin_vel.*, ang_vel.* with `stamp` on every channel."""
+    chans = top.pop("channels", None) or {
+        c: {"topic": "", "fields": [f"{c}.{a}" for a in AXES], "stamp": stamp} for c in CHANNELS
+    }
+    data = {"name": "t", "sources": ["*.csv"], "rate_hz": 100, "channels": chans, **top}
+    path = folder / "recipe.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_recipe(path)
+
+
+def table(path: Path, stamps: np.ndarray, columns: dict[str, np.ndarray] | None = None) -> Path:
+    pd.DataFrame({"t": stamps, **(columns or signals(len(stamps)))}).to_csv(path, index=False)
+    return path
+
+
+# ---- 1. stamp units ----------------------------------------------------------------------------
+
+
+def test_bare_pandas_gives_no_unit_and_ns_would_explode_the_filter(tmp_path: Path) -> None:
+    path = table(tmp_path / "ms.csv", np.arange(N))
+    column = pd.read_csv(path)["t"]
+    assert column.dtype == np.int64  # nothing in the file says milliseconds
+    # taken as ns, 1 ms steps are 1 GHz: the anti-alias design asks for ~1.8e8 taps (1.4 GB)
+    with pytest.raises(SchemaError) as err:
+        design_anti_alias(1e9, 100.0, AntiAliasSpec())
+    assert str(err.value) == (
+        "decimating 1e+09 Hz to 100 Hz needs 181269473 filter taps (more than 65536): "
+        "check the stamps' unit"
+    )
+
+
+def test_a_relative_integer_stamp_without_unit_is_refused_naming_the_column(
+    tmp_path: Path,
+) -> None:
+    path = table(tmp_path / "ms.csv", np.arange(N))
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (
+        "stamp column t of ms.csv: integer stamps 1 apart would be 1e+09 Hz as nanoseconds, "
+        "not a sensor rate; give the unit (stamp: {column: t, unit: ms}; one of s, ms, us, ns, "
+        "or index with rate_hz)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("stamps", "stamp", "unit"),
+    [
+        (np.arange(N), {"column": "t", "unit": "ms"}, "ms"),
+        (np.arange(N) * 1000, {"column": "t", "unit": "us"}, "us"),
+        (np.arange(N), {"column": "t", "unit": "index", "rate_hz": 1000}, "index"),
+        (np.arange(N) / 1000.0, {"column": "t"}, "s"),
+        (np.arange(N) * 1.0, {"column": "t", "unit": "ms"}, "ms"),  # float milliseconds
+        (EPOCH_MS + np.arange(N), {"column": "t"}, "ms"),  # inferred: a date in ms
+        (EPOCH_MS * 1000 + np.arange(N) * 1000, {"column": "t"}, "us"),
+        (EPOCH_MS * 1_000_000 + np.arange(N) * 1_000_000, {"column": "t"}, "ns"),
+        (1_700_000_000_000 + np.arange(N) * 1_000_000, {"column": "t"}, "ns"),  # 28 min in ns
+    ],
+)
+def test_declared_or_inferred_units_give_the_same_episode(
+    tmp_path: Path, stamps: np.ndarray, stamp: dict[str, Any], unit: str
+) -> None:
+    reference = ingest_file(
+        table(tmp_path / "ns.csv", np.arange(N) * 1_000_000), recipe(tmp_path, {"column": "t"})
+    )
+    result = ingest_file(table(tmp_path / "x.csv", stamps), recipe(tmp_path, stamp))
+    (seg,), (ref,) = result.segments, reference.segments
+    assert len(seg) == len(ref) == 300
+    offset = int(seg.t_ns[0] - ref.t_ns[0])
+    assert offset % 10_000_000 == 0  # the same grid, shifted by whole periods
+    for name in ref.columns:
+        np.testing.assert_allclose(seg.columns[name], ref.columns[name], atol=1e-9)
+    assert {t["stamp_unit"] for t in result.quality["topics"].values()} == {unit}
+
+
+def test_float_microseconds_as_seconds_are_refused_before_the_filter(tmp_path: Path) -> None:
+    path = table(tmp_path / "us.csv", np.arange(N) * 1e-6)
+    with pytest.raises(SchemaError) as err:
+        ingest_file(path, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (
+        f"{path}: topic (table) stamp t: samples 1000 ns apart (1e+06 Hz), faster than any "
+        "sensor (100000 Hz): the stamps are not in the unit they are read in; give the unit "
+        "(stamp: {column: ..., unit: ...}: s, ms, us, ns, or index with rate_hz)"
+    )
+
+
+def test_a_grid_far_larger_than_the_source_is_an_error_naming_the_stamp(tmp_path: Path) -> None:
+    # ns stamps declared as ms: 1000 s apart; a loose gap tolerance would grid 3e8 samples
+    path = table(tmp_path / "ns.csv", np.arange(N) * 1_000_000)
+    rec = recipe(tmp_path, {"column": "t", "unit": "ms"}, quality={"gap_tolerance_s": 1e7})
+    with pytest.raises(SchemaError) as err:
+        ingest_file(path, rec)
+    assert str(err.value).startswith(
+        f"{path}: topic (table) stamp t: 3000 samples spanning 2.999e+06 s would give "
+        "299900001 grid samples at 100 Hz (more than 100 per sample): check the stamps' unit"
+    )
+
+
+def test_recipe_stamp_unit_keys_are_checked(tmp_path: Path) -> None:
+    from pipeline.errors import RecipeError
+
+    for stamp, message in (
+        ({"column": "t", "unit": "min"}, "unit: must be one of s, ms, us, ns, index"),
+        ({"column": "t", "unit": "index"}, "unit index needs rate_hz"),
+        ({"column": "t", "rate_hz": 10}, "unit index needs rate_hz"),
+        ({"secs": "a", "nsecs": "b", "unit": "s"}, "secs + nsecs stamps have no unit"),
+    ):
+        with pytest.raises(RecipeError, match=re.escape(message)):
+            recipe(tmp_path, stamp)
+    plain = recipe(tmp_path, {"column": "t"})
+    assert "unit" not in json.dumps(plain.to_json())  # unset keys keep old recipes' hashes
+
+
+RSS_SCRIPT = """
+import resource, sys
+from pipeline.errors import PipelineError
+from pipeline.ingest import ingest_to_canonical
+from pipeline.recipe import load_recipe
+try:
+    ingest_to_canonical(sys.argv[1], load_recipe(sys.argv[2]), sys.argv[3])
+    outcome = "read"
+except PipelineError as exc:
+    outcome = "refused: " + str(exc)
+print(outcome)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+@pytest.mark.parametrize("stamp", [{"column": "t"}, {"column": "t", "unit": "ms"}])
+def test_a_millisecond_csv_that_exploded_stays_far_below_1_gb(
+    tmp_path: Path, stamp: dict[str, Any]
+) -> None:
+    """Before issue 12 this file took > 1.5 GB (MemoryError under a 3 GB limit)."""
+    path = table(tmp_path / "ms.csv", 1_000 + np.arange(20_000))  # relative ms, 20 s at 1 kHz
+    rec = recipe(tmp_path, stamp)
+    run = subprocess.run(
+        [sys.executable, "-c", RSS_SCRIPT, str(path), str(rec.path), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        check=True,
+    )
+    outcome, rss_kb = run.stdout.strip().splitlines()
+    if "unit" in stamp:
+        assert outcome == "read"
+    else:
+        assert outcome.startswith("refused: stamp column t of ms.csv: integer stamps 1 apart")
+    assert int(rss_kb) < 400 * 1024, f"peak RSS {int(rss_kb) / 1024:.0f} MB"
