@@ -53,6 +53,7 @@ from pipeline.frames import (
 )
 from pipeline.quality import Piece, StreamCounts, StreamGuard, check_rate, total_counts
 from pipeline.readers import DEFAULT_CHUNK_SIZE, LogReader, open_log
+from pipeline.readers.guards import topic_not_found
 from pipeline.readers.stamps import MAX_SOURCE_HZ, parse_stamp_arg
 from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, load_recipe
 
@@ -345,6 +346,25 @@ def _source_metadata(reader: LogReader) -> dict[str, Any]:
     return out
 
 
+def _check_mapped(reader: LogReader, src: Path, groups: list[_Group], recipe: Recipe) -> None:
+    """Refuse a topic or table column the recipe maps but the file lacks, before reading any.
+
+    Without this, a rate error on an earlier channel would hide a typo in a later one.
+    """
+    topics = reader.topics()
+    for group in groups:
+        if "" in topics or group.topic not in topics:
+            # tables check topic and columns when asked, before reading rows; the readers'
+            # own error for an absent topic (a service-event topic, say) comes with the first
+            chunks = reader.read_fields(group.topic, list(group.fields), stamp=group.stamp)
+            if group.topic not in topics:
+                next(iter(chunks), None)
+                raise topic_not_found(group.topic, src.name, list(topics))
+    if recipe.events is not None and recipe.events.label_column is not None and "" in topics:
+        stamp = _stamp_arg(recipe.channels["force"], recipe)
+        reader.read_fields("", [recipe.events.label_column], stamp=stamp)
+
+
 def _check_format(path: Path, recipe: Recipe) -> None:
     if recipe.format == "auto":
         return
@@ -492,13 +512,17 @@ def _plan(
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}
-    for j, group in enumerate(_groups(recipe)):
+    groups = _groups(recipe)
+    _check_mapped(reader, src, groups, recipe)
+    for j, group in enumerate(groups):
         spill = None if spill_dir is None else spill_dir / f"stream{j:02d}.f64"
         store, counts, source_hz = _stream_group(reader, str(src), group, recipe, chunk_size, spill)
-        check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
         streams[group.label] = (group, store)
         per_topic[group.label] = counts
         source_rates[group.label] = source_hz
+    for group, _ in streams.values():  # after every topic is read: a typo comes out first
+        counts = per_topic[group.label]
+        check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
     units: dict[str, str] = getattr(reader, "stamp_units", {})  # tables: unit of each column
     stamp_units = {
         group.label: {"stamp_unit": units[col]}

@@ -183,3 +183,53 @@ def test_a_millisecond_csv_that_exploded_stays_far_below_1_gb(
     else:
         assert outcome.startswith("refused: stamp column t of ms.csv: integer stamps 1 apart")
     assert int(rss_kb) < 400 * 1024, f"peak RSS {int(rss_kb) / 1024:.0f} MB"
+
+
+# ---- 7. a typo is reported before a rate error on another channel --------------------------------
+
+
+def test_a_topic_typo_is_reported_before_a_rate_error_on_another_topic(tmp_path: Path) -> None:
+    import dataclasses
+
+    from tests.synthetic.generator import make_episode
+    from tests.synthetic.writers import write_mcap_ros2
+
+    path = write_mcap_ros2(tmp_path / "ep.mcap", make_episode(1, 1.0))
+    sim = dataclasses.replace(load_recipe(ROOT / "datasets" / "sim.yaml"), extras={})
+    channels = dict(sim.channels)
+    channels["force"] = dataclasses.replace(channels["force"], rate_hz=500.0)  # it is 1 kHz
+    with pytest.raises(SchemaError, match=r"rate 1000\.0 Hz is far from the recipe's 500 Hz"):
+        ingest_file(path, dataclasses.replace(sim, channels=channels, events=None))
+    for name in ("lin_vel", "ang_vel"):
+        channels[name] = dataclasses.replace(channels[name], topic="/tcp/twst")
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, dataclasses.replace(sim, channels=channels, events=None))
+    assert str(err.value) == (
+        "topic /tcp/twst not found in ep.mcap "
+        "(have: /controller/state, /ft_sensor/wrench, /tcp/pose, /tcp/twist)"
+    )
+
+
+def test_a_column_typo_is_reported_before_a_rate_error_on_another_stamp(tmp_path: Path) -> None:
+    cols = signals(N)
+    slow = np.arange(N) * 20_000_000  # velocity stamped at 50 Hz: below the 100 Hz dataset rate
+    frame = pd.DataFrame({"t_force": np.arange(N) * 1_000_000, "t_vel": slow, **cols})
+    path = tmp_path / "two.csv"
+    frame.to_csv(path, index=False)
+
+    def chans(force_prefix: str) -> dict[str, Any]:
+        # velocity (read first: channels come in key order) and force have their own stamps
+        return {
+            "force": {
+                "fields": [f"{force_prefix}.{a}" for a in AXES],
+                "stamp": {"column": "t_force"},
+            },
+            "lin_vel": {"fields": [f"lin_vel.{a}" for a in AXES], "stamp": {"column": "t_vel"}},
+            "ang_vel": {"fields": [f"ang_vel.{a}" for a in AXES], "stamp": {"column": "t_vel"}},
+        }
+
+    with pytest.raises(SchemaError, match=r"rate 50\.0 Hz is far below the dataset rate"):
+        ingest_file(path, recipe(tmp_path, None, channels=chans("force")))
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, None, channels=chans("forse")))
+    assert str(err.value).startswith("column forse.x not found in two.csv (have: t_force, t_vel, ")
