@@ -255,9 +255,11 @@ def _sum_quality(results: list[SourceResult]) -> dict[str, Any]:
         "short_segment_samples_dropped",
         "events",
         "events_outside_segments",
+        "low_variance_fields",
     )
     for k in counted:
         totals[k] = sum(int(r.quality[k]) for r in results)
+    totals["warnings"] = [w for r in results for w in r.quality["warnings"]]
     totals["events_topic_absent"] = sum(bool(r.quality["events_topic_absent"]) for r in results)
     return totals
 
@@ -340,6 +342,7 @@ def build_dataset(
         rate_hz=rec.rate_hz,
         provenance=provenance,
         command_names=rec.command,
+        warnings=quality["warnings"],
     )
     info = json.loads((out / "info.json").read_text())
     return BuildSummary(

@@ -51,13 +51,23 @@ from pipeline.frames import (
     velocity_from_pose,
     world_to_tool,
 )
-from pipeline.quality import Piece, StreamCounts, StreamGuard, check_rate, total_counts
+from pipeline.quality import (
+    ChannelStats,
+    FieldStats,
+    Piece,
+    StreamCounts,
+    StreamGuard,
+    check_constant,
+    check_rate,
+    low_variance,
+    total_counts,
+)
 from pipeline.readers import DEFAULT_CHUNK_SIZE, LogReader, open_log
 from pipeline.readers.guards import topic_not_found
 from pipeline.readers.stamps import MAX_SOURCE_HZ, parse_stamp_arg
 from pipeline.recipe import VECTOR_CHANNELS, ChannelSpec, ColumnStamp, Recipe, load_recipe
 
-INGEST_VERSION = "2"  # bump when the output of ingest changes for the same inputs
+INGEST_VERSION = "3"  # bump when the output of ingest changes for the same inputs
 QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
 BLOCK_ROWS = 8192  # grid samples per block (row group) of `ingest_to_canonical`: ~1.5 MB
 RATE_PROBE_SAMPLES = 256  # samples seen before the source rate is estimated for the filter
@@ -206,8 +216,9 @@ def _stream_group(
     recipe: Recipe,
     chunk_size: int,
     spill: Path | None,
-) -> tuple[GridStore, StreamCounts, float | None]:
-    """Read, validate and resample one group: (grid store (M, width), counts, source rate).
+) -> tuple[GridStore, StreamCounts, float | None, FieldStats]:
+    """Read, validate and resample one group: grid store (M, width), counts, source rate and
+    the statistics of its raw fields.
 
     spill: file the resampled values go to (None: kept in memory).
     """
@@ -270,7 +281,7 @@ def _stream_group(
     if resampler is None:
         resampler = start()
         feed(probe)
-    return resampler.finish(), guard.counts, source_hz
+    return resampler.finish(), guard.counts, source_hz, guard.field_stats()
 
 
 # ---- events and metadata --------------------------------------------------------------------
@@ -344,6 +355,39 @@ def _source_metadata(reader: LogReader) -> dict[str, Any]:
         except ValueError:
             out[key] = text
     return out
+
+
+def required_units(recipe: Recipe) -> list[tuple[str, ...]]:
+    """Channels the model needs to vary, by unit: force, and the velocity (or the pose it is
+    derived from). A unit is constant when every field of every channel in it is."""
+    if recipe.velocity_source() == "twist":
+        return [("force",), ("lin_vel", "ang_vel")]
+    return [("force",), ("position", "orientation")]
+
+
+def _check_variance(
+    source: str, recipe: Recipe, groups: list[_Group], stats: dict[str, FieldStats]
+) -> list[str]:
+    """Refuse a constant required unit (see `check_constant`); warnings for low variance."""
+    channels: dict[str, ChannelStats] = {}
+    for group in groups:
+        col = 0
+        for name in group.channels:
+            spec = recipe.channels.get(name) or recipe.extras[name]
+            part = slice(col, col + len(spec.fields))
+            col += len(spec.fields)
+            s = stats[group.label]
+            sub = FieldStats(s.lo[part], s.hi[part], s.std[part])
+            if name in recipe.channels:  # extras (a mode code) may well be constant
+                channels[name] = ChannelStats(name, group.topic, spec.fields, sub)
+    for unit in required_units(recipe):
+        allowed = any(name in recipe.quality.allow_constant for name in unit)
+        check_constant(source, [channels[n] for n in unit if n in channels], allowed)
+    warnings: list[str] = []
+    for name, channel in channels.items():
+        if name != "orientation":  # a fixed tool orientation is common
+            warnings += low_variance(source, channel)
+    return warnings
 
 
 def _check_mapped(reader: LogReader, src: Path, groups: list[_Group], recipe: Recipe) -> None:
@@ -512,17 +556,22 @@ def _plan(
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}
+    field_stats: dict[str, FieldStats] = {}
     groups = _groups(recipe)
     _check_mapped(reader, src, groups, recipe)
     for j, group in enumerate(groups):
         spill = None if spill_dir is None else spill_dir / f"stream{j:02d}.f64"
-        store, counts, source_hz = _stream_group(reader, str(src), group, recipe, chunk_size, spill)
+        store, counts, source_hz, stats = _stream_group(
+            reader, str(src), group, recipe, chunk_size, spill
+        )
         streams[group.label] = (group, store)
         per_topic[group.label] = counts
         source_rates[group.label] = source_hz
+        field_stats[group.label] = stats
     for group, _ in streams.values():  # after every topic is read: a typo comes out first
         counts = per_topic[group.label]
         check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
+    warnings = _check_variance(str(src), recipe, [g for g, _ in streams.values()], field_stats)
     units: dict[str, str] = getattr(reader, "stamp_units", {})  # tables: unit of each column
     stamp_units = {
         group.label: {"stamp_unit": units[col]}
@@ -575,6 +624,8 @@ def _plan(
         "events_outside_segments": len(outside),  # no kept segment overlaps them
         "events_topic_absent": not events_found,
         "grid_samples": int(sum(b - a for a, b in runs)),
+        "low_variance_fields": len(warnings),
+        "warnings": warnings,
     }
     return _Plan(src, digest, recipe, streams, kept, events, meta, quality)
 

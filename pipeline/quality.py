@@ -43,6 +43,19 @@ class StreamCounts:
 
 
 @dataclass(frozen=True)
+class FieldStats:
+    """Per-field minimum, maximum and standard deviation (k,) of a stream's kept samples."""
+
+    lo: F64
+    hi: F64
+    std: F64
+
+    def constant(self) -> NDArray[np.bool_]:
+        """(k,) True where a field never changes."""
+        return np.asarray(self.hi == self.lo)
+
+
+@dataclass(frozen=True)
 class Piece:
     """Clean consecutive samples; `new_segment` is True when a gap precedes them."""
 
@@ -71,6 +84,11 @@ class StreamGuard:
         self._held_v: F64 = np.empty((0, len(fields)), np.float64)
         self._span_ns = 0  # time covered inside segments, for the mean rate
         self._span_samples = 0
+        k = len(fields)  # per-field statistics of the kept samples (Chan's parallel update)
+        self._lo: F64 = np.full(k, np.inf)
+        self._hi: F64 = np.full(k, -np.inf)
+        self._mean: F64 = np.zeros(k)
+        self._m2: F64 = np.zeros(k)
 
     def _where(self) -> str:
         return f"{self.source}: topic {self.topic}"
@@ -160,8 +178,27 @@ class StreamGuard:
         self._span_samples += int(np.count_nonzero(inner))
         self._last_ns = int(t[-1])
         self.counts.last_ns = self._last_ns
+        self._update_stats(v)
         self.counts.samples_kept += len(t)
         return pieces
+
+    def _update_stats(self, v: F64) -> None:
+        n_a, n_b = self.counts.samples_kept, len(v)
+        if n_b == 0:
+            return
+        mean_b = v.mean(axis=0)
+        delta = mean_b - self._mean
+        n = n_a + n_b
+        self._m2 += ((v - mean_b) ** 2).sum(axis=0) + delta**2 * (n_a * n_b / n)
+        self._mean += delta * (n_b / n)
+        self._lo = np.minimum(self._lo, v.min(axis=0))
+        self._hi = np.maximum(self._hi, v.max(axis=0))
+
+    def field_stats(self) -> FieldStats:
+        """Min, max and std (k,) of each field over the samples kept so far."""
+        n = max(self.counts.samples_kept, 1)
+        std = np.where(self._hi == self._lo, 0.0, np.sqrt(self._m2 / n))  # no rounding residue
+        return FieldStats(self._lo.copy(), self._hi.copy(), std)
 
 
 def check_rate(
@@ -197,6 +234,48 @@ def check_rate(
         )
 
 
+LOW_STD = 1e-4
+"""A field whose std (SI units: N, N*m, m/s, rad/s, m) is below this is warned about."""
+
+
+@dataclass(frozen=True)
+class ChannelStats:
+    """The statistics of one mapped channel: its topic, raw fields and their FieldStats."""
+
+    channel: str
+    topic: str
+    fields: tuple[str, ...]
+    stats: FieldStats
+
+
+def check_constant(source: str, unit: list[ChannelStats], allowed: bool) -> None:
+    """Raise SchemaError when every field of a required unit of channels (force; the velocity
+    or the pose it comes from) is constant, unless the recipe allows it."""
+    if allowed or not unit or not all(c.stats.constant().all() for c in unit):
+        return
+    fields = ", ".join(f for c in unit for f in c.fields)
+    values = ", ".join(f"{v:g}" for c in unit for v in c.stats.lo)
+    topics = ", ".join(dict.fromkeys(c.topic or "(table)" for c in unit))
+    names = ", ".join(c.channel for c in unit)
+    raise SchemaError(
+        f"{source}: topic {topics} field {fields} (channel {names}) is constant "
+        f"({values} in every sample): a dead, unplugged or unmapped sensor? "
+        f"set quality.allow_constant: [{names}] to accept it"
+    )
+
+
+def low_variance(source: str, channel: ChannelStats) -> list[str]:
+    """A warning per field of a channel with a very low std (below LOW_STD)."""
+    c = channel
+    return [
+        f"{source}: topic {c.topic or '(table)'} field {f} (channel {c.channel}): "
+        + ("constant" if c.stats.constant()[j] else "very low variance")
+        + f" (std {c.stats.std[j]:.3g}, below {LOW_STD:g})"
+        for j, f in enumerate(c.fields)
+        if c.stats.std[j] < LOW_STD
+    ]
+
+
 def total_counts(per_topic: dict[str, StreamCounts]) -> dict[str, Any]:
     """Sum of the recoverable counts over topics (for the manifest's totals)."""
     keys = ("samples_read", "samples_kept", "duplicates_dropped", "reordered", "gaps_split")
@@ -205,4 +284,15 @@ def total_counts(per_topic: dict[str, StreamCounts]) -> dict[str, Any]:
     return out
 
 
-__all__ = ["Piece", "StreamCounts", "StreamGuard", "check_rate", "total_counts"]
+__all__ = [
+    "LOW_STD",
+    "ChannelStats",
+    "FieldStats",
+    "Piece",
+    "StreamCounts",
+    "StreamGuard",
+    "check_constant",
+    "check_rate",
+    "low_variance",
+    "total_counts",
+]

@@ -129,6 +129,7 @@ class QualitySpec:
     out_of_order: Literal["error", "reorder"] = "error"
     reorder_window_s: float = 0.05
     min_segment_s: float = 0.5
+    allow_constant: tuple[str, ...] = ()  # required channels that may be constant (all zero)
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,9 @@ class Recipe:
         data.pop("path")
         if not data["command"]:  # absent when none, so recipes without it keep their hash
             data.pop("command")
-        for group in ("channels", "extras"):  # likewise keys added later, when unset
+        if not data["quality"]["allow_constant"]:  # likewise keys added later, when unset
+            data["quality"].pop("allow_constant")
+        for group in ("channels", "extras"):
             for spec in data[group].values():
                 stamp = spec["stamp"]
                 for key in ("unit", "rate_hz"):
@@ -571,7 +574,14 @@ class _Parser:
             min_segment_s=self.number(
                 d.get("min_segment_s", q.min_segment_s), "quality.min_segment_s", lo=0.0
             ),
+            allow_constant=tuple(self.names(d.get("allow_constant", []), "quality.allow_constant")),
         )
+
+    def names(self, value: Any, where: str) -> list[str]:
+        """A list of strings (channel names)."""
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise self.fail(where, f"must be a list of channel names, got {value!r}")
+        return value
 
     def velocity(self, value: Any) -> VelocitySpec:
         d = self.mapping(value, "velocity", {"source", "savgol_window", "savgol_order"})
@@ -610,6 +620,12 @@ class _Parser:
     def check(self, r: Recipe) -> None:
         if "force" not in r.channels:
             raise self.fail("channels", "missing channel 'force'")
+        for name in r.quality.allow_constant:
+            if name not in r.channels:
+                mapped = ", ".join(sorted(r.channels))
+                raise self.fail(
+                    "quality.allow_constant", f"{name!r} is not a mapped channel ({mapped})"
+                )
         twist = [c in r.channels for c in ("lin_vel", "ang_vel")]
         if any(twist) and not all(twist):
             raise self.fail("channels", "lin_vel and ang_vel must be mapped together")

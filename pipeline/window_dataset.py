@@ -59,6 +59,7 @@ KNOWN_INFO_KEYS = frozenset(
         "normalization",
         "provenance",
         "codebase_version",
+        "warnings",
     }
 )
 # Standard deviations below this are replaced by 1 so a constant channel does not blow up.
@@ -112,6 +113,22 @@ def _mean_std(samples: NDArray[np.float32]) -> tuple[NDArray[np.float64], NDArra
     x = samples.astype(np.float64)
     std = x.std(axis=0)
     return x.mean(axis=0), np.where(std < MIN_STD, 1.0, std)
+
+
+def _floored(*parts: tuple[NDArray[np.float32], Sequence[str], str]) -> list[str]:
+    """A warning per channel whose std (over samples (T, C)) is below MIN_STD."""
+    out = []
+    for samples, names, role in parts:
+        if not len(names):
+            continue
+        std = samples.astype(np.float64).std(axis=0)
+        for name, value in zip(names, std, strict=True):
+            if value < MIN_STD:
+                out.append(
+                    f"{role} {name}: std {value:.3g} on the train split is below {MIN_STD:g}; "
+                    "normalised with std 1"
+                )
+    return out
 
 
 def _window_view(
@@ -256,13 +273,15 @@ def write_window_dataset(
     provenance: Mapping[str, Any] | None = None,
     episode_names: Mapping[str, Sequence[str]] | None = None,
     command_names: Sequence[str] = (),
+    warnings: Sequence[str] = (),
 ) -> Path:
     """Write episodes (uniform at `rate_hz`) as a window dataset at `out_dir`; return its path.
 
     command_names: channels of the conditioning input (e.g. target_force.z), written to
     `<split>/commands.npy` (T, C) in raw units; none by default. Normalisation statistics come
     from the "train" split only (a DatasetError if it is missing or holds no samples). An
-    existing dataset at `out_dir` is replaced atomically.
+    existing dataset at `out_dir` is replaced atomically. info.json `warnings` holds `warnings`
+    (ingest's, say) and one line per channel whose train std was below MIN_STD (normalised by 1).
     """
     out = Path(out_dir)
     if L < 1 or stride < 1:
@@ -278,6 +297,7 @@ def write_window_dataset(
     try:
         split_info: dict[str, Any] = {}
         norm: Normalization | None = None
+        floored: list[str] = []
         for split_name, episodes in splits.items():
             split_dir = tmp / split_name
             split_dir.mkdir()
@@ -308,6 +328,11 @@ def write_window_dataset(
                 (in_mean, in_std), (tg_mean, tg_std) = _mean_std(x), _mean_std(y)
                 cm_mean, cm_std = _mean_std(c) if command_names else (_no_channels(),) * 2
                 norm = Normalization(in_mean, in_std, tg_mean, tg_std, cm_mean, cm_std)
+                floored = _floored(
+                    (x, input_names, "input"),
+                    (y, target_names, "target"),
+                    (c, command_names, "command"),
+                )
             split_arrays: tuple[NDArray[Any], ...] = (x, y, lab, offsets, starts)
             for fname, arr in zip(SPLIT_FILES, split_arrays, strict=True):
                 _save_npy(split_dir / fname, arr)
@@ -340,6 +365,7 @@ def write_window_dataset(
             "splits": split_info,
             "normalization": norm.to_json(),
             "provenance": dict(provenance or {}),
+            "warnings": [*warnings, *floored],
         }
         with (tmp / INFO_FILE).open("w") as fh:
             json.dump(info, fh, indent=2, sort_keys=True)

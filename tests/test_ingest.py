@@ -332,7 +332,9 @@ def test_euler_wrap_and_quaternion_sign_flips_give_a_smooth_angular_velocity(
         {"kind": "quat_wxyz", "fields": ["qw", "qx", "qy", "qz"]},
     ):
         recipe = table_recipe(
-            tmp_path, channels={**base, "orientation": {"topic": "", "stamp": stamp, **orientation}}
+            tmp_path,
+            channels={**base, "orientation": {"topic": "", "stamp": stamp, **orientation}},
+            quality={"allow_constant": ["force"]},  # a constant force: only the pose matters
         )
         (seg,) = ingest_file(path, recipe).segments
         np.testing.assert_allclose(seg.columns["ang_vel.z"], omega, atol=1e-3)

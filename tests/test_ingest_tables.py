@@ -233,3 +233,102 @@ def test_a_column_typo_is_reported_before_a_rate_error_on_another_stamp(tmp_path
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, None, channels=chans("forse")))
     assert str(err.value).startswith("column forse.x not found in two.csv (have: t_force, t_vel, ")
+
+
+# ---- 2. degenerate channels ----------------------------------------------------------------------
+
+
+def cli_dataset(recipe_path: Path, out: Path) -> tuple[int, str]:
+    """Run `forcewatch dataset` in-process: exit code and output (stdout and stderr)."""
+    from typer.testing import CliRunner
+
+    from forcewatch.cli import build_app
+
+    result = CliRunner().invoke(
+        build_app(), ["dataset", str(recipe_path), "--out", str(out), "--jobs", "1"]
+    )
+    return result.exit_code, result.output
+
+
+def test_bare_normalisation_hides_a_constant_channel() -> None:
+    from pipeline.window_dataset import _mean_std
+
+    mean, std = _mean_std(np.zeros((100, 3), np.float32))  # what a dead sensor would give
+    assert mean.tolist() == [0.0] * 3 and std.tolist() == [1.0] * 3  # silently 1
+
+
+@pytest.mark.parametrize(
+    ("unit", "value"), [(("force",), 0.0), (("lin_vel", "ang_vel"), 0.3), (("ang_vel",), 0.0)]
+)
+def test_a_constant_required_channel_is_an_error_unless_allowed(
+    tmp_path: Path, unit: tuple[str, ...], value: float
+) -> None:
+    cols = signals()
+    for channel in unit:
+        for a in AXES:
+            cols[f"{channel}.{a}"] = np.full(N, value)
+    path = table(tmp_path / "dead.csv", np.arange(N) * 1_000_000, cols)
+    split = {"train": 1.0, "val": 0.0, "test": 0.0}
+    code, output = cli_dataset(recipe(tmp_path, {"column": "t"}, split=split).path, tmp_path / "ds")
+    fields = ", ".join(f"{c}.{a}" for c in unit for a in AXES)
+    names = ", ".join(unit)
+    values = ", ".join([f"{value:g}"] * 3 * len(unit))
+    if unit == ("ang_vel",):  # pure translation: the velocity as a whole varies
+        assert code == 0, output
+    else:
+        assert code == 1
+        assert output.strip().splitlines() == [
+            f"error: {path}: topic (table) field {fields} (channel {names}) is constant "
+            f"({values} in every sample): a dead, unplugged or unmapped sensor? "
+            f"set quality.allow_constant: [{names}] to accept it"
+        ]
+        assert not (tmp_path / "ds").exists()
+        allowed = recipe(
+            tmp_path, {"column": "t"}, split=split, quality={"allow_constant": [unit[0]]}
+        )
+        code, output = cli_dataset(allowed.path, tmp_path / "ds")
+        assert code == 0, output
+    info = json.loads((tmp_path / "ds" / "info.json").read_text())
+    role = "target" if unit == ("force",) else "input"
+    channels = sorted(unit)  # the recipe's (sorted) channel order
+    assert info["warnings"] == [
+        *(
+            f"{path}: topic (table) field {c}.{a} (channel {c}): constant (std 0, below 0.0001)"
+            for c in channels
+            for a in AXES
+        ),
+        *(
+            f"{role} {c}.{a}: std 0 on the train split is below 1e-06; normalised with std 1"
+            for c in unit  # the dataset's input order: lin_vel, ang_vel
+            for a in AXES
+        ),
+    ]
+    assert info["provenance"]["quality"]["low_variance_fields"] == 3 * len(unit)
+    assert f"warning: {path}: topic (table) field {channels[0]}.x" in output
+
+
+def test_a_very_low_variance_field_is_warned_about_in_info_json(tmp_path: Path) -> None:
+    cols = signals()
+    cols["lin_vel.z"] = 1e-7 * np.sin(np.arange(N) / 7.0)  # a planar task: z barely moves
+    path = table(tmp_path / "flat.csv", np.arange(N) * 1_000_000, cols)
+    rec = recipe(tmp_path, {"column": "t"}, split={"train": 1.0, "val": 0.0, "test": 0.0})
+    code, output = cli_dataset(rec.path, tmp_path / "ds")
+    assert code == 0, output
+    ingest, floored = json.loads((tmp_path / "ds" / "info.json").read_text())["warnings"]
+    assert ingest == (
+        f"{path}: topic (table) field lin_vel.z (channel lin_vel): very low variance "
+        "(std 7.07e-08, below 0.0001)"
+    )
+    assert floored == (
+        "input lin_vel.z: std 7.06e-08 on the train split is below 1e-06; normalised with std 1"
+    )
+    recipe_bad = tmp_path / "bad.yaml"
+    recipe_bad.write_text(
+        rec.path.read_text().replace(
+            "rate_hz: 100", "rate_hz: 100\nquality: {allow_constant: [torque]}"
+        )
+    )
+    code, output = cli_dataset(recipe_bad, tmp_path / "ds2")
+    assert code == 1 and output.strip().endswith(
+        "quality.allow_constant: 'torque' is not a mapped channel (ang_vel, force, lin_vel)"
+    )

@@ -60,6 +60,8 @@ def dataset(
             f"{q['short_segments_dropped']}, events outside segments "
             f"{q['events_outside_segments']}"
         )
+        for warning in q["warnings"]:
+            typer.echo(f"warning: {warning}", err=True)
         typer.echo(f"wrote {summary.out / 'info.json'}")
 
 
