@@ -31,9 +31,9 @@ from pipeline.canonical import read_canonical
 from pipeline.episode import EpisodeLog
 from pipeline.ingest import (
     INGEST_VERSION,
+    episode_sha256,
     ingest_to_canonical,
     min_segment_samples,
-    source_sha256,
 )
 from pipeline.recipe import Recipe, find_repo_root, load_recipe
 from pipeline.window_dataset import write_window_dataset
@@ -89,7 +89,7 @@ def cache_key(recipe: Recipe, sha256: str) -> str:
 def ingest_cached(source: str, recipe: Recipe, cache_dir: str) -> SourceResult:
     """Ingest one source into `cache_dir/<key>/` unless a complete entry is already there."""
     src = Path(source)
-    digest = source_sha256(src)
+    digest = episode_sha256(src, recipe)  # with the episode's other files, if any
     key = cache_key(recipe, digest)
     entry = Path(cache_dir) / key
     result_path = entry / RESULT_FILE

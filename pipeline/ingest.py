@@ -20,7 +20,7 @@ import hashlib
 import json
 import math
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,6 +77,9 @@ SUFFIX_FORMATS = {
     ".bag": "ros1",
     ".db3": "ros2",
     ".csv": "csv",
+    ".tsv": "csv",
+    ".txt": "csv",
+    ".dat": "csv",
     ".parquet": "parquet",
     ".pq": "parquet",
 }
@@ -94,6 +97,29 @@ class IngestResult:
     segments: list[EpisodeLog]
     quality: dict[str, Any] = field(default_factory=dict)
     files: list[Path] = field(default_factory=list)  # canonical Parquet, `ingest_to_canonical`
+
+
+def companions(src: Path, recipe: Recipe) -> dict[str, Path]:
+    """The other files of `src`'s episode: channel `file` template -> path (see ChannelSpec)."""
+    out: dict[str, Path] = {}
+    for spec in [*recipe.channels.values(), *recipe.extras.values()]:
+        path = spec.companion(src)
+        if spec.file is not None and path is not None:
+            out[spec.file] = path
+    return out
+
+
+def episode_sha256(src: Path, recipe: Recipe) -> str:
+    """sha256 of a source, or, when channels come from other files too, of all their hashes."""
+    digest = source_sha256(src)
+    others = companions(src, recipe)
+    if not others:
+        return digest
+    h = hashlib.sha256(digest.encode())
+    for template, path in sorted(others.items()):
+        if path.is_file():
+            h.update(f"\0{template}\0{sha256_file(path)}".encode())
+    return h.hexdigest()
 
 
 def source_sha256(path: Path) -> str:
@@ -122,10 +148,12 @@ class _Group:
     fields: tuple[str, ...]
     kinds: tuple[str, ...]
     expected_hz: float | None
+    file: str | None = None  # the channels' `file` (another file of the episode), if any
 
     @property
     def label(self) -> str:
-        return f"{self.topic or '(table)'}[{','.join(self.channels)}]"
+        where = f"{self.file}:" if self.file is not None else ""
+        return f"{where}{self.topic or '(table)'}[{','.join(self.channels)}]"
 
     @property
     def hold(self) -> bool:
@@ -144,12 +172,12 @@ def _stamp_arg(spec: ChannelSpec, recipe: Recipe) -> str:
 
 
 def _groups(recipe: Recipe) -> list[_Group]:
-    by_key: dict[tuple[str, str, bool], list[tuple[str, ChannelSpec]]] = {}
+    by_key: dict[tuple[str, str, bool, str | None], list[tuple[str, ChannelSpec]]] = {}
     for name, spec in [*recipe.channels.items(), *recipe.extras.items()]:
-        key = (spec.topic, _stamp_arg(spec, recipe), spec.kind == "hold")
+        key = (spec.topic, _stamp_arg(spec, recipe), spec.kind == "hold", spec.file)
         by_key.setdefault(key, []).append((name, spec))
     groups = []
-    for (topic, stamp, _), members in by_key.items():
+    for (topic, stamp, _, file), members in by_key.items():
         rates = [s.rate_hz for _, s in members if s.rate_hz is not None]
         groups.append(
             _Group(
@@ -159,6 +187,7 @@ def _groups(recipe: Recipe) -> list[_Group]:
                 fields=tuple(f for _, s in members for f in s.fields),
                 kinds=tuple(s.kind for _, s in members),
                 expected_hz=rates[0] if rates else None,
+                file=file,
             )
         )
     return groups
@@ -366,10 +395,15 @@ def required_units(recipe: Recipe) -> list[tuple[str, ...]]:
 
 
 def _check_variance(
-    source: str, recipe: Recipe, groups: list[_Group], stats: dict[str, FieldStats]
+    source: str,
+    recipe: Recipe,
+    groups: list[_Group],
+    stats: dict[str, FieldStats],
+    name_of: Callable[[_Group], Path],
 ) -> list[str]:
     """Refuse a constant required unit (see `check_constant`); warnings for low variance."""
     channels: dict[str, ChannelStats] = {}
+    files: dict[str, str] = {}
     for group in groups:
         col = 0
         for name in group.channels:
@@ -380,33 +414,49 @@ def _check_variance(
             sub = FieldStats(s.lo[part], s.hi[part], s.std[part])
             if name in recipe.channels:  # extras (a mode code) may well be constant
                 channels[name] = ChannelStats(name, group.topic, spec.fields, sub)
+                files[name] = str(name_of(group))
     for unit in required_units(recipe):
         allowed = any(name in recipe.quality.allow_constant for name in unit)
-        check_constant(source, [channels[n] for n in unit if n in channels], allowed)
+        where = ", ".join(dict.fromkeys(files[n] for n in unit if n in files)) or source
+        check_constant(where, [channels[n] for n in unit if n in channels], allowed)
     warnings: list[str] = []
     for name, channel in channels.items():
         if name != "orientation":  # a fixed tool orientation is common
-            warnings += low_variance(source, channel)
+            warnings += low_variance(files[name], channel)
     return warnings
 
 
-def _check_mapped(reader: LogReader, src: Path, groups: list[_Group], recipe: Recipe) -> None:
+def _check_mapped(reader: LogReader, src: Path, group: _Group) -> None:
     """Refuse a topic or table column the recipe maps but the file lacks, before reading any.
 
     Without this, a rate error on an earlier channel would hide a typo in a later one.
     """
     topics = reader.topics()
-    for group in groups:
-        if "" in topics or group.topic not in topics:
-            # tables check topic and columns when asked, before reading rows; the readers'
-            # own error for an absent topic (a service-event topic, say) comes with the first
-            chunks = reader.read_fields(group.topic, list(group.fields), stamp=group.stamp)
-            if group.topic not in topics:
-                next(iter(chunks), None)
-                raise topic_not_found(group.topic, src.name, list(topics))
-    if recipe.events is not None and recipe.events.label_column is not None and "" in topics:
-        stamp = _stamp_arg(recipe.channels["force"], recipe)
-        reader.read_fields("", [recipe.events.label_column], stamp=stamp)
+    if "" in topics or group.topic not in topics:
+        # tables check topic and columns when asked, before reading rows; the readers' own
+        # error for an absent topic (a service-event topic, say) comes with the first chunk
+        chunks = reader.read_fields(group.topic, list(group.fields), stamp=group.stamp)
+        if group.topic not in topics:
+            next(iter(chunks), None)
+            raise topic_not_found(group.topic, src.name, list(topics))
+
+
+def _companion_readers(src: Path, recipe: Recipe) -> dict[str, tuple[Path, LogReader]]:
+    """Readers of the episode's other files by channel `file`; ReaderError naming a missing one."""
+    out: dict[str, tuple[Path, LogReader]] = {}
+    for template, path in companions(src, recipe).items():
+        if not path.is_file():
+            names = [
+                n
+                for n, s in [*recipe.channels.items(), *recipe.extras.items()]
+                if s.file == template
+            ]
+            raise ReaderError(
+                f"{src}: file {path.name} of channel {', '.join(names)} not found beside it "
+                f"(file: {template})"
+            )
+        out[template] = (path, open_log(path, recipe.layout))
+    return out
 
 
 def _check_format(path: Path, recipe: Recipe) -> None:
@@ -551,18 +601,27 @@ def _plan(
     if not src.exists():
         raise ReaderError(f"{src}: file not found")
     _check_format(src, recipe)
-    digest = sha256 or source_sha256(src)
-    reader = open_log(src)
+    digest = sha256 or episode_sha256(src, recipe)
+    reader = open_log(src, recipe.layout)
+    readers = _companion_readers(src, recipe)
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}
     field_stats: dict[str, FieldStats] = {}
     groups = _groups(recipe)
-    _check_mapped(reader, src, groups, recipe)
+
+    def reader_of(group: _Group) -> LogReader:
+        return reader if group.file is None else readers[group.file][1]
+
+    def name_of(group: _Group) -> Path:
+        return src if group.file is None else readers[group.file][0]
+
+    for group in groups:
+        _check_mapped(reader_of(group), name_of(group), group)
     for j, group in enumerate(groups):
         spill = None if spill_dir is None else spill_dir / f"stream{j:02d}.f64"
         store, counts, source_hz, stats = _stream_group(
-            reader, str(src), group, recipe, chunk_size, spill
+            reader_of(group), str(name_of(group)), group, recipe, chunk_size, spill
         )
         streams[group.label] = (group, store)
         per_topic[group.label] = counts
@@ -570,8 +629,11 @@ def _plan(
         field_stats[group.label] = stats
     for group, _ in streams.values():  # after every topic is read: a typo comes out first
         counts = per_topic[group.label]
-        check_rate(str(src), group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
-    warnings = _check_variance(str(src), recipe, [g for g, _ in streams.values()], field_stats)
+        where = str(name_of(group))
+        check_rate(where, group.topic, counts, recipe.rate_hz, recipe.quality, group.expected_hz)
+    warnings = _check_variance(
+        str(src), recipe, [g for g, _ in streams.values()], field_stats, name_of
+    )
     units: dict[str, str] = getattr(reader, "stamp_units", {})  # tables: unit of each column
     stamp_units = {
         group.label: {"stamp_unit": units[col]}
@@ -590,8 +652,12 @@ def _plan(
     if recipe.events is not None and recipe.events.topic is not None:
         events, events_found = _events_from_topic(reader, src, recipe.events.topic)
     elif recipe.events is not None and recipe.events.label_column is not None:
-        stamp = _stamp_arg(recipe.channels["force"], recipe)
-        events = _events_from_labels(reader, src, recipe.events.label_column, stamp, chunk_size)
+        force = recipe.channels["force"]
+        stamp = _stamp_arg(force, recipe)
+        label_reader = reader if force.file is None else readers[force.file][1]
+        events = _events_from_labels(
+            label_reader, src, recipe.events.label_column, stamp, chunk_size
+        )
     meta = _source_metadata(reader)
 
     min_len = min_segment_samples(recipe)
@@ -626,6 +692,11 @@ def _plan(
         "grid_samples": int(sum(b - a for a, b in runs)),
         "low_variance_fields": len(warnings),
         "warnings": warnings,
+        **(
+            {"files": {str(path): sha256_file(path) for path, _ in readers.values()}}
+            if readers
+            else {}
+        ),
     }
     return _Plan(src, digest, recipe, streams, kept, events, meta, quality)
 
@@ -726,6 +797,8 @@ def iter_segments(results: list[IngestResult]) -> Iterator[EpisodeLog]:
 __all__ = [
     "INGEST_VERSION",
     "IngestResult",
+    "companions",
+    "episode_sha256",
     "ingest_file",
     "ingest_to_canonical",
     "is_canonical",

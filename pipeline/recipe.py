@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -17,8 +18,10 @@ from typing import Any, Literal, cast
 import yaml
 
 from pipeline.errors import RecipeError
+from pipeline.readers.layout import DEFAULT_LAYOUT, SEPARATOR_WORDS, TableLayout
 
 FORMATS = ("auto", "mcap", "ros1", "ros2", "csv", "parquet")
+_STEM = re.compile(r"\{stem(?:/([^/{}]*)/([^/{}]*))?\}")
 StampMode = Literal["header", "log"]
 
 # Channel groups of a recipe: name -> (number of fields, canonical channel names).
@@ -81,6 +84,23 @@ class ChannelSpec:
     stamp: Stamp | None = None  # None: the recipe's default stamp
     kind: str = "vector"  # orientation: quat_wxyz | quat_xyzw | euler_xyz; extras: linear | hold
     rate_hz: float | None = None  # expected source rate, checked against the rate tolerance
+    file: str | None = None  # another file of the episode, beside the source (see companion)
+
+    def companion(self, source: Path) -> Path | None:
+        """The file this channel is read from instead of `source` (None: the source itself).
+
+        `file` is relative to the source's folder; `{stem}` is the source's stem and
+        `{stem/a/b}` that stem with `a` replaced by `b` (trial1_force -> trial1_vel).
+        """
+        if self.file is None:
+            return None
+
+        def stem(match: re.Match[str]) -> str:
+            if match.group(1) is None:
+                return source.stem
+            return source.stem.replace(match.group(1), match.group(2))
+
+        return source.parent / _STEM.sub(stem, self.file)
 
 
 @dataclass(frozen=True)
@@ -175,6 +195,12 @@ class Recipe:
     description: str = ""
     extras: dict[str, ChannelSpec] = field(default_factory=dict)
     command: tuple[str, ...] = ()  # extras that become the model's conditioning input
+    table: TableLayout | None = None  # how text tables are split (None: comma CSV, header)
+
+    @property
+    def layout(self) -> TableLayout:
+        """The text-table layout of the sources (the default when the recipe gives none)."""
+        return self.table or DEFAULT_LAYOUT
 
     @property
     def period_ns(self) -> int:
@@ -195,8 +221,12 @@ class Recipe:
             data.pop("command")
         if not data["quality"]["allow_constant"]:  # likewise keys added later, when unset
             data["quality"].pop("allow_constant")
+        if data["table"] is None:
+            data.pop("table")
         for group in ("channels", "extras"):
             for spec in data[group].values():
+                if spec["file"] is None:
+                    spec.pop("file")
                 stamp = spec["stamp"]
                 for key in ("unit", "rate_hz"):
                     if isinstance(stamp, dict) and stamp[key] is None:
@@ -364,7 +394,9 @@ class _Parser:
 
     def channel(self, name: str, value: Any) -> ChannelSpec:
         where = f"channels.{name}"
-        d = self.mapping(value, where, {"topic", "fields", "frame", "stamp", "kind", "rate_hz"})
+        d = self.mapping(
+            value, where, {"topic", "fields", "frame", "stamp", "kind", "rate_hz", "file"}
+        )
         if "fields" not in d:
             raise self.fail(where, "missing key 'fields'")
         topic = self.string(d.get("topic", ""), f"{where}.topic")
@@ -388,8 +420,9 @@ class _Parser:
         if name in ("position", "orientation") and frame != "world":
             raise self.fail(f"{where}.frame", "a pose must be given in the world frame")
         stamp, rate = self.stamp_and_rate(d, where, topic)
+        file = self.string(d["file"], f"{where}.file") if "file" in d else None
         return ChannelSpec(
-            topic, tuple(fields), cast(Literal["tool", "world"], frame), stamp, kind, rate
+            topic, tuple(fields), cast(Literal["tool", "world"], frame), stamp, kind, rate, file
         )
 
     def stamp_and_rate(
@@ -410,7 +443,9 @@ class _Parser:
 
     def extra(self, name: str, value: Any) -> ChannelSpec:
         where = f"extras.{name}"
-        d = self.mapping(value, where, {"topic", "field", "stamp", "interpolation", "rate_hz"})
+        d = self.mapping(
+            value, where, {"topic", "field", "stamp", "interpolation", "rate_hz", "file"}
+        )
         if "field" not in d:
             raise self.fail(where, "missing key 'field'")
         topic = self.string(d.get("topic", ""), f"{where}.topic")
@@ -420,9 +455,9 @@ class _Parser:
             ("linear", "hold"),
         )
         stamp, rate = self.stamp_and_rate(d, where, topic)
-        return ChannelSpec(
-            topic, (self.column_name(d["field"], f"{where}.field"),), "tool", stamp, kind, rate
-        )
+        file = self.string(d["file"], f"{where}.file") if "file" in d else None
+        field_name = self.column_name(d["field"], f"{where}.field")
+        return ChannelSpec(topic, (field_name,), "tool", stamp, kind, rate, file)
 
     def recipe(self, data: Any) -> Recipe:
         top = self.mapping(
@@ -444,6 +479,7 @@ class _Parser:
                 "events",
                 "extras",
                 "command",
+                "table",
             },
         )
         for key in ("sources", "channels"):
@@ -500,6 +536,7 @@ class _Parser:
             events=events,
             extras=extras,
             command=command,
+            table=self.table(top["table"]) if top.get("table") is not None else None,
         )
         self.check(recipe)
         return recipe
@@ -517,6 +554,31 @@ class _Parser:
         if len(set(value)) != len(value):
             raise self.fail("command", f"lists a channel twice: {value!r}")
         return tuple(value)
+
+    def table(self, value: Any) -> TableLayout:
+        """The `table` section: how text tables are split (see pipeline.readers.layout)."""
+        d = self.mapping(value, "table", {"separator", "header", "names", "comment", "skip_rows"})
+        sep = None
+        if "separator" in d:
+            sep = self.string(d["separator"], "table.separator")
+            if len(sep) != 1 and sep not in SEPARATOR_WORDS:
+                raise self.fail(
+                    "table.separator",
+                    f"must be one character, tab or whitespace, got {sep!r}",
+                )
+        header = d.get("header", True)
+        if not isinstance(header, bool):
+            raise self.fail("table.header", f"must be true or false, got {header!r}")
+        names = None
+        if "names" in d:
+            names = tuple(self.field_list(d["names"], "table.names"))
+            if not names or len(set(names)) != len(names):
+                raise self.fail("table.names", "must be a non-empty list of distinct names")
+        comment = self.string(d["comment"], "table.comment") if "comment" in d else None
+        if comment is not None and len(comment) != 1:
+            raise self.fail("table.comment", f"must be one character, got {comment!r}")
+        skip = self.integer(d.get("skip_rows", 0), "table.skip_rows", lo=0)
+        return TableLayout(sep, header, names, comment, skip)
 
     def window(self, value: Any) -> WindowSpec:
         d = self.mapping(value, "window", {"L", "stride"})

@@ -332,3 +332,204 @@ def test_a_very_low_variance_field_is_warned_about_in_info_json(tmp_path: Path) 
     assert code == 1 and output.strip().endswith(
         "quality.allow_constant: 'torque' is not a mapped channel (ang_vel, force, lin_vel)"
     )
+
+
+# ---- 3. CSV layouts a recipe describes ----------------------------------------------------------
+
+NS_STAMPS = np.arange(N) * 1_000_000  # 1 kHz in ns
+
+
+def reference_episode(tmp_path: Path) -> Any:
+    folder = tmp_path / "ref"
+    folder.mkdir()
+    (seg,) = ingest_file(
+        table(folder / "ref.csv", NS_STAMPS), recipe(folder, {"column": "t"})
+    ).segments
+    return seg
+
+
+def assert_same(seg: Any, ref: Any) -> None:
+    np.testing.assert_array_equal(seg.t_ns, ref.t_ns)
+    assert set(seg.columns) == set(ref.columns)
+    for name in ref.columns:
+        np.testing.assert_allclose(seg.columns[name], ref.columns[name], rtol=0, atol=1e-12)
+
+
+def write_text(path: Path, sep: str, *, header: bool = True, preamble: str = "") -> Path:
+    cols = signals()
+    names = ["t", *cols]
+    rows = [sep.join(names)] if header else []
+    data = np.column_stack([NS_STAMPS, *cols.values()])
+    rows += [sep.join([str(int(r[0])), *(repr(float(v)) for v in r[1:])]) for r in data]
+    path.write_text(preamble + "\n".join(rows) + "\n")
+    return path
+
+
+def test_a_semicolon_file_needs_the_separator_key_and_the_error_says_so(tmp_path: Path) -> None:
+    path = write_text(tmp_path / "semi.csv", ";")
+    assert list(pd.read_csv(path, nrows=0).columns) == [";".join(["t", *signals()])]  # bare
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (
+        f"column ang_vel.x not found in semi.csv (have: {';'.join(['t', *signals()])}); "
+        "the header is one column of ';'-separated names: set table.separator: ;"
+    )
+    rec = recipe(tmp_path, {"column": "t"}, table={"separator": ";"})
+    (seg,) = ingest_file(path, rec).segments
+    assert_same(seg, reference_episode(tmp_path))
+
+
+@pytest.mark.parametrize(
+    ("name", "sep", "layout"),
+    [
+        ("tab.tsv", "\t", None),  # .tsv is tab-separated by default
+        ("tab.txt", "\t", {"separator": "tab"}),
+        ("blank.dat", "   ", {"separator": "whitespace"}),
+        ("pipe.txt", "|", {"separator": "|"}),
+    ],
+)
+def test_other_separators_and_suffixes_give_the_same_episode(
+    tmp_path: Path, name: str, sep: str, layout: dict[str, Any] | None
+) -> None:
+    path = write_text(tmp_path / name, sep)
+    rec = recipe(tmp_path, {"column": "t"}, **({"table": layout} if layout else {}))
+    (seg,) = ingest_file(path, rec).segments
+    assert_same(seg, reference_episode(tmp_path))
+
+
+def test_a_table_without_header_by_index_or_by_names(tmp_path: Path) -> None:
+    path = write_text(tmp_path / "bare.csv", ",", header=False)
+    first = pd.read_csv(path, nrows=0).columns.tolist()
+    assert first[0] == "0"  # bare pandas takes the first data row as the header
+    ref = reference_episode(tmp_path)
+    by_index = {
+        c: {"fields": [1 + 3 * k + j for j in range(3)], "stamp": {"column": 0}}
+        for k, c in enumerate(CHANNELS)
+    }
+    rec = recipe(tmp_path, None, channels=by_index, table={"header": False})
+    (seg,) = ingest_file(path, rec).segments
+    assert_same(seg, ref)
+    names = ["t", *signals()]
+    rec = recipe(tmp_path, {"column": "t"}, table={"header": False, "names": names})
+    (seg,) = ingest_file(path, rec).segments
+    assert_same(seg, ref)
+    short = recipe(tmp_path, {"column": "t"}, table={"header": False, "names": names[:5]})
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, short)
+    assert str(err.value) == "bare.csv has 10 columns, table.names gives 5"
+
+
+def test_comment_and_preamble_lines_before_the_header(tmp_path: Path) -> None:
+    preamble = "# recorded with an ATI Mini45, 1 kHz\n# sensor frame: tool, units N\n"
+    path = write_text(tmp_path / "pre.csv", ",", preamble=preamble)
+    with pytest.raises(pd.errors.ParserError, match="Expected 2 fields in line 3, saw 10"):
+        pd.read_csv(path)  # bare pandas
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (  # the first line, split at its comma, is the header
+        "column ang_vel.x not found in pre.csv (have: # recorded with an ATI Mini45,  1 kHz); "
+        "the first line looks like a comment: set table.comment: '#' or table.skip_rows"
+    )
+    ref = reference_episode(tmp_path)
+    (seg,) = ingest_file(path, recipe(tmp_path, {"column": "t"}, table={"comment": "#"})).segments
+    assert_same(seg, ref)
+    plain = write_text(tmp_path / "plain.csv", ",", preamble="ATI DAQ export\nrate 1000 Hz\n")
+    with pytest.raises(ReaderError) as err:
+        ingest_file(plain, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (
+        "column ang_vel.x not found in plain.csv (have: ATI DAQ export); a header of one "
+        "column: lines before it? set table.skip_rows"
+    )
+    (seg,) = ingest_file(plain, recipe(tmp_path, {"column": "t"}, table={"skip_rows": 2})).segments
+    assert_same(seg, ref)
+    hashed = write_text(tmp_path / "one.csv", ",", preamble="# one comment line\n")
+    with pytest.raises(ReaderError) as err:
+        ingest_file(hashed, recipe(tmp_path, {"column": "t"}))
+    assert str(err.value) == (
+        "column ang_vel.x not found in one.csv (have: # one comment line); the first line looks "
+        "like a comment: set table.comment: '#' or table.skip_rows"
+    )
+
+
+def test_tuple_cells_are_addressed_by_index(tmp_path: Path) -> None:
+    cols = signals()
+    frame = pd.DataFrame({"t": NS_STAMPS})
+    for c in CHANNELS:
+        frame[c] = [
+            f"({float(x)!r}, {float(y)!r}, {float(z)!r})"
+            for x, y, z in zip(*(cols[f"{c}.{a}"] for a in AXES), strict=True)
+        ]
+    path = tmp_path / "tuples.csv"
+    frame.to_csv(path, index=False)
+    bare = pd.read_csv(path)["force"]
+    assert not pd.api.types.is_numeric_dtype(bare.dtype) and bare[0].startswith("(")  # text
+    with pytest.raises(ReaderError) as err:
+        ingest_file(
+            path,
+            recipe(
+                tmp_path,
+                None,
+                channels={c: {"fields": [c, c, c], "stamp": {"column": "t"}} for c in CHANNELS},
+            ),
+        )
+    assert str(err.value).endswith("; address its elements as ang_vel[0], ang_vel[1], ...")
+    elements = {
+        c: {"fields": [f"{c}[{i}]" for i in range(3)], "stamp": {"column": "t"}} for c in CHANNELS
+    }
+    (seg,) = ingest_file(path, recipe(tmp_path, None, channels=elements)).segments
+    assert_same(seg, reference_episode(tmp_path))
+    elements["force"]["fields"] = ["force[1]", "force[2]", "force[3]"]
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, None, channels=elements))
+    assert str(err.value) == (
+        "field force[3] of tuples.csv: column force holds 3 values per cell (force[0]..force[2])"
+    )
+    frame.loc[7, "force"] = "[1.0, 2.0]"
+    frame.to_csv(path, index=False)
+    elements["force"]["fields"] = ["force[0]", "force[1]", "force[2]"]
+    with pytest.raises(ReaderError) as err:
+        ingest_file(path, recipe(tmp_path, None, channels=elements))
+    assert str(err.value) == (
+        "column force of tuples.csv: row 7 holds 2 values ('[1.0, 2.0]'), row 0 holds 3"
+    )
+
+
+def test_one_signal_per_file_is_joined_by_stamp_into_one_episode(tmp_path: Path) -> None:
+    cols = signals()
+    episodes = tmp_path / "trials"
+    episodes.mkdir()
+    force = {k: v for k, v in cols.items() if k.startswith("force")}
+    vel = {k: v for k, v in cols.items() if not k.startswith("force")}
+    pd.DataFrame({"t": NS_STAMPS, **force}).to_csv(episodes / "trial1_force.csv", index=False)
+    pd.DataFrame({"t": NS_STAMPS, **vel}).to_csv(episodes / "trial1_vel.csv", index=False)
+    chans: dict[str, Any] = {
+        c: {"fields": [f"{c}.{a}" for a in AXES], "stamp": {"column": "t"}} for c in CHANNELS
+    }
+    for c in ("lin_vel", "ang_vel"):
+        chans[c]["file"] = "{stem/force/vel}.csv"
+    rec = recipe(
+        episodes,
+        None,
+        channels=chans,
+        sources=["trial*_force.csv"],
+        split={"train": 1.0, "val": 0.0, "test": 0.0},
+    )
+    (seg,) = ingest_file(episodes / "trial1_force.csv", rec).segments
+    assert_same(seg, reference_episode(tmp_path))
+    code, output = cli_dataset(rec.path, tmp_path / "ds")
+    assert code == 0, output
+    (source,) = json.loads((tmp_path / "ds" / "info.json").read_text())["provenance"]["sources"]
+    assert list(source["quality"]["files"]) == [str(episodes / "trial1_vel.csv")]
+    first = source["sha256"]
+    (episodes / "trial1_vel.csv").write_text((episodes / "trial1_vel.csv").read_text() + "\n")
+    code, output = cli_dataset(rec.path, tmp_path / "ds")
+    assert code == 0 and "(0 reused from cache)" in output  # the other file is part of the key
+    (source,) = json.loads((tmp_path / "ds" / "info.json").read_text())["provenance"]["sources"]
+    assert source["sha256"] != first
+    (episodes / "trial1_vel.csv").unlink()
+    code, output = cli_dataset(rec.path, tmp_path / "ds2")
+    assert code == 1 and not (tmp_path / "ds2").exists()
+    assert output.strip().splitlines() == [
+        f"error: {episodes / 'trial1_force.csv'}: file trial1_vel.csv of channel ang_vel, "
+        "lin_vel not found beside it (file: {stem/force/vel}.csv)"
+    ]

@@ -63,13 +63,13 @@ def test_zero_byte_file(tmp_path: Path, name: str) -> None:
 
 
 def test_unknown_format_and_bad_magic(tmp_path: Path) -> None:
-    other = tmp_path / "x.txt"
+    other = tmp_path / "x.h5"
     other.write_text("1 2 3\n")
     with pytest.raises(ReaderError) as exc:
         open_log(other)
     assert _message(exc) == (
-        f"unknown log format: {other} (expected .mcap, .bag, .db3, .csv, .parquet "
-        "or a ROS2 bag directory)"
+        f"unknown log format: {other} (expected .mcap, .bag, .db3, .csv, .tsv, .txt, .dat, "
+        ".parquet or a ROS2 bag directory)"
     )
     fake = tmp_path / "x.mcap"
     fake.write_bytes(b"not an mcap file at all, just text\n" * 4)

@@ -1,4 +1,5 @@
-"""Open a log by its suffix or layout: .mcap, .bag, ROS2 bag directory, .db3, .csv, .parquet."""
+"""Open a log by its suffix or layout: .mcap, .bag, ROS2 bag directory, .db3, text tables
+(.csv, .tsv, .txt, .dat), .parquet."""
 
 from __future__ import annotations
 
@@ -6,16 +7,17 @@ from pathlib import Path
 
 from pipeline.errors import ReaderError
 from pipeline.readers.base import LogReader
+from pipeline.readers.layout import DEFAULT_LAYOUT, TEXT_SUFFIXES, TableLayout
 
-SUFFIXES = (".mcap", ".bag", ".db3", ".csv", ".parquet", ".pq")
+SUFFIXES = (".mcap", ".bag", ".db3", *TEXT_SUFFIXES, ".parquet", ".pq")
 """File suffixes `open_log` knows, besides ROS2 bag directories."""
 
 
-def open_log(path: Path | str) -> LogReader:
+def open_log(path: Path | str, table: TableLayout = DEFAULT_LAYOUT) -> LogReader:
     """Open `path` with the reader its suffix or layout calls for; ReaderError if none fits.
 
     .mcap: MCAP (ros2msg/ros1msg/json channels); .bag: ROS1 bag; a directory with metadata.yaml
-    or a .db3 file: ROS2 bag; .csv/.parquet: table.
+    or a .db3 file: ROS2 bag; .csv/.tsv/.txt/.dat (split as `table` says)/.parquet: table.
     """
     path = Path(path)
     if path.is_dir():
@@ -35,13 +37,13 @@ def open_log(path: Path | str) -> LogReader:
         from pipeline.readers.rosbag2 import Rosbag2LogReader
 
         return Rosbag2LogReader(path)
-    if suffix in (".csv", ".parquet", ".pq"):
+    if suffix in (*TEXT_SUFFIXES, ".parquet", ".pq"):
         from pipeline.readers.table import TableLogReader
 
-        return TableLogReader(path)
+        return TableLogReader(path, table)
     if not path.exists():
         raise ReaderError(f"file not found: {path}")
     raise ReaderError(
-        f"unknown log format: {path} (expected .mcap, .bag, .db3, .csv, .parquet "
-        "or a ROS2 bag directory)"
+        f"unknown log format: {path} (expected .mcap, .bag, .db3, .csv, .tsv, .txt, .dat, "
+        ".parquet or a ROS2 bag directory)"
     )

@@ -9,9 +9,9 @@ message's header when they export CSV.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -20,7 +20,9 @@ import pyarrow.parquet as pq  # type: ignore[import-untyped]
 
 from pipeline.errors import ReaderError
 from pipeline.readers.base import DEFAULT_CHUNK_SIZE, FieldChunk, TopicInfo
+from pipeline.readers.cells import element_of, looks_like_sequence, split_cells
 from pipeline.readers.guards import check_file, truncated
+from pipeline.readers.layout import DEFAULT_LAYOUT, TableLayout, glued_separator
 from pipeline.readers.stamps import (
     SPLIT_PREFIX,
     StampColumns,
@@ -38,10 +40,12 @@ F64 = npt.NDArray[np.float64]
 class TableLogReader:
     """Reads a CSV or Parquet table; see `pipeline.readers.base.LogReader`."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, layout: TableLayout = DEFAULT_LAYOUT) -> None:
         self.path = path
+        self.layout = layout  # how a text table is split (ignored for Parquet)
         check_file(path)
         self._parquet = path.suffix.lower() in (".parquet", ".pq")
+        self._csv_args = layout.read_csv_args(path.suffix)
         self.stamp_units: dict[str, str] = {}  # stamp column -> unit used (declared or inferred)
         self._columns, self._rows, self._metadata = self._read_header()
 
@@ -59,11 +63,20 @@ class TableLogReader:
                 if k != b"ARROW:schema"
             }
             return list(schema.names), int(meta.num_rows), ({"parquet": values} if values else {})
+        header_row = 0 if self.layout.header else None
         try:
-            header = pd.read_csv(self.path, nrows=0)
+            header = pd.read_csv(self.path, nrows=0, header=header_row, **self._csv_args)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise ReaderError(f"cannot read CSV header of {self.path} ({exc})") from None
+            reason = str(exc).strip().splitlines()[0]
+            raise ReaderError(f"cannot read CSV header of {self.path} ({reason})") from None
         columns = [str(c) for c in header.columns]
+        if self.layout.names is not None:
+            if len(self.layout.names) != len(columns):
+                raise ReaderError(
+                    f"{self.path.name} has {len(columns)} columns, table.names gives "
+                    f"{len(self.layout.names)}"
+                )
+            columns = list(self.layout.names)
         self._check_last_line(len(columns))
         return columns, None, {}
 
@@ -73,10 +86,15 @@ class TableLogReader:
         with self.path.open("rb") as stream:
             stream.seek(max(0, size - 65536))
             tail = stream.read().decode("utf-8", errors="replace")
-        lines = [line for line in tail.splitlines() if line.strip()]
+        mark = self.layout.comment
+        lines = [
+            line
+            for line in tail.splitlines()
+            if line.strip() and not (mark and line.lstrip().startswith(mark))
+        ]
         if len(lines) < 2 and size > 65536:
             return  # one very long row: nothing cheap to compare
-        last = next(csv.reader([lines[-1]])) if lines else []
+        last = self.layout.split_line(lines[-1], self.path.suffix) if lines else []
         if len(last) < n_columns:
             raise ReaderError(
                 f"truncated or damaged file: {self.path} (last row has {len(last)} of "
@@ -111,11 +129,39 @@ class TableLogReader:
 
     def _check_columns(self, names: Sequence[str]) -> None:
         for name in names:
-            if name not in self._columns:
+            if name not in self._columns and element_of(name, self._columns) is None:
                 raise ReaderError(
                     f"column {name} not found in {self.path.name} "
-                    f"(have: {', '.join(self._columns)})"
+                    f"(have: {', '.join(self._columns)}){self._layout_hint(name)}"
                 )
+
+    def _layout_hint(self, wanted: str) -> str:
+        """What to set in the recipe's `table` when the header looks mis-split."""
+        if self._parquet:
+            return ""
+        glued = glued_separator(self._columns, wanted)
+        if glued is not None:
+            return (
+                f"; the header is one column of {glued!r}-separated names: "
+                f"set table.separator: {glued}"
+            )
+        first = self._columns[0].lstrip() if self._columns else ""
+        if first[:1] in ("#", "%", "/"):
+            return (
+                f"; the first line looks like a comment: set table.comment: {first[0]!r} "
+                "or table.skip_rows"
+            )
+        if len(self._columns) == 1:
+            return "; a header of one column: lines before it? set table.skip_rows"
+        return ""
+
+    def _source_columns(self, fields: Sequence[str]) -> list[str]:
+        """The file's columns behind fields (the column of an element `col[i]`)."""
+        out = []
+        for f in fields:
+            element = element_of(f, self._columns)
+            out.append(f if element is None else element[0])
+        return out
 
     def _frames(self, columns: list[str], chunk_size: int) -> Iterator[pd.DataFrame]:
         if self._parquet:
@@ -127,19 +173,42 @@ class TableLogReader:
             except (OSError, ValueError) as exc:
                 raise truncated(self.path, exc) from None
             return
+        names: dict[str, Any] = {
+            "names": self._columns,
+            "header": 0 if self.layout.header else None,
+        }
+        if self.layout.names is None and self.layout.header:
+            names = {}
         try:
-            with pd.read_csv(self.path, usecols=columns, chunksize=chunk_size) as frames:
+            with pd.read_csv(
+                self.path, usecols=columns, chunksize=chunk_size, **names, **self._csv_args
+            ) as frames:
                 yield from frames
-        except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        except (pd.errors.ParserError, UnicodeDecodeError, ValueError) as exc:
             raise ReaderError(f"cannot parse CSV {self.path}: {exc}".splitlines()[0]) from None
 
     def _numeric(self, frame: pd.DataFrame, name: str, row0: int) -> npt.NDArray[np.float64]:
+        element = element_of(name, self._columns)
+        if element is not None:
+            base, i = element
+            cells = split_cells(frame[base], base, self.path.name, row0)
+            if i >= cells.shape[1]:
+                raise ReaderError(
+                    f"field {name} of {self.path.name}: column {base} holds {cells.shape[1]} "
+                    f"values per cell ({base}[0]..{base}[{cells.shape[1] - 1}])"
+                )
+            return np.ascontiguousarray(cells[:, i])
         column = frame[name]
         if not pd.api.types.is_numeric_dtype(column.dtype):
             bad = next((v for v in column if not _is_number_text(v)), column.iloc[0])
+            hint = (
+                f"; address its elements as {name}[0], {name}[1], ..."
+                if looks_like_sequence(bad)
+                else ""
+            )
             raise ReaderError(
                 f"column {name} of {self.path.name} is not numeric "
-                f"(rows {row0}..{row0 + len(column) - 1} hold e.g. {bad!r})"
+                f"(rows {row0}..{row0 + len(column) - 1} hold e.g. {bad!r}){hint}"
             )
         return column.to_numpy(dtype=np.float64, na_value=np.nan)
 
@@ -199,7 +268,7 @@ class TableLogReader:
     def _chunks(
         self, fields: list[str], stamp: StampColumns, chunk_size: int
     ) -> Iterator[FieldChunk]:
-        wanted = list(dict.fromkeys([*fields, *stamp.columns]))
+        wanted = list(dict.fromkeys([*self._source_columns(fields), *stamp.columns]))
         row0 = 0
         for frame in self._frames(wanted, chunk_size):
             if len(frame) == 0:
