@@ -21,6 +21,8 @@ from pipeline.recipe import QualitySpec
 
 I64 = NDArray[np.int64]
 F64 = NDArray[np.float64]
+MAX_GAPS = 1000  # a stream with more gaps than this, and
+GAP_SHARE = 10  # more than one gap per this many samples, is refused (see _check_gaps)
 
 
 @dataclass
@@ -170,6 +172,7 @@ class StreamGuard:
         if starts:
             self.counts.gaps_split += len(starts)
             self.counts.longest_gap_s = max(self.counts.longest_gap_s, float(dt[gap].max()) / 1e9)
+            self._check_gaps(dt)
         inner = ~gap
         if first:
             inner[0] = False
@@ -181,6 +184,18 @@ class StreamGuard:
         self._update_stats(v)
         self.counts.samples_kept += len(t)
         return pieces
+
+    def _check_gaps(self, dt: I64) -> None:
+        """Refuse a stream that is mostly gaps: its stamps' unit is wrong (ms read as s, say),
+        and splitting it into one-sample segments would take hours and unbounded memory."""
+        gaps, n = self.counts.gaps_split, self.counts.samples_read
+        if gaps > MAX_GAPS and gaps * GAP_SHARE > n:
+            step = float(np.median(dt)) / 1e9
+            raise SchemaError(
+                f"{self._where()}: {gaps} of the first {n} samples follow a gap longer than "
+                f"quality.gap_tolerance_s ({self.spec.gap_tolerance_s:g} s; median step "
+                f"{step:.4g} s): the stamps are not in the unit they are read in"
+            )
 
     def _update_stats(self, v: F64) -> None:
         n_a, n_b = self.counts.samples_kept, len(v)

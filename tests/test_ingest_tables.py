@@ -132,6 +132,20 @@ def test_a_grid_far_larger_than_the_source_is_an_error_naming_the_stamp(tmp_path
     )
 
 
+def test_float_milliseconds_as_seconds_are_refused_not_split_sample_by_sample(
+    tmp_path: Path,
+) -> None:
+    """Every sample 1 s apart: 200 000 such rows took 39 s as one-sample segments."""
+    path = table(tmp_path / "ms.csv", np.arange(20_000) * 1.0)
+    with pytest.raises(SchemaError) as err:
+        ingest_file(path, recipe(tmp_path, {"column": "t"}), chunk_size=5000)
+    assert str(err.value) == (
+        f"{path}: topic (table): 4999 of the first 5000 samples follow a gap longer than "
+        "quality.gap_tolerance_s (0.05 s; median step 1 s): the stamps are not in the unit "
+        "they are read in"
+    )
+
+
 def test_recipe_stamp_unit_keys_are_checked(tmp_path: Path) -> None:
     from pipeline.errors import RecipeError
 
