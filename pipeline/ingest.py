@@ -21,6 +21,7 @@ import json
 import math
 import tempfile
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -585,6 +586,18 @@ class _Plan:
             yield block
 
 
+@contextmanager
+def _naming(src: Path) -> Iterator[None]:
+    """Prefix a reader's error with the source's path when it names the file by name only
+    (`column q not found in force.csv`), so that the one error line says which file it was."""
+    try:
+        yield
+    except ReaderError as exc:
+        if str(src) in str(exc):
+            raise
+        raise ReaderError(f"{src}: {exc}") from None
+
+
 def _plan(
     path: str | Path,
     recipe: Recipe,
@@ -595,6 +608,18 @@ def _plan(
     spill_dir: Path | None,
 ) -> _Plan:
     """Stream every topic of one source into grid stores and work out the segments."""
+    with _naming(Path(path)):
+        return _plan_named(path, recipe, rate_hz, chunk_size, sha256, spill_dir)
+
+
+def _plan_named(
+    path: str | Path,
+    recipe: Recipe,
+    rate_hz: float | None,
+    chunk_size: int,
+    sha256: str | None,
+    spill_dir: Path | None,
+) -> _Plan:
     if rate_hz is not None:
         recipe = recipe.with_rate(rate_hz)
     src = Path(path)

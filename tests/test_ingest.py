@@ -603,7 +603,8 @@ def test_real_bags_give_clear_errors(sim_recipe: Recipe) -> None:
     with pytest.raises(ReaderError) as no_messages:
         ingest_file(REALDATA / "ros1" / "no-messages.bag", recipe)
     assert str(no_messages.value) == (
-        "topic /test/geometry_msgs/wrench_stamped not found in no-messages.bag (have: no topics)"
+        f"{REALDATA / 'ros1' / 'no-messages.bag'}: topic /test/geometry_msgs/wrench_stamped "
+        "not found in no-messages.bag (have: no topics)"
     )
     with pytest.raises(ReaderError, match=r"empty file \(0 bytes\): .*empty-file\.bag"):
         ingest_file(REALDATA / "ros1" / "empty-file.bag", recipe)

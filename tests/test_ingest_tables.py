@@ -73,7 +73,8 @@ def test_a_relative_integer_stamp_without_unit_is_refused_naming_the_column(
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, {"column": "t"}))
     assert str(err.value) == (
-        "stamp column t of ms.csv: integer stamps 1 apart would be 1e+09 Hz as nanoseconds, "
+        f"{path}: stamp column t of ms.csv: integer stamps 1 apart would be 1e+09 Hz as "
+        "nanoseconds, "
         "not a sensor rate; give the unit (stamp: {column: t, unit: ms}; one of s, ms, us, ns, "
         "or index with rate_hz)"
     )
@@ -195,7 +196,7 @@ def test_a_millisecond_csv_that_exploded_stays_far_below_1_gb(
     if "unit" in stamp:
         assert outcome == "read"
     else:
-        assert outcome.startswith("refused: stamp column t of ms.csv: integer stamps 1 apart")
+        assert outcome.startswith(f"refused: {path}: stamp column t of ms.csv: integer stamps")
     assert int(rss_kb) < 400 * 1024, f"peak RSS {int(rss_kb) / 1024:.0f} MB"
 
 
@@ -219,7 +220,7 @@ def test_a_topic_typo_is_reported_before_a_rate_error_on_another_topic(tmp_path:
     with pytest.raises(ReaderError) as err:
         ingest_file(path, dataclasses.replace(sim, channels=channels, events=None))
     assert str(err.value) == (
-        "topic /tcp/twst not found in ep.mcap "
+        f"{path}: topic /tcp/twst not found in ep.mcap "
         "(have: /controller/state, /ft_sensor/wrench, /tcp/pose, /tcp/twist)"
     )
 
@@ -246,7 +247,9 @@ def test_a_column_typo_is_reported_before_a_rate_error_on_another_stamp(tmp_path
         ingest_file(path, recipe(tmp_path, None, channels=chans("force")))
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, None, channels=chans("forse")))
-    assert str(err.value).startswith("column forse.x not found in two.csv (have: t_force, t_vel, ")
+    assert str(err.value).startswith(
+        f"{path}: column forse.x not found in two.csv (have: t_force, t_vel, "
+    )
 
 
 # ---- 2. degenerate channels ----------------------------------------------------------------------
@@ -385,7 +388,7 @@ def test_a_semicolon_file_needs_the_separator_key_and_the_error_says_so(tmp_path
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, {"column": "t"}))
     assert str(err.value) == (
-        f"column ang_vel.x not found in semi.csv (have: {';'.join(['t', *signals()])}); "
+        f"{path}: column ang_vel.x not found in semi.csv (have: {';'.join(['t', *signals()])}); "
         "the header is one column of ';'-separated names: set table.separator: ;"
     )
     rec = recipe(tmp_path, {"column": "t"}, table={"separator": ";"})
@@ -430,7 +433,7 @@ def test_a_table_without_header_by_index_or_by_names(tmp_path: Path) -> None:
     short = recipe(tmp_path, {"column": "t"}, table={"header": False, "names": names[:5]})
     with pytest.raises(ReaderError) as err:
         ingest_file(path, short)
-    assert str(err.value) == "bare.csv has 10 columns, table.names gives 5"
+    assert str(err.value) == f"{path}: bare.csv has 10 columns, table.names gives 5"
 
 
 def test_comment_and_preamble_lines_before_the_header(tmp_path: Path) -> None:
@@ -441,7 +444,8 @@ def test_comment_and_preamble_lines_before_the_header(tmp_path: Path) -> None:
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, {"column": "t"}))
     assert str(err.value) == (  # the first line, split at its comma, is the header
-        "column ang_vel.x not found in pre.csv (have: # recorded with an ATI Mini45,  1 kHz); "
+        f"{path}: column ang_vel.x not found in pre.csv "
+        "(have: # recorded with an ATI Mini45,  1 kHz); "
         "the first line looks like a comment: set table.comment: '#' or table.skip_rows"
     )
     ref = reference_episode(tmp_path)
@@ -451,7 +455,7 @@ def test_comment_and_preamble_lines_before_the_header(tmp_path: Path) -> None:
     with pytest.raises(ReaderError) as err:
         ingest_file(plain, recipe(tmp_path, {"column": "t"}))
     assert str(err.value) == (
-        "column ang_vel.x not found in plain.csv (have: ATI DAQ export); a header of one "
+        f"{plain}: column ang_vel.x not found in plain.csv (have: ATI DAQ export); a header of one "
         "column: lines before it? set table.skip_rows"
     )
     (seg,) = ingest_file(plain, recipe(tmp_path, {"column": "t"}, table={"skip_rows": 2})).segments
@@ -460,7 +464,8 @@ def test_comment_and_preamble_lines_before_the_header(tmp_path: Path) -> None:
     with pytest.raises(ReaderError) as err:
         ingest_file(hashed, recipe(tmp_path, {"column": "t"}))
     assert str(err.value) == (
-        "column ang_vel.x not found in one.csv (have: # one comment line); the first line looks "
+        f"{hashed}: column ang_vel.x not found in one.csv (have: # one comment line); "
+        "the first line looks "
         "like a comment: set table.comment: '#' or table.skip_rows"
     )
 
@@ -496,7 +501,8 @@ def test_tuple_cells_are_addressed_by_index(tmp_path: Path) -> None:
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, None, channels=elements))
     assert str(err.value) == (
-        "field force[3] of tuples.csv: column force holds 3 values per cell (force[0]..force[2])"
+        f"{path}: field force[3] of tuples.csv: column force holds 3 values per cell "
+        "(force[0]..force[2])"
     )
     frame.loc[7, "force"] = "[1.0, 2.0]"
     frame.to_csv(path, index=False)
@@ -504,7 +510,7 @@ def test_tuple_cells_are_addressed_by_index(tmp_path: Path) -> None:
     with pytest.raises(ReaderError) as err:
         ingest_file(path, recipe(tmp_path, None, channels=elements))
     assert str(err.value) == (
-        "column force of tuples.csv: row 7 holds 2 values ('[1.0, 2.0]'), row 0 holds 3"
+        f"{path}: column force of tuples.csv: row 7 holds 2 values ('[1.0, 2.0]'), row 0 holds 3"
     )
 
 
