@@ -164,7 +164,11 @@ def test_a_killed_build_leaves_no_complete_looking_dataset(tmp_path: Path) -> No
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (
-            cache.is_dir() and any((e / "result.json").is_file() for e in cache.iterdir())
+            cache.is_dir()
+            and any(
+                (e / "result.json").is_file() and not e.name.startswith(".")
+                for e in cache.iterdir()
+            )
         ):
             time.sleep(0.01)
         os.killpg(proc.pid, signal.SIGKILL)
@@ -172,9 +176,12 @@ def test_a_killed_build_leaves_no_complete_looking_dataset(tmp_path: Path) -> No
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "info.json").exists()
-    done = [e for e in cache.iterdir() if (e / "result.json").is_file()]
+    # A temp entry may hold result.json when the kill falls between writing it and the
+    # rename; only its name would make it look complete, and it never gets one.
+    entries = [e for e in cache.iterdir() if not e.name.startswith(".")]
+    done = [e for e in entries if (e / "result.json").is_file()]
     assert 1 <= len(done) < 6
-    assert all(not e.name.startswith(".") for e in done)  # temp entries never look complete
+    assert done == entries  # no complete-looking entry without its result
     summary = build_dataset(recipe, out, jobs=1)
     assert summary.reused >= len(done) and (out / "info.json").is_file()
     assert [e.name for e in cache.iterdir() if e.name.startswith(".")] == []  # stale temp gone
