@@ -16,7 +16,6 @@ Canonical episodes are stored as Parquet (DESIGN.md contract 2) by `pipeline.can
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import tempfile
@@ -43,6 +42,7 @@ from pipeline.canonical import (
     write_canonical,
 )
 from pipeline.episode import EpisodeLog, Event
+from pipeline.episode_files import episode_sha256, open_companions, source_sha256
 from pipeline.errors import PipelineError, ReaderError, SchemaError
 from pipeline.frames import (
     quat_continuous,
@@ -98,42 +98,6 @@ class IngestResult:
     segments: list[EpisodeLog]
     quality: dict[str, Any] = field(default_factory=dict)
     files: list[Path] = field(default_factory=list)  # canonical Parquet, `ingest_to_canonical`
-
-
-def companions(src: Path, recipe: Recipe) -> dict[str, Path]:
-    """The other files of `src`'s episode: channel `file` template -> path (see ChannelSpec)."""
-    out: dict[str, Path] = {}
-    for spec in [*recipe.channels.values(), *recipe.extras.values()]:
-        path = spec.companion(src)
-        if spec.file is not None and path is not None:
-            out[spec.file] = path
-    return out
-
-
-def episode_sha256(src: Path, recipe: Recipe) -> str:
-    """sha256 of a source, or, when channels come from other files too, of all their hashes."""
-    digest = source_sha256(src)
-    others = companions(src, recipe)
-    if not others:
-        return digest
-    h = hashlib.sha256(digest.encode())
-    for template, path in sorted(others.items()):
-        if path.is_file():
-            h.update(f"\0{template}\0{sha256_file(path)}".encode())
-    return h.hexdigest()
-
-
-def source_sha256(path: Path) -> str:
-    """sha256 of a file's bytes, or of a bag directory's files (names and bytes, sorted)."""
-    if not path.is_dir():
-        return sha256_file(path)
-    h = hashlib.sha256()
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        h.update(str(f.relative_to(path)).encode() + b"\0")
-        with f.open("rb") as fh:
-            while block := fh.read(1 << 20):
-                h.update(block)
-    return h.hexdigest()
 
 
 # ---- topic streams --------------------------------------------------------------------------
@@ -442,24 +406,6 @@ def _check_mapped(reader: LogReader, src: Path, group: _Group) -> None:
             raise topic_not_found(group.topic, src.name, list(topics))
 
 
-def _companion_readers(src: Path, recipe: Recipe) -> dict[str, tuple[Path, LogReader]]:
-    """Readers of the episode's other files by channel `file`; ReaderError naming a missing one."""
-    out: dict[str, tuple[Path, LogReader]] = {}
-    for template, path in companions(src, recipe).items():
-        if not path.is_file():
-            names = [
-                n
-                for n, s in [*recipe.channels.items(), *recipe.extras.items()]
-                if s.file == template
-            ]
-            raise ReaderError(
-                f"{src}: file {path.name} of channel {', '.join(names)} not found beside it "
-                f"(file: {template})"
-            )
-        out[template] = (path, open_log(path, recipe.layout))
-    return out
-
-
 def _check_format(path: Path, recipe: Recipe) -> None:
     if recipe.format == "auto":
         return
@@ -628,7 +574,7 @@ def _plan_named(
     _check_format(src, recipe)
     digest = sha256 or episode_sha256(src, recipe)
     reader = open_log(src, recipe.layout)
-    readers = _companion_readers(src, recipe)
+    readers = open_companions(src, recipe)
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}
@@ -822,7 +768,6 @@ def iter_segments(results: list[IngestResult]) -> Iterator[EpisodeLog]:
 __all__ = [
     "INGEST_VERSION",
     "IngestResult",
-    "companions",
     "episode_sha256",
     "ingest_file",
     "ingest_to_canonical",
