@@ -46,6 +46,9 @@ events: {topic: /scenario/events}
 # the mode code is held (zero-order), not interpolated.
 extras:
   target_force.z: {topic: /controller/state, field: target_force, stamp: log}
+  # The tool's height above its reference path [m]: the contact-loss rule's gate (a table that
+  # falls away leaves the tool at or below its path; coming off the step it is above it).
+  height_over_path: {topic: /controller/state, field: height_over_path, stamp: log}
   stiffness_scale: {topic: /controller/state, field: stiffness_scale, stamp: log}
   mode: {topic: /controller/state, field: mode, stamp: log}
 # The commanded target force is known to the controller ahead of the force: it conditions the

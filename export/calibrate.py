@@ -101,6 +101,24 @@ def command_samples(
     return episode.stack(names)
 
 
+def aux_samples(
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str
+) -> NDArray[np.float64] | None:
+    """(N, A) samples of the channels the runtime's rules read beyond the graph
+    (`DetectorRuntime.aux_names`; None when it names none); CalibrationError naming the
+    episode and the channel when one is missing."""
+    names = list(runtime.aux_names)
+    if not names:
+        return None
+    for channel in names:
+        if channel not in episode.columns:
+            raise CalibrationError(
+                f"episode {name!r} has no channel {channel!r}, which the contact-loss rule's "
+                "gate reads (map it in the recipe's extras)"
+            )
+    return episode.stack(names)
+
+
 def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:
     """Feed every sample of `episode` to `runtime` and record each model tick's score.
 
@@ -109,6 +127,7 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
     vel = episode.stack(list(runtime.bundle.input_names))
     force = episode.stack(list(runtime.bundle.target_names))
     command = command_samples(runtime, episode, name)
+    aux = aux_samples(runtime, episode, name)
     t_ns = np.asarray(episode.t_ns, dtype=np.int64)
     runtime.reset()
     ticks: list[int] = []
@@ -117,7 +136,11 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
     last_ticks = 0
     for i in range(t_ns.shape[0]):
         det = runtime.update(
-            int(t_ns[i]), vel[i], force[i], None if command is None else command[i]
+            int(t_ns[i]),
+            vel[i],
+            force[i],
+            None if command is None else command[i],
+            None if aux is None else aux[i],
         )
         if runtime.ticks != last_ticks:  # a window was scored (or its scoring faulted)
             last_ticks = runtime.ticks

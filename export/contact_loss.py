@@ -15,6 +15,15 @@ reads two statistics of an unloaded sample and fires when either reaches its thr
   while sliding over a normal step edge unloads it gradually (measured on the calibration
   normals: at most about 0.35 of the command per 20 ms). The drop fires 20-40 ms after the loss
   starts; the run length, which must wait out the 1-2 cm step downs, about 175 ms.
+*Explained* unloaded samples (the gate, `gate` names a channel, e.g. `height_over_path`, the
+tool's height above its reference path [m]): an unloaded sample while the tool rides more than
+`gate_m` above its usual height (an EMA of the gate channel over loaded samples, time constant
+`gate_tau_s`) counts for neither statistic and ends the unloaded run. Coming off a step or an
+obstacle the tool was riding on unloads it exactly like a falling table does, but only then is
+it above its path; a table that falls away leaves it at or below its path. Measured on the
+fresh test suite 4 100 037-: gated, the drop's per-episode maxima on the step normals fell from
+0.21-0.66 to at most 0.04, while 13 of 15 table drops kept drops of 0.44-0.75 (the other two
+fell while the tool was on the step's threshold, where a drop and a step down look the same).
 On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
 been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
 loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
@@ -45,6 +54,9 @@ from export.errors import CalibrationError
 
 FORCE_Z = "force.z"
 COMMAND_Z = "target_force.z"
+HEIGHT_OVER_PATH = "height_over_path"
+# Channels a rule may gate on (evaluate keeps those an episode has for calibration).
+GATE_CHANNELS: tuple[str, ...] = (HEIGHT_OVER_PATH,)
 FloatArray = NDArray[np.float64]
 # Calibration never sets the threshold below this [s]: a normal set that never unloads while
 # armed (q = 0) must not give a rule that fires on the first unloaded sample.
@@ -60,7 +72,9 @@ class ContactLossRule:
     feed_rate_hz: the controller rate; force, command: the channels it reads (command None: a
     velocity-only bundle, the absolute unload_n); drop_threshold: the drop [fraction of
     max(command_z, drop_floor_n)] over drop_window_s [s] that fires on an unloaded sample
-    (inf: the drop trigger is off)."""
+    (inf: the drop trigger is off); gate: the channel whose excess over its loaded EMA
+    (gate_tau_s [s]) above gate_m [its unit, m for height_over_path] explains an unloaded
+    sample (None: no gate)."""
 
     threshold: float = math.inf
     unload_fraction: float = 0.3
@@ -73,6 +87,14 @@ class ContactLossRule:
     drop_threshold: float = math.inf
     drop_window_s: float = 0.02
     drop_floor_n: float = 5.0
+    gate: str | None = None
+    gate_m: float = 0.005
+    gate_tau_s: float = 1.0
+
+    @property
+    def gate_alpha(self) -> float:
+        """EMA weight of one loaded sample in the gate's baseline."""
+        return min(1.0, 1.0 / (self.gate_tau_s * self.feed_rate_hz))
 
     @property
     def arm(self) -> int:
@@ -116,11 +138,15 @@ class ContactLossRule:
             "drop_threshold": self.drop_threshold if math.isfinite(self.drop_threshold) else None,
             "drop_window_s": self.drop_window_s,
             "drop_floor_n": self.drop_floor_n,
+            "gate": self.gate,
+            "gate_m": self.gate_m,
+            "gate_tau_s": self.gate_tau_s,
             "units": "s",
             "rule": "after arm_s loaded, on for hold_s once F_z < unload_fraction * command "
             "(else < unload_n) for threshold s, or once such a sample has lost drop_threshold "
-            "* max(command, drop_floor_n) within drop_window_s; then disarmed until loaded "
-            "arm_s again",
+            "* max(command, drop_floor_n) within drop_window_s; unloaded samples while the gate "
+            "channel exceeds its loaded EMA by gate_m count for neither; then disarmed until "
+            "loaded arm_s again",
         }
 
     @staticmethod
@@ -137,6 +163,9 @@ class ContactLossRule:
             force = data["force"]
             if not isinstance(force, str):
                 raise TypeError("'force'")
+            gate = data.get("gate")
+            if gate is not None and not isinstance(gate, str):
+                raise TypeError("'gate'")
             rule = ContactLossRule(
                 threshold=float(data["threshold"]),
                 unload_fraction=float(data["unload_fraction"]),
@@ -152,11 +181,15 @@ class ContactLossRule:
                 else float(data["drop_threshold"]),
                 drop_window_s=float(data.get("drop_window_s", 0.02)),
                 drop_floor_n=float(data.get("drop_floor_n", 5.0)),
+                # ... nor before the gate did.
+                gate=gate,
+                gate_m=float(data.get("gate_m", 0.005)),
+                gate_tau_s=float(data.get("gate_tau_s", 1.0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: contact_loss: bad or missing {exc}") from exc
         names = ("threshold", "unload_fraction", "unload_n", "arm_s", "hold_s", "feed_rate_hz")
-        for name in (*names, "drop_window_s", "drop_floor_n"):
+        for name in (*names, "drop_window_s", "drop_floor_n", "gate_m", "gate_tau_s"):
             value = getattr(rule, name)
             if not (math.isfinite(value) and value > 0):
                 raise CalibrationError(
@@ -206,33 +239,70 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return idx - last_false
 
 
+def explained(
+    gate: FloatArray | None, loaded: NDArray[np.bool_], rule: ContactLossRule
+) -> NDArray[np.bool_]:
+    """(N,) samples whose gate channel gate (N,) exceeds its baseline by at least gate_m: the
+    EMA (weight gate_alpha, seeded with the first loaded value) of the loaded samples up to the
+    last loaded one. All False without a gate channel or rule gate, and before the first loaded
+    sample. A Python loop over the loaded samples: the recursion has no numpy form, and it is
+    about 3 ms for a 12 s episode at 1 kHz."""
+    n = loaded.shape[0]
+    if gate is None or rule.gate is None:
+        return np.zeros(n, dtype=bool)
+    g = np.asarray(gate, dtype=np.float64)
+    a = rule.gate_alpha
+    base = np.full(n, np.nan)
+    b = math.nan
+    for i in np.flatnonzero(loaded).tolist():
+        b = float(g[i]) if math.isnan(b) else b + a * (float(g[i]) - b)
+        base[i] = b
+    idx = np.where(np.isnan(base), -1, np.arange(n))
+    last = np.maximum.accumulate(idx)
+    held = np.where(last >= 0, base[np.maximum(last, 0)], np.nan)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(g - held >= rule.gate_m, dtype=bool)
+
+
 def contact_loss_stream(
-    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+    force_z: FloatArray,
+    command_z: FloatArray | None,
+    rule: ContactLossRule,
+    gate: FloatArray | None = None,
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Batch form: (statistic (N,) [s], flag (N,)) for samples force_z, command_z (N,) [N];
-    the statistic is the unloaded run length while armed.
+    """Batch form: (statistic (N,) [s], flag (N,)) for samples force_z, command_z (N,) [N]
+    and the gate channel gate (N,) (None: ungated); the statistic is the unloaded run length
+    while armed.
 
     With both thresholds inf (`never_firing`) the rule never fires and the statistic is the one
     to calibrate on (`contact_loss_statistics` gives the drop's too).
     """
-    stat, flag, _ = _stream(force_z, command_z, rule)
+    stat, flag, _ = _stream(force_z, command_z, rule, gate)
     return stat, flag
 
 
 def contact_loss_statistics(
-    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+    force_z: FloatArray,
+    command_z: FloatArray | None,
+    rule: ContactLossRule,
+    gate: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """(unloaded run [s] (N,), drop (N,)) of the never-firing rule, 0 until it first arms and
-    the drop 0 on loaded samples: what calibration takes per-episode maxima of."""
-    stat, _, drop = _stream(force_z, command_z, rule.never_firing())
+    the drop 0 on loaded (and explained) samples: what calibration takes per-episode maxima
+    of."""
+    stat, _, drop = _stream(force_z, command_z, rule.never_firing(), gate)
     return stat, drop
 
 
 def _stream(
-    force_z: FloatArray, command_z: FloatArray | None, rule: ContactLossRule
+    force_z: FloatArray,
+    command_z: FloatArray | None,
+    rule: ContactLossRule,
+    gate: FloatArray | None,
 ) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
     """(run statistic (N,) [s], flag (N,), drop statistic (N,)) of the batch rule."""
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
+    unloaded = unloaded & ~explained(gate, loaded, rule)
     n = unloaded.shape[0]
     run_u, run_l = _run_lengths(unloaded), _run_lengths(loaded)
     drop_all = np.where(unloaded, drop_fraction(force_z, command_z, rule), 0.0)
@@ -261,12 +331,14 @@ def _stream(
 
 
 class ContactLoss:
-    """Streaming rule: `update(force_z [N], command_z [N] | None) -> bool`, once per sample."""
+    """Streaming rule: `update(force_z [N], command_z [N] | None, gate | None) -> bool`, once
+    per sample."""
 
     def __init__(self, rule: ContactLossRule) -> None:
         self.rule = rule
         # Without a drop trigger (the default) no window of past forces is kept per sample.
         self._drop_on = math.isfinite(rule.drop_threshold)
+        self._alpha = rule.gate_alpha
         self.reset()
 
     def reset(self) -> None:
@@ -276,26 +348,37 @@ class ContactLoss:
         self._unloaded = 0
         self._hold = 0
         self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
+        self._base = math.nan  # the gate channel's EMA over loaded samples
         self.statistic = 0.0  # [s] the current unloaded run while armed
         self.drop = 0.0  # the drop of the current sample while armed and unloaded (0: off)
 
-    def update(self, force_z: float, command_z: float | None = None) -> bool:
+    def update(
+        self, force_z: float, command_z: float | None = None, gate: float | None = None
+    ) -> bool:
         """True on the sample the unloaded run or the drop reaches its threshold and for hold_s
-        after it."""
+        after it; gate: the sample's gate channel (None: ungated)."""
         rule = self.rule
         if self._drop_on:
             self._recent.append(force_z)
-        if self._hold > 0:
-            self._hold -= 1
-            self.statistic = 0.0
-            self.drop = 0.0
-            return True
         if command_z is None or rule.command is None:
             unloaded = force_z < rule.unload_n
             scale = rule.drop_floor_n
         else:
             unloaded = force_z < rule.unload_fraction * command_z
             scale = max(command_z, rule.drop_floor_n)
+        if gate is not None and rule.gate is not None:
+            # The baseline follows every loaded sample, held or not, as the batch form's does.
+            if not unloaded and force_z >= rule.unload_n:
+                b = self._base
+                self._base = gate if math.isnan(b) else b + self._alpha * (gate - b)
+            elif unloaded and gate - self._base >= rule.gate_m:
+                unloaded = False  # explained: counts for neither run
+                force_z = -math.inf  # ... nor as loaded
+        if self._hold > 0:
+            self._hold -= 1
+            self.statistic = 0.0
+            self.drop = 0.0
+            return True
         self.drop = 0.0
         if unloaded:
             self._loaded = 0

@@ -42,6 +42,11 @@ class RecordingDetector:
         self.tick_ns: list[int] = []
         self.scores: list[float] = []
 
+    @property
+    def aux_names(self) -> tuple[str, ...]:
+        """The controller signals the runtime's rules read (`DetectorRuntime.aux_names`)."""
+        return self.runtime.aux_names
+
     def reset(self) -> None:
         """Reset the runtime and the record."""
         self.runtime.reset()
@@ -54,11 +59,12 @@ class RecordingDetector:
         velocity_tool: NDArray[np.float64],
         force_tool: NDArray[np.float64],
         command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
     ) -> Detection:
-        """Delegate one sample (command (C,) included); record the score when a window was
-        scored."""
+        """Delegate one sample (command (C,) and aux (A,) included); record the score when a
+        window was scored."""
         before = self.runtime.ticks
-        det = self.runtime.update(t_ns, velocity_tool, force_tool, command)
+        det = self.runtime.update(t_ns, velocity_tool, force_tool, command, aux)
         if self.runtime.ticks != before:
             self.tick_ns.append(int(self.runtime.last_tick_ns or t_ns))
             self.scores.append(det.score)

@@ -45,6 +45,7 @@ from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episod
 from export.contact_loss import (
     COMMAND_Z,
     FORCE_Z,
+    GATE_CHANNELS,
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
@@ -194,11 +195,25 @@ def latency_summary(events: Sequence[dict[str, Any]]) -> dict[str, Any]:
 @dataclass(frozen=True)
 class ContactTrace:
     """What the contact-loss rule reads of one episode: sample times tick_s (N,) [s from the
-    first sample], force_z (N,) [N] and command_z (N,) [N] (None: the bundle reads none)."""
+    first sample], force_z (N,) [N], command_z (N,) [N] (None: the bundle reads none) and
+    the gate channels (export.contact_loss.GATE_CHANNELS) the episode has, (N,) each."""
 
     tick_s: FloatArray
     force_z: FloatArray
     command_z: FloatArray | None
+    gates: dict[str, FloatArray] = field(default_factory=dict)
+
+    def gate(self, rule: ContactLossRule, name: str) -> FloatArray | None:
+        """The rule's gate channel (None: the rule has no gate); CalibrationError naming the
+        episode when the rule has one the episode lacks."""
+        if rule.gate is None:
+            return None
+        if rule.gate not in self.gates:
+            raise CalibrationError(
+                f"episode {name!r} has no channel {rule.gate!r}, which the contact-loss rule's "
+                "gate reads (map it in the recipe's extras)"
+            )
+        return self.gates[rule.gate]
 
 
 @dataclass
@@ -266,6 +281,11 @@ def _score_path(path: str) -> EpisodeScores:
             base.streams["force_rate"].tick_s,
             np.asarray(log.columns[FORCE_Z], dtype=np.float64),
             np.asarray(log.columns[COMMAND_Z], dtype=np.float64) if command else None,
+            {
+                g: np.asarray(log.columns[g], dtype=np.float64)
+                for g in GATE_CHANNELS
+                if g in log.columns
+            },
         )
     if _WORKER["baselines"]:
         res = residual_stream(log)
@@ -344,7 +364,7 @@ def episode_contact_statistics(
     drop (N,)), 0 before the bundle's first tick (the runtime arms the rule then): what
     calibration takes maxima of."""
     tr = _contact_trace(ep)
-    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule)
+    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule, tr.gate(rule, ep.name))
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
     return np.where(before, 0.0, run), np.where(before, 0.0, drop)
@@ -354,7 +374,7 @@ def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bo
     """The contact-loss flag (N,) on the feed's samples as the runtime raises it: the rule
     runs from the first sample, its flag counts from the bundle's first tick."""
     tr = _contact_trace(ep)
-    _, flag = contact_loss_stream(tr.force_z, tr.command_z, rule)
+    _, flag = contact_loss_stream(tr.force_z, tr.command_z, rule, tr.gate(rule, ep.name))
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     return flag & (tr.tick_s >= first)
 

@@ -12,7 +12,9 @@ With a `reflex` in calibration.json, a model-free force-rate reflex (`export.ref
 every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired), from
 the moment the first window is full, like the learned flag. With a `contact_loss` rule
 (`export.contact_loss`) the same holds for it: it reads F_z and, when the rule names one, the
-commanded target force on every sample, and `contact_loss_on` tells when it fired.
+commanded target force on every sample, and `contact_loss_on` tells when it fired; a rule
+with a gate (e.g. `height_over_path`) reads that channel too, from the command when the graph
+takes it, else from `aux` (A,), the samples of `aux_names` that the rules alone read.
 A bundle whose graph has a `command` input (bundle.json `inputs.command`) needs the controller's
 command (C,) with every sample, averaged like velocity and force; without it the sample faults.
 """
@@ -135,9 +137,19 @@ class DetectorRuntime:
         self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
         self.contact_loss: ContactLoss | None = None
         self._fz_index, self._cz_index = 0, -1
+        self.command_names: tuple[str, ...] = self.bundle.command_names
+        # Channels the rules read that the graph does not: fed as `aux` with every sample.
+        self.aux_names: tuple[str, ...] = ()
+        self._gate_index, self._gate_in_aux = -1, False
         if calibration.contact_loss is not None:
             self.contact_loss = ContactLoss(calibration.contact_loss)
             self._fz_index, self._cz_index = self._contact_channels()
+            gate = calibration.contact_loss.gate
+            if gate is not None and gate in self.command_names:
+                self._gate_index = self.command_names.index(gate)
+            elif gate is not None:
+                self.aux_names = (gate,)
+                self._gate_index, self._gate_in_aux = 0, True
         self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
         self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
         self._cmd = np.zeros((1, self.L, self.n_commands), dtype=np.float32)
@@ -212,10 +224,13 @@ class DetectorRuntime:
         velocity_tool: NDArray[np.float64],
         force_tool: NDArray[np.float64],
         command: NDArray[np.float64] | None = None,
+        aux: NDArray[np.float64] | Sequence[float] | None = None,
     ) -> Detection:
         """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame;
         command (C,) in raw units (e.g. target_force.z [N]) when the bundle has a command input
-        (missing, wrongly shaped or non-finite: a fault); ignored by a velocity-only bundle."""
+        (missing, wrongly shaped or non-finite: a fault); ignored by a velocity-only bundle;
+        aux (A,): the samples of `aux_names` (missing or non-finite when some are named: a
+        fault)."""
         # Per sample in Python floats: numpy's per-call overhead on 3- and 6-vectors was most
         # of the runtime's cost per 1 kHz sample (about 45 us). The sums are the same float64
         # additions in the same order as before.
@@ -237,6 +252,16 @@ class DetectorRuntime:
                 return self._fault(f"command shape ({len(c)},) is not ({self.n_commands},)")
             if not all(map(math.isfinite, c)):
                 return self._fault("non-finite command sample")
+        gate: float | None = None
+        if self._gate_in_aux:
+            if aux is None:
+                return self._fault(f"no aux sample; the rules need {list(self.aux_names)}")
+            a = _floats(aux)
+            if len(a) != len(self.aux_names) or not all(map(math.isfinite, a)):
+                return self._fault(f"aux sample {a} is not {len(self.aux_names)} finite values")
+            gate = a[self._gate_index]
+        elif self._gate_index >= 0:
+            gate = c[self._gate_index]
         t = int(t_ns)
         if self._last_t_ns is not None:
             if t <= self._last_t_ns:
@@ -281,7 +306,7 @@ class DetectorRuntime:
             self.reflex_on = self.reflex.update(f) and self._filled >= self.L
         if self.contact_loss is not None:
             cz = c[self._cz_index] if self._cz_index >= 0 else None
-            fired = self.contact_loss.update(f[self._fz_index], cz)
+            fired = self.contact_loss.update(f[self._fz_index], cz, gate)
             self.contact_loss_on = fired and self._filled >= self.L
         if self._refill_abnormal:
             return Detection(math.nan, self._integrator.value, True)

@@ -33,6 +33,7 @@ ORIENTATION_KINDS = {"quat_wxyz": 4, "quat_xyzw": 4, "euler_xyz": 3}
 # Scalar channels a recipe may add (pipeline.schema EXTRA); integer ones are held, not blended.
 EXTRA_CHANNELS: dict[str, str] = {
     "target_force.z": "linear",
+    "height_over_path": "linear",
     "stiffness_scale": "linear",
     "mode": "hold",
     "abnormal_score": "linear",

@@ -64,6 +64,12 @@ QUAT = tuple(
 )
 EXTRA = (
     Channel("target_force.z", "N", Frame.TOOL, description="controller's target normal force"),
+    Channel(
+        "height_over_path",
+        "m",
+        Frame.WORLD,
+        description="tool height above the controller's reference path (pos.z - reference z)",
+    ),
     Channel("stiffness_scale", "1", Frame.NONE, description="K_c / K_c,max of the controller"),
     Channel("mode", "1", Frame.NONE, integer=True, description="controller Mode code"),
     Channel(

@@ -7,6 +7,7 @@ high stiffness, which is how training data are collected.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -40,8 +41,11 @@ class Detector(Protocol):
         velocity_tool: NDArray[np.float64],
         force_tool: NDArray[np.float64],
         command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
     ) -> Detection:
         """Take one sample: velocity_tool (6,) [m/s, rad/s], force_tool (D,) [N], tool frame;
         command (C,): what the controller commands for this tick (its target force.z [N], as a
-        (1,) array), for detectors conditioned on it; None when unknown."""
+        (1,) array), for detectors conditioned on it; None when unknown; aux (A,): the
+        controller signals a detector names in an `aux_names` attribute (e.g.
+        height_over_path [m]), None when it names none."""
         ...

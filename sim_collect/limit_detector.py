@@ -10,6 +10,7 @@ machine in tests and demos without a bundle.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +50,7 @@ class ForceLimitDetector:
         velocity_tool: NDArray[np.float64],
         force_tool: NDArray[np.float64],
         command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
     ) -> Detection:
         """Take one sample (command is ignored); NaN input counts as abnormal (the safe side is
         soft)."""

@@ -4,7 +4,8 @@ Topics (log_time and header stamp = the sample's `t_ns`):
 - `/ft_sensor/wrench` geometry_msgs/msg/WrenchStamped, frame_id "tool" (force.*, torque.*)
 - `/tcp/twist` geometry_msgs/msg/TwistStamped, frame_id "tool" (lin_vel.*, ang_vel.*)
 - `/tcp/pose` geometry_msgs/msg/PoseStamped, frame_id "world" (pos.*, quat.*), if present
-- `/controller/state` JSON (t_ns, mode, stiffness_scale, target_force, abnormal_score), if present
+- `/controller/state` JSON (t_ns, mode, stiffness_scale, target_force, height_over_path,
+  abnormal_score), the keys whose columns are present
 - `/scenario/events` JSON (kind, start_ns, end_ns and, when known, released_ns: when the
   disturbance physically ended), one message per event at log_time start_ns
 - metadata record "episode": the episode's metadata, str values verbatim, others JSON-encoded.
@@ -62,6 +63,7 @@ STATE_FIELDS: tuple[tuple[str, str], ...] = (
     ("mode", "mode"),
     ("stiffness_scale", "stiffness_scale"),
     ("target_force", "target_force.z"),
+    ("height_over_path", "height_over_path"),
     ("abnormal_score", "abnormal_score"),
 )
 
@@ -106,6 +108,10 @@ STATE_JSON_SCHEMA: dict[str, Any] = {
         "mode": {"type": "integer", "description": "pipeline.schema.Mode code"},
         "stiffness_scale": {"type": "number", "description": "K_c / K_c,max [1]"},
         "target_force": {"type": "number", "description": "target normal force, tool z [N]"},
+        "height_over_path": {
+            "type": "number",
+            "description": "tool height above its reference path, world z [m]",
+        },
         "abnormal_score": {"type": "number", "description": "detector's integrated score"},
     },
     "required": ["t_ns"],

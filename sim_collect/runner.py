@@ -3,13 +3,16 @@
 `run_episode(scenario, seed, duration_s, detector=None, **overrides) -> EpisodeLog` gives 1 kHz
 samples with force.*, torque.* (tool frame, filtered, the wrench the tool exerts), lin_vel.*,
 ang_vel.* (tool frame), pos.*, quat.* (tool pose in the world), target_force.z,
-stiffness_scale, mode and abnormal_score (nan without a detector), the scenario's events and
-metadata (scenario, seed, surface, gains, versions, stability figures). The scene holds the
-tray, the forearm and the table's drop slide when any disturbance of the spec's plan needs them
-(a `sequence` may need all three).
+height_over_path (the tool's height above its reference path, world z [m]: pos.z minus the
+reference's z, which follows the nominal surface but not the step's threshold, the drop or an
+obstacle), stiffness_scale, mode and abnormal_score (nan without a detector), the scenario's
+events and metadata (scenario, seed, surface, gains, versions, stability figures). The scene
+holds the tray, the forearm and the table's drop slide when any disturbance of the spec's plan
+needs them (a `sequence` may need all three).
 
 With a detector, `detector.update` gets every sample's tool velocity (6,), filtered force (3,)
-and, as `command`, the tick's commanded target force.z [N] as a (1,) array; its `abnormal` flag
+and, as `command`, the tick's commanded target force.z [N] as a (1,) array (and, as `aux`, the
+AUX_SIGNALS its `aux_names` asks for, when it has that attribute); its `abnormal` flag
 drives the mode machine of `sim_collect.gains` (ADAPTIVE while abnormal, RECOVERY until the
 gains are back, then NORMAL); without one the controller stays stiff.
 """
@@ -49,8 +52,11 @@ FloatArray = NDArray[np.float64]
 RATE_HZ = 1000.0
 POS_NAMES = ("pos.x", "pos.y", "pos.z")
 QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
-# Recorded row: wrench (6), twist (6), pos (3), xmat (9), target, sigma, mode, score.
-_ROW = 28
+# Recorded row: wrench (6), twist (6), pos (3), xmat (9), target, sigma, mode, score,
+# height over the path.
+_ROW = 29
+# Controller signals a detector may ask for as `aux` (besides the command), by name.
+AUX_SIGNALS: tuple[str, ...] = ("height_over_path",)
 # One row into the preallocated log in one call (numpy's per-element boxing costs more).
 _PACK_ROW = struct.Struct(f"{_ROW}d").pack_into
 _ROW_BYTES = 8 * _ROW
@@ -103,6 +109,13 @@ class EpisodeSim:
         state = ctl.state
         sigma = sched.sigma
         qpos, qvel = d.qpos[:N_JOINTS], d.qvel[:N_JOINTS]
+        aux_names = tuple(getattr(detector, "aux_names", ()))
+        unknown = [a for a in aux_names if a not in AUX_SIGNALS]
+        if unknown:
+            raise SimulationError(
+                f"scenario {spec.name}: the detector asks for {unknown}, which the controller "
+                f"does not publish (have: {', '.join(AUX_SIGNALS)})"
+            )
         if detector is not None:
             detector.reset()
         surf = spec.surface
@@ -149,14 +162,19 @@ class EpisodeSim:
             step2(m, d)
             if mode_code != ADAPTIVE:
                 k += 1
+            sample = ctl.sample
+            height = sample[14] - ref_pos[2]
             if detector is not None:
                 det = detector.update(
-                    i * 1_000_000, ctl.velocity_tool, ctl.force_tool, command=np.array([target])
+                    i * 1_000_000,
+                    ctl.velocity_tool,
+                    ctl.force_tool,
+                    np.array([target]),
+                    [height] if aux_names else None,
                 )
                 abnormal = bool(det.abnormal)
                 score = float(det.abnormal_score)
-            sample = ctl.sample
-            _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score)
+            _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score, height)
             if i >= watch_from:
                 driver.after_step(i, target, sample[2])
             if i % 100 == 0:
@@ -194,6 +212,7 @@ class EpisodeSim:
         cols["stiffness_scale"] = rec[:, 25].copy()
         cols["mode"] = rec[:, 26].copy()
         cols["abnormal_score"] = rec[:, 27].copy()
+        cols["height_over_path"] = rec[:, 28].copy()
         t_ns = np.arange(n, dtype=np.int64) * 1_000_000
         spec = self.spec
         metadata: dict[str, Any] = {

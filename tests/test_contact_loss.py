@@ -337,3 +337,83 @@ def test_drop_json_and_calibration(tmp_path: Path) -> None:
     assert cal.method["contact_loss_drop_margin"] == 0.5
     with pytest.raises(CalibrationError, match="drop statistic"):
         calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, runs)
+
+
+def _step_and_drop(n: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """(F_z (n,) [N], height over the path (n,) [m]) at 1 kHz: pressed at 10 N 4 mm into
+    the surface; from 1000 ms the tool rides 12 mm up a threshold and falls off it at 1200 ms
+    (unloaded 80 ms while it comes down); from 3000 ms the table falls away (unloaded 300 ms,
+    the tool sinking below its path)."""
+    fz = np.full(n, 10.0)
+    height = np.full(n, -0.004)
+    height[1000:1200] = 0.008
+    height[1200:1280] = np.linspace(0.008, -0.004, 80)
+    fz[1200:1215] = np.linspace(10.0, 0.2, 15)
+    fz[1215:1280] = 0.2
+    fz[3000:3015] = np.linspace(10.0, 0.2, 15)
+    fz[3015:3300] = 0.2
+    height[3000:3300] = np.linspace(-0.004, -0.03, 300)
+    return fz, height
+
+
+def test_the_gate_explains_coming_off_a_step_not_a_falling_table() -> None:
+    fz, height = _step_and_drop()
+    cmd = np.full_like(fz, 10.0)
+    rule = ContactLossRule(0.05, command="target_force.z", drop_threshold=0.5)
+    gated = replace(rule, gate="height_over_path", gate_m=0.005)
+    # Ungated, both unloadings fire on the drop, the first 10 ms after the fall starts.
+    _, flag = contact_loss_stream(fz, cmd, rule)
+    assert 1200 <= np.flatnonzero(flag)[0] <= 1215 and flag[3000:3020].any()
+    # Gated, coming off the step (12 mm above its loaded average) counts for neither trigger:
+    # the drop never reaches it and the run restarts once the tool is back near its path.
+    _, gflag = contact_loss_stream(fz, cmd, gated, height)
+    assert not gflag[:2900].any()
+    assert np.flatnonzero(gflag)[0] == np.flatnonzero(flag[2900:])[0] + 2900
+    run, drop = contact_loss_statistics(fz, cmd, gated, height)
+    # Once the tool is back within 5 mm of its average, the last of the fall is still in the
+    # 20 ms window: a small drop, far below the threshold.
+    assert drop[:2900].max() < 0.2 and 0.0 < run[:2900].max() < 0.05
+    assert drop[3000:3300].max() > 0.9
+    # A gate channel the rule names but is not given: ungated (evaluate refuses this case).
+    _, missing = contact_loss_stream(fz, cmd, gated, None)
+    assert np.array_equal(missing, flag)
+    # The streaming form agrees sample for sample.
+    cl = ContactLoss(gated)
+    got = [cl.update(float(fz[i]), 10.0, float(height[i])) for i in range(fz.shape[0])]
+    assert np.array_equal(np.array(got), gflag)
+
+
+def test_the_gate_baseline_follows_a_slow_change_of_height() -> None:
+    # The path is 10 mm off for the whole episode (a sponge thicker than planned): the EMA
+    # over loaded samples starts at the first loaded value, so nothing is explained.
+    fz, height = _step_and_drop()
+    rule = ContactLossRule(0.05, drop_threshold=0.5, gate="height_over_path", gate_m=0.005)
+    _, offset = contact_loss_stream(fz, None, rule, height + 0.010)
+    _, plain = contact_loss_stream(fz, None, rule, height)
+    assert np.array_equal(offset, plain)
+    assert ContactLossRule.from_json(rule.to_json(), "x") == rule
+    old = {k: v for k, v in rule.to_json().items() if not k.startswith("gate")}
+    assert ContactLossRule.from_json(old, "old.json").gate is None
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: gate_m must"):
+        ContactLossRule.from_json({**rule.to_json(), "gate_m": 0.0}, "c.json")
+
+
+def test_runtime_reads_the_gate_from_aux(tmp_path: Path) -> None:
+    fz, height = _step_and_drop()
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    rule = ContactLossRule(0.05, drop_threshold=0.5, gate="height_over_path")
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, contact_loss=rule)
+    rt = DetectorRuntime(bundle)
+    assert rt.aux_names == ("height_over_path",)
+    force = np.zeros((fz.shape[0], 3))
+    force[:, 2] = fz
+    flags = [
+        rt.update(i * 1_000_000, np.zeros(6), force[i], None, [float(height[i])]).abnormal
+        for i in range(fz.shape[0])
+    ]
+    _, batch = contact_loss_stream(fz, None, rule, height)
+    assert np.array_equal(np.array(flags), batch) and not any(flags[:2900])
+    # Without the aux sample it names, every sample faults (abnormal, the safe side).
+    rt.reset()
+    det = rt.update(0, np.zeros(6), force[0])
+    assert det.abnormal and "aux" in rt.last_fault

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -78,6 +79,7 @@ class CountingDetector(ForceLimitDetector):
         velocity_tool: NDArray[np.float64],
         force_tool: NDArray[np.float64],
         command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
     ) -> Detection:
         assert velocity_tool.shape == (6,) and force_tool.shape == (3,)
         assert command is not None and command.shape == (1,)

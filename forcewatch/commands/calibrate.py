@@ -96,6 +96,18 @@ def calibrate(
     contact_loss_drop_margin: Annotated[
         float, typer.Option(help="Relative margin on the drop trigger's conformal quantile.")
     ] = 0.25,
+    contact_loss_gate: Annotated[
+        str | None,
+        typer.Option(
+            help="Gate the contact-loss rule on this channel, e.g. height_over_path (the tool's "
+            "height above its reference path): unloading while the tool rides above its usual "
+            "height (coming off a step or an obstacle) counts for neither trigger."
+        ),
+    ] = None,
+    contact_loss_gate_m: Annotated[
+        float,
+        typer.Option(help="Height above the gate channel's loaded average that explains \\[m]."),
+    ] = 0.005,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
@@ -111,7 +123,10 @@ def calibrate(
             reflex_margin=reflex_margin,
             cap_factor=cap_factor,
             contact_loss=ContactLossRule(
-                unload_fraction=contact_loss_fraction, arm_s=contact_loss_arm_s
+                unload_fraction=contact_loss_fraction,
+                arm_s=contact_loss_arm_s,
+                gate=contact_loss_gate,
+                gate_m=contact_loss_gate_m,
             )
             if contact_loss
             else None,
@@ -176,8 +191,13 @@ def calibrate(
                 if math.isfinite(cl.drop_threshold)
                 else ""
             )
+            gate = (
+                f", not while {cl.gate} is >= {cl.gate_m:g} above its loaded average"
+                if cl.gate
+                else ""
+            )
             typer.echo(
-                f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms{drop}, once "
+                f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms{drop}{gate}, once "
                 f"loaded {cl.arm_s * 1000:.0f} ms, held {cl.hold_s * 1000:.0f} ms (OR'ed)"
             )
         typer.echo(f"wrote {Path(bundle) / 'calibration.json'}")
