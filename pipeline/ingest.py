@@ -469,7 +469,7 @@ def _plan(
         raise ReaderError(f"{src}: file not found")
     _check_format(src, recipe)
     digest = sha256 or source_sha256(src)
-    reader = open_log(src)
+    reader = open_log(src, typestore=recipe.typestore)
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}
     source_rates: dict[str, float | None] = {}

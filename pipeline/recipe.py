@@ -160,6 +160,7 @@ class Recipe:
     description: str = ""
     extras: dict[str, ChannelSpec] = field(default_factory=dict)
     command: tuple[str, ...] = ()  # extras that become the model's conditioning input
+    typestore: str | None = None  # rosbags store for bag types without a stored definition
 
     @property
     def period_ns(self) -> int:
@@ -178,6 +179,8 @@ class Recipe:
         data.pop("path")
         if not data["command"]:  # absent when none, so recipes without it keep their hash
             data.pop("command")
+        if data["typestore"] is None:  # likewise
+            data.pop("typestore")
         return cast(dict[str, Any], json.loads(json.dumps(data, default=str)))
 
     @property
@@ -397,6 +400,7 @@ class _Parser:
                 "events",
                 "extras",
                 "command",
+                "typestore",
             },
         )
         for key in ("sources", "channels"):
@@ -453,6 +457,7 @@ class _Parser:
             events=events,
             extras=extras,
             command=command,
+            typestore=self.typestore(top.get("typestore")),
         )
         self.check(recipe)
         return recipe
@@ -470,6 +475,15 @@ class _Parser:
         if len(set(value)) != len(value):
             raise self.fail("command", f"lists a channel twice: {value!r}")
         return tuple(value)
+
+    def typestore(self, value: Any) -> str | None:
+        """A rosbags type store name (rosbags.typesys.Stores, e.g. ros2_foxy), or None."""
+        if value is None:
+            return None
+        from rosbags.typesys import Stores
+
+        names = tuple(s.value for s in Stores if s is not Stores.EMPTY)
+        return self.string(value, "typestore", names)
 
     def window(self, value: Any) -> WindowSpec:
         d = self.mapping(value, "window", {"L", "stride"})

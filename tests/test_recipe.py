@@ -69,7 +69,7 @@ def test_unknown_top_level_key_names_key_and_file(tmp_path: Path) -> None:
     assert str(err.value) == (
         f"{path}: recipe: unknown key 'ratehz' (allowed: anti_alias, channels, command, "
         "description, events, extras, format, name, quality, rate_hz, sources, split, stamp, "
-        "velocity, window)"
+        "typestore, velocity, window)"
     )
 
 

@@ -27,3 +27,18 @@ def topic_not_found(topic: str, file: str, have: list[str]) -> ReaderError:
     """The error for a topic the log does not hold, listing the topics it has."""
     listing = ", ".join(sorted(have)) if have else "no topics"
     return ReaderError(f"topic {topic} not found in {file} (have: {listing})")
+
+
+SERVICE_EVENT_SUFFIX = "/_service_event"
+
+
+def is_service_event(topic: str, msgtype: str) -> bool:
+    """True for a ROS2 service-introspection topic ("<service>/_service_event"), not a signal."""
+    if topic.endswith(SERVICE_EVENT_SUFFIX):
+        return True
+    return "/srv/" in msgtype and msgtype.endswith("_Event")
+
+
+def service_event_not_read(topic: str, file: str) -> ReaderError:
+    """The error for reading a service-event topic, which the readers leave out."""
+    return ReaderError(f"topic {topic} in {file} is a ROS2 service-event topic (not read)")

@@ -3,7 +3,10 @@
 Messages are read chunk by chunk with mcap's own record classes (one chunk in memory at a time),
 since mcap 1.6.0's SeekingReader in file order decompresses the whole file first. Files without
 a summary, or whose summary lacks schema/channel records (where the SeekingReader raises
-KeyError, DESIGN.md pitfalls), are read with mcap's streaming StreamReader.
+KeyError, DESIGN.md pitfalls, or a summary of schemas only lists no topics), are scanned with
+mcap's streaming StreamReader. Chunk and data-section CRCs are validated wherever the file has
+them (mcap leaves this off unless asked), so a flipped bit is an error, not a wrong number.
+ROS2 service-event topics are left out of the topics, as in the ROS2 bag reader.
 """
 
 from __future__ import annotations
@@ -35,7 +38,13 @@ from pipeline.readers.fields import (
     compile_access,
     fill_chunks,
 )
-from pipeline.readers.guards import check_file, topic_not_found, truncated
+from pipeline.readers.guards import (
+    check_file,
+    is_service_event,
+    service_event_not_read,
+    topic_not_found,
+    truncated,
+)
 
 _READ_ERRORS = (
     McapError,
@@ -82,6 +91,10 @@ class McapLogReader:
         check_file(path)
         self._index = self._read_index()
         self._factories = _decoder_factories()
+        self.service_event_topics = sorted(
+            {c.topic for c in self._index.channels.values() if self._is_service_event(c)}
+        )
+        """Service-event topics that the file holds and this reader leaves out."""
 
     def _read_index(self) -> _Index:
         with self.path.open("rb") as stream:
@@ -119,7 +132,7 @@ class McapLogReader:
         counts: dict[int, int] = {}
         with self.path.open("rb") as stream:
             try:
-                for record in StreamReader(stream).records:
+                for record in StreamReader(stream, validate_crcs=True).records:
                     if isinstance(record, McapMessage):
                         counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
                     elif isinstance(record, Channel):
@@ -139,11 +152,16 @@ class McapLogReader:
         schema = self._index.schemas.get(channel.schema_id)
         return schema.name if schema is not None else ""
 
+    def _is_service_event(self, channel: Channel) -> bool:
+        return is_service_event(channel.topic, self._msgtype(channel))
+
     def topics(self) -> dict[str, TopicInfo]:
         """Topics by name, with schema name, message count (None without statistics), encoding."""
         found: dict[str, TopicInfo] = {}
         counts = self._index.counts
         for channel in self._index.channels.values():
+            if self._is_service_event(channel):
+                continue
             count = None if counts is None else counts.get(channel.id, 0)
             old = found.get(channel.topic)
             if old is not None:
@@ -157,10 +175,11 @@ class McapLogReader:
         return found
 
     def _channels_of(self, topic: str) -> list[Channel]:
+        if topic in self.service_event_topics:
+            raise service_event_not_read(topic, self.path.name)
         channels = [c for c in self._index.channels.values() if c.topic == topic]
         if not channels:
-            have = sorted({c.topic for c in self._index.channels.values()})
-            raise topic_not_found(topic, self.path.name, have)
+            raise topic_not_found(topic, self.path.name, sorted(self.topics()))
         return channels
 
     def _where(self, topic: str) -> Callable[[Hashable], Where]:
@@ -204,7 +223,7 @@ class McapLogReader:
         """
         with self.path.open("rb") as stream:
             if not self._index.chunk_indexes:
-                for record in StreamReader(stream).records:
+                for record in StreamReader(stream, validate_crcs=True).records:
                     if isinstance(record, McapMessage) and record.channel_id in ids:
                         yield record
                 return
@@ -214,7 +233,7 @@ class McapLogReader:
                     continue
                 stream.seek(chunk_index.chunk_start_offset + 1 + 8)  # opcode and length
                 chunk = Chunk.read(ReadDataStream(stream))
-                for record in breakup_chunk(chunk):
+                for record in breakup_chunk(chunk, validate_crc=True):
                     if isinstance(record, McapMessage) and record.channel_id in ids:
                         yield record
 
@@ -225,7 +244,7 @@ class McapLogReader:
         for factory in self._factories:
             try:
                 decoder = factory.decoder_for(channel.message_encoding, schema)
-            except (McapError, ValueError, KeyError, IndexError) as exc:
+            except Exception as exc:  # parsers raise their own types (InvalidSpecification)
                 raise ReaderError(
                     f"cannot decode topic {channel.topic} in {self.path.name}: bad schema "
                     f"{schema.name if schema else ''} ({exc})"
@@ -306,6 +325,6 @@ def _summary_complete(summary: Any) -> bool:
         cid not in channels for cid, n in stats.channel_message_counts.items() if n
     ):
         return False
-    if not channels and (summary.chunk_indexes or (stats is not None and stats.message_count)):
+    if not channels:  # a summary of schemas only says nothing about topics: scan the data
         return False
     return all(c.schema_id == 0 or c.schema_id in summary.schemas for c in channels.values())

@@ -3,38 +3,33 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipeline.errors import ReaderError
 from pipeline.readers.base import LogReader
+
+if TYPE_CHECKING:
+    from rosbags.typesys import Stores
 
 SUFFIXES = (".mcap", ".bag", ".db3", ".csv", ".parquet", ".pq")
 """File suffixes `open_log` knows, besides ROS2 bag directories."""
 
 
-def open_log(path: Path | str) -> LogReader:
+def open_log(path: Path | str, *, typestore: str | None = None) -> LogReader:
     """Open `path` with the reader its suffix or layout calls for; ReaderError if none fits.
 
     .mcap: MCAP (ros2msg/ros1msg/json channels); .bag: ROS1 bag; a directory with metadata.yaml
-    or a .db3 file: ROS2 bag; .csv/.parquet: table.
+    or a .db3 file: ROS2 bag; .csv/.parquet: table. `typestore` (a rosbags Stores value such as
+    "ros2_foxy") decodes bag types without a stored definition; None: the reader's default.
     """
     path = Path(path)
-    if path.is_dir():
-        from pipeline.readers.rosbag2 import Rosbag2LogReader
-
-        return Rosbag2LogReader(path)
+    if path.is_dir() or path.suffix.lower() in (".bag", ".db3"):
+        return _open_bag(path, _store(typestore))
     suffix = path.suffix.lower()
     if suffix == ".mcap":
         from pipeline.readers.mcap import McapLogReader
 
         return McapLogReader(path)
-    if suffix == ".bag":
-        from pipeline.readers.rosbag1 import Rosbag1LogReader
-
-        return Rosbag1LogReader(path)
-    if suffix == ".db3":
-        from pipeline.readers.rosbag2 import Rosbag2LogReader
-
-        return Rosbag2LogReader(path)
     if suffix in (".csv", ".parquet", ".pq"):
         from pipeline.readers.table import TableLogReader
 
@@ -45,3 +40,27 @@ def open_log(path: Path | str) -> LogReader:
         f"unknown log format: {path} (expected .mcap, .bag, .db3, .csv, .parquet "
         "or a ROS2 bag directory)"
     )
+
+
+def _store(typestore: str | None) -> Stores | None:
+    """The rosbags store named `typestore`; ReaderError for a name rosbags does not know."""
+    if typestore is None:
+        return None
+    from rosbags.typesys import Stores
+
+    try:
+        return Stores(typestore)
+    except ValueError:
+        names = ", ".join(s.value for s in Stores if s is not Stores.EMPTY)
+        raise ReaderError(f"unknown type store {typestore!r} (have: {names})") from None
+
+
+def _open_bag(path: Path, store: Stores | None) -> LogReader:
+    """A ROS1 bag (.bag) or a ROS2 bag (directory or .db3)."""
+    if path.suffix.lower() == ".bag" and not path.is_dir():
+        from pipeline.readers.rosbag1 import Rosbag1LogReader
+
+        return Rosbag1LogReader(path, store)
+    from pipeline.readers.rosbag2 import Rosbag2LogReader
+
+    return Rosbag2LogReader(path, store)

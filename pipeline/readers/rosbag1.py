@@ -26,8 +26,8 @@ class Rosbag1LogReader(RosbagsLogReader):
     encoding = "ros1msg"
     default_store = Stores.ROS1_NOETIC
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: Path, typestore: Stores | None = None) -> None:
+        super().__init__(path, typestore)
         check_file(path)
         self._connections = self._open_first()
 

@@ -12,6 +12,7 @@ import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 
+import apsw
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2 import ReaderError as RosbagsReaderError
@@ -19,19 +20,25 @@ from rosbags.typesys import Stores
 from rosbags.typesys.store import Typestore
 
 from pipeline.errors import ReaderError
-from pipeline.readers.guards import check_file, truncated
+from pipeline.readers.guards import (
+    check_file,
+    is_service_event,
+    service_event_not_read,
+    truncated,
+)
 from pipeline.readers.rosbags_base import Closing, Deserializer, RosbagsLogReader
 
-SERVICE_EVENT_SUFFIX = "/_service_event"
 STORAGE_SUFFIXES = (".db3", ".mcap")
-_STORAGE_ERRORS = (RosbagsReaderError, sqlite3.Error, OSError, EOFError, ValueError, KeyError)
-
-
-def is_service_event(conn: Connection) -> bool:
-    """True for a ROS2 service-introspection topic, which is not a signal."""
-    if conn.topic.endswith(SERVICE_EVENT_SUFFIX):
-        return True
-    return "/srv/" in conn.msgtype and conn.msgtype.endswith("_Event")
+# apsw.Error: rosbags reads .db3 files with apsw, whose CorruptError surfaces mid-read.
+_STORAGE_ERRORS = (
+    RosbagsReaderError,
+    apsw.Error,
+    sqlite3.Error,
+    OSError,
+    EOFError,
+    ValueError,
+    KeyError,
+)
 
 
 class Rosbag2LogReader(RosbagsLogReader):
@@ -40,8 +47,8 @@ class Rosbag2LogReader(RosbagsLogReader):
     encoding = "cdr"
     default_store = Stores.LATEST
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: Path, typestore: Stores | None = None) -> None:
+        super().__init__(path, typestore)
         if path.is_dir():
             if not (path / "metadata.yaml").is_file():
                 raise ReaderError(f"not a ROS2 bag directory: {path} (no metadata.yaml)")
@@ -54,9 +61,11 @@ class Rosbag2LogReader(RosbagsLogReader):
         custom_data = getattr(bag_metadata, "custom", None)
         if isinstance(custom_data, dict) and custom_data:
             self._metadata["custom_data"] = {str(k): str(v) for k, v in custom_data.items()}
-        self.service_event_topics = sorted({c.topic for c in conns if is_service_event(c)})
+        self.service_event_topics = sorted(
+            {c.topic for c in conns if is_service_event(c.topic, c.msgtype)}
+        )
         """Service-event topics that the bag holds and this reader leaves out."""
-        self._connections = [c for c in conns if not is_service_event(c)]
+        self._connections = [c for c in conns if not is_service_event(c.topic, c.msgtype)]
 
     def _open(self, path: Path | None = None) -> Closing:
         target = self.path if path is None else path
@@ -72,9 +81,7 @@ class Rosbag2LogReader(RosbagsLogReader):
 
     def _topic_connections(self, topic: str) -> list[Connection]:
         if topic in self.service_event_topics:
-            raise ReaderError(
-                f"topic {topic} in {self.path.name} is a ROS2 service-event topic (not read)"
-            )
+            raise service_event_not_read(topic, self.path.name)
         return super()._topic_connections(topic)
 
     def _storage_files(self) -> list[Path]:

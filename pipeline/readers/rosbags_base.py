@@ -3,7 +3,9 @@
 Messages are deserialised with rosbags' own deserialisers; the message types are taken from the
 definitions stored in the bag, lazily and per topic read, so a type that rosbags cannot parse
 (for example a ROS2 service-event type) only matters when its topic is read. Types the bag does
-not define come from rosbags' built-in store of the ROS distribution.
+not define come from rosbags' built-in store of a ROS distribution: the reader's default, or the
+one a recipe names (`typestore`), since bags recorded before ROS2 Iron carry no definitions and a
+type may have changed between distributions.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from pipeline.readers.fields import (
 from pipeline.readers.guards import topic_not_found
 
 _IDL_SEPARATOR = "=" * 80 + "\n"
+TYPESTORE_EXAMPLES = "ros1_noetic, ros2_foxy, ros2_humble, ros2_jazzy, latest"
 
 
 class RosbagsReader(Protocol):
@@ -78,13 +81,17 @@ class RosbagsLogReader:
     encoding: str = "cdr"
     default_store: Stores = Stores.LATEST
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, typestore: Stores | None = None) -> None:
         self.path = path
+        self.store = self.default_store if typestore is None else typestore
+        """The built-in store for types the bag does not define."""
         self._types = get_typestore(Stores.EMPTY)
         self._default: Typestore | None = None
         self._deserializers: dict[str, Deserializer] = {}
         self._connections: list[Connection] = []
         self._spare: Closing | None = None
+        self._builtin: set[str] = set()
+        """Message types deserialised with the built-in store (the bag has no definition)."""
 
     # -- what subclasses provide -------------------------------------------------------------
     def _open(self) -> Closing:
@@ -153,12 +160,13 @@ class RosbagsLogReader:
                 self._types.register(get_types_from_idl(data))
             return self._types
         if self._default is None:
-            self._default = get_typestore(self.default_store)
+            self._default = get_typestore(self.store)
         if conn.msgtype not in self._default.fielddefs:
             raise ReaderError(
                 f"no message definition for {conn.msgtype} on {conn.topic} in {self.path.name} "
-                f"(the bag has none and rosbags' {self.default_store.value} store lacks it)"
+                f"(the bag has none and rosbags' {self.store.value} store lacks it)"
             )
+        self._builtin.add(conn.msgtype)
         return self._default
 
     def _decoded(self, topic: str) -> Iterator[tuple[int, object, Hashable]]:
@@ -174,8 +182,15 @@ class RosbagsLogReader:
                 yield timestamp, deserialize(raw, conn.msgtype), conn.msgtype
         except (SerdeError, ValueError, IndexError, KeyError) as exc:
             msgtype = conn.msgtype if conn is not None else "message"
+            hint = ""
+            if msgtype in self._builtin:
+                hint = (
+                    f"; the bag has no definition of {msgtype}, so rosbags' {self.store.value} "
+                    "store was used: if the bag was recorded with another ROS distro, set the "
+                    f"recipe key typestore (e.g. {TYPESTORE_EXAMPLES})"
+                )
             raise ReaderError(
-                f"cannot deserialise {msgtype} on {topic} in {self.path.name} ({exc})"
+                f"cannot deserialise {msgtype} on {topic} in {self.path.name} ({exc}){hint}"
             ) from None
 
     def read_fields(
