@@ -352,6 +352,26 @@ def test_older_distro_without_definitions_suggests_typestore(
         np.testing.assert_allclose(values, expected, rtol=1e-6)
 
 
+def test_type_unknown_to_the_store_names_the_key(tmp_path: Path) -> None:
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(get_types_from_msg("float64 x", "lab_msgs/msg/Load"))
+    types: Any = store.types
+    bag = tmp_path / "lab"
+    with Rosbag2Writer(bag, version=8) as writer:
+        conn = writer.add_connection("/load", "lab_msgs/msg/Load", typestore=store)
+        writer.write(
+            conn, 1, store.serialize_cdr(types["lab_msgs/msg/Load"](x=1.0), "lab_msgs/msg/Load")
+        )
+    _strip_definitions(bag / "lab.db3")
+    with pytest.raises(ReaderError) as exc:
+        list(open_log(bag).read_fields("/load", ["x"], stamp="log"))
+    assert str(exc.value) == (
+        "no message definition for lab_msgs/msg/Load on /load in lab (the bag has none and "
+        "rosbags' latest store lacks it; set the recipe key typestore to the bag's ROS distro, "
+        "e.g. ros1_noetic, ros2_foxy, ros2_humble, ros2_jazzy, latest)"
+    )
+
+
 def test_typestore_does_not_override_stored_definitions(tmp_path: Path) -> None:
     bag = tmp_path / "jazzy"
     jazzy = get_typestore(Stores.ROS2_JAZZY)

@@ -164,7 +164,8 @@ class RosbagsLogReader:
         if conn.msgtype not in self._default.fielddefs:
             raise ReaderError(
                 f"no message definition for {conn.msgtype} on {conn.topic} in {self.path.name} "
-                f"(the bag has none and rosbags' {self.store.value} store lacks it)"
+                f"(the bag has none and rosbags' {self.store.value} store lacks it; set the "
+                f"recipe key typestore to the bag's ROS distro, e.g. {TYPESTORE_EXAMPLES})"
             )
         self._builtin.add(conn.msgtype)
         return self._default
