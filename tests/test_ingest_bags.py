@@ -243,6 +243,20 @@ def test_flipped_bit_in_a_checksummed_mcap_is_an_error(
     )
 
 
+def test_damaged_summary_is_ignored_and_the_data_scanned(tmp_path: Path) -> None:
+    path = _json_mcap(tmp_path / "summary.mcap", use_statistics=False)
+    assert {k: v.count for k, v in open_log(path).topics().items()} == {"/f": None}  # summary
+    data = bytearray(path.read_bytes())
+    assert data.count(b"/f") == 2  # the channel record in the data section and in the summary
+    data[data.rindex(b"/f") + 1] ^= 1  # the summary's: /f -> /g
+    path.write_bytes(bytes(data))
+    with path.open("rb") as stream:  # the bare reader lists a topic that no message is on
+        summary = SeekingReader(stream).get_summary()
+    assert summary is not None and [c.topic for c in summary.channels.values()] == ["/g"]
+    assert {k: v.count for k, v in open_log(path).topics().items()} == {"/f": N}
+    assert _values(path) == VALUES
+
+
 # -- 6: bags without message definitions from older distros --------------------------------------
 
 

@@ -3,26 +3,29 @@
 Messages are read chunk by chunk with mcap's own record classes (one chunk in memory at a time),
 since mcap 1.6.0's SeekingReader in file order decompresses the whole file first. Files without
 a summary, or whose summary lacks schema/channel records (where the SeekingReader raises
-KeyError, DESIGN.md pitfalls, or a summary of schemas only lists no topics), are scanned with
-mcap's streaming StreamReader. Chunk and data-section CRCs are validated wherever the file has
-them (mcap leaves this off unless asked), so a flipped bit is an error, not a wrong number.
+KeyError, DESIGN.md pitfalls, or a summary of schemas only lists no topics), or whose summary
+CRC does not match, are scanned with mcap's streaming StreamReader. Chunk and data-section CRCs
+are validated wherever the file has them (mcap leaves this off unless asked), so a flipped bit
+is an error, not a wrong number.
 ROS2 service-event topics are left out of the topics, as in the ROS2 bag reader.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import struct
+import zlib
 from collections.abc import Callable, Hashable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, ChunkIndex, Metadata, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
@@ -108,7 +111,7 @@ class McapLogReader:
                 summary = reader.get_summary()
             except (*_READ_ERRORS, KeyError, StopIteration):
                 summary = None
-            if summary is not None and _summary_complete(summary):
+            if summary is not None and _summary_complete(summary) and _summary_crc_ok(stream):
                 index = _Index(
                     schemas=dict(summary.schemas),
                     channels=dict(summary.channels),
@@ -127,7 +130,7 @@ class McapLogReader:
         return self._scan_index()
 
     def _scan_index(self) -> _Index:
-        """Read every record once with the streaming reader (no summary, or an incomplete one)."""
+        """Scan the data section once with the streaming reader (summary absent or unusable)."""
         index = _Index(counts={})
         counts: dict[int, int] = {}
         with self.path.open("rb") as stream:
@@ -141,6 +144,8 @@ class McapLogReader:
                         index.schemas[record.id] = record
                     elif isinstance(record, Metadata):
                         index.metadata[record.name] = dict(record.metadata)
+                    elif isinstance(record, DataEnd):  # CRC checked; the summary may be damaged
+                        break
             except InvalidMagic:
                 raise ReaderError(f"not an MCAP file: {self.path} (bad magic)") from None
             except _READ_ERRORS as exc:
@@ -312,6 +317,21 @@ class McapLogReader:
     def metadata(self) -> dict[str, dict[str, str]]:
         """MCAP metadata records by name."""
         return {name: dict(values) for name, values in self._index.metadata.items()}
+
+
+def _summary_crc_ok(stream: IO[bytes]) -> bool:
+    """False when the footer holds a summary CRC that the summary section does not match.
+
+    The summary is only an index: a damaged one is ignored and the data section scanned.
+    """
+    end = stream.seek(0, io.SEEK_END) - 8 - 4  # magic, then the footer's summary_crc
+    stream.seek(end - 16)
+    summary_start, _, crc = struct.unpack("<QQI", stream.read(20))
+    expected = int(crc)
+    if expected == 0 or not 0 < summary_start < end:
+        return expected == 0
+    stream.seek(int(summary_start))
+    return zlib.crc32(stream.read(end - int(summary_start))) == expected
 
 
 def _summary_complete(summary: Any) -> bool:
