@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import re
 import sqlite3
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -339,7 +340,7 @@ def _hint(msgtype: str) -> str:
 )
 def test_older_distro_without_definitions_suggests_typestore(
     tmp_path: Path,
-    make: Any,
+    make: Callable[[Path], Path],
     topic: str,
     field: str,
     store: str,
@@ -348,9 +349,9 @@ def test_older_distro_without_definitions_suggests_typestore(
 ) -> None:
     bag = make(tmp_path)
     (db,) = bag.glob("*.db3")
-    msgtype = {"/tof": "sensor_msgs/msg/Range", "/gid": "rmw_dds_common/msg/Gid"}[topic]
     with Reader(db) as bare:  # no definition in the bag: the bare latest store fails
         conn, _, raw = next(bare.messages())
+        msgtype = conn.msgtype
         assert conn.msgdef.data == ""
         with pytest.raises(SerdeError) as bare_exc:
             get_typestore(Stores.LATEST).deserialize_cdr(raw, conn.msgtype)
