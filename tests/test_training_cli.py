@@ -230,3 +230,31 @@ def test_resume_from_checkpoint_and_channel_mismatch(
     assert "differ from the mixture's members" in result.output
     assert (out / "mixture.json").read_bytes() == before
     assert not (out / "member-001").exists()
+
+
+def test_set_overrides_reach_the_trained_model(
+    data: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    first, _, config = data
+    runner = CliRunner()
+    app = build_app()
+    out = tmp_path / "set"
+    base = ["train", "--config", str(config), "--data", str(first), "--out", str(out)]
+    sets = ["--set", "trainer.max_epochs=1", "--set", "model.hidden_size=12"]
+    result = runner.invoke(app, [*base, *sets])
+    assert result.exit_code == 0, result.output
+    card = json.loads((out / "member-000" / "model.json").read_text())
+    assert card["architecture"]["hidden_size"] == 12
+    assert card["training"]["trainer"]["max_epochs"] == 1
+    assert card["architecture"]["num_components"] == 2  # the rest comes from the YAML
+
+    result = runner.invoke(app, [*base, "--set", "trainer.max_epoch=3"])
+    assert result.exit_code == 1
+    assert result.output.strip() == (
+        "error: --set trainer.max_epoch: unknown key (did you mean trainer.max_epochs?)"
+    )
+    result = runner.invoke(app, [*base, "--set", "model.hidden_size=big"])
+    assert result.exit_code == 1
+    assert result.output.strip() == (
+        "error: --set model.hidden_size: 'big' is not a valid value (expected an integer)"
+    )

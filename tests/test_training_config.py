@@ -54,3 +54,65 @@ def test_union_types_and_missing_file(tmp_path: Path) -> None:
     assert cfg.trainer.devices == 2 and cfg.optim.lr == 1.0 and isinstance(cfg.optim.lr, float)
     with pytest.raises(ConfigError, match=r"nope.yaml: cannot read config"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_set_overrides_are_typed(tmp_path: Path) -> None:
+    cfg = load_config(
+        DEFAULT_CONFIG,
+        [
+            "trainer.max_epochs=3",
+            "model.hidden_size=64",
+            "optim.lr=1e-3",
+            "optim.grad_clip=null",
+            "trainer.devices=2",
+            "trainer.strategy=ddp",
+            "trainer.limit_train_batches=10",
+            "trainer.max_time=null",
+            "data.normal_only=false",
+            "model.covariance=full",
+        ],
+    )
+    assert cfg.trainer.max_epochs == 3 and cfg.model.hidden_size == 64
+    assert cfg.optim.lr == 1e-3 and cfg.optim.grad_clip is None
+    assert cfg.trainer.devices == 2 and cfg.trainer.strategy == "ddp"
+    assert cfg.trainer.limit_train_batches == 10 and isinstance(
+        cfg.trainer.limit_train_batches, int
+    )
+    assert cfg.trainer.max_time is None and cfg.data.normal_only is False
+    assert cfg.model.covariance == "full"
+    assert cfg.model.num_components == load_config(DEFAULT_CONFIG).model.num_components
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    assert load_config(empty, ["trainer.devices=auto"]).trainer.devices == "auto"
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        (
+            "trainer.max_epoch=3",
+            r"^--set trainer.max_epoch: unknown key \(did you mean trainer.max_epochs",
+        ),
+        (
+            "model.hiden_size=8",
+            r"^--set model.hiden_size: unknown key \(did you mean model.hidden_size",
+        ),
+        ("colour=red", r"^--set colour: unknown key$"),
+        (
+            "trainer.max_epochs=three",
+            r"^--set trainer.max_epochs: 'three' is not a valid value \(expected an integer\)",
+        ),
+        ("model.hidden_size=8.5", r"^--set model.hidden_size: '8.5' is not a valid value"),
+        (
+            "data.normal_only=maybe",
+            r"^--set data.normal_only: 'maybe' is not a valid value \(expected true/false\)",
+        ),
+        ("model.covariance=tril", r"^--set model.covariance: 'tril' is not one of 'diag', 'full'"),
+        ("optim.grad_clip=big", r"expected null or a number"),
+        ("trainer.max_epochs", r"^--set 'trainer.max_epochs': expected SECTION.KEY=VALUE"),
+        ("trainer.max_epochs=0", r"trainer.max_epochs must be >= 1"),
+    ],
+)
+def test_bad_set_is_one_error_naming_the_key(item: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(DEFAULT_CONFIG, [item])

@@ -7,8 +7,10 @@ defaults. Channel counts and normalisation are not configured here: they come fr
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import re
 import types
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
@@ -106,7 +108,7 @@ def _check_value(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: {value!r} is not one of {allowed}")
         return value
     if origin in (Union, types.UnionType):
-        for option in get_args(tp):
+        for option in _options(tp):  # int before float: a count stays a count
             try:
                 return _check_value(value, option, where)
             except ConfigError:
@@ -206,8 +208,95 @@ def config_from_dict(data: Any, where: str = "config") -> TrainConfig:
     return cfg
 
 
-def load_config(path: Path) -> TrainConfig:
-    """Read a training config YAML file; ConfigError names the file and the offending key."""
+def _dotted_keys() -> dict[str, Any]:
+    """Every settable "section.field" of TrainConfig with its type."""
+    keys: dict[str, Any] = {}
+    for section, cls in get_type_hints(TrainConfig).items():
+        for name, tp in get_type_hints(cls).items():
+            keys[f"{section}.{name}"] = tp
+    return keys
+
+
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+_NULL = ("null", "none", "~")
+
+
+def _options(tp: Any) -> list[Any]:
+    """The member types of tp, None first, then bool, int, float, str (so "2" is an int)."""
+    members = list(get_args(tp)) if get_origin(tp) in (Union, types.UnionType) else [tp]
+    rank = {type(None): 0, bool: 1, int: 2, float: 3, str: 4}
+    return sorted(members, key=lambda t: rank.get(t, 5))
+
+
+def _coerce(text: str, tp: Any, where: str) -> Any:
+    """Convert the text of a --set value to type tp; ConfigError when it is no such value."""
+    low = text.strip().lower()
+    for option in _options(tp):
+        if option is type(None) and low in _NULL:
+            return None
+        if option is bool and low in (*_TRUE, *_FALSE):
+            return low in _TRUE
+        if option is int and re.fullmatch(r"[+-]?\d+", low):
+            return int(low)
+        if option is float:
+            try:
+                return float(low)
+            except ValueError:
+                pass
+        if option is str:
+            return text
+        if get_origin(option) is Literal:
+            return _check_value(text, option, where)
+    raise ConfigError(f"{where}: {text!r} is not a valid value (expected {_type_name(tp)})")
+
+
+def _type_name(tp: Any) -> str:
+    names = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}
+    parts = []
+    for option in _options(tp):
+        if option is type(None):
+            parts.append("null")
+        elif get_origin(option) is Literal:
+            parts.append("one of " + ", ".join(repr(a) for a in get_args(option)))
+        else:
+            parts.append(names.get(option, str(option)))
+    return " or ".join(parts)
+
+
+def apply_overrides(data: Any, overrides: Sequence[str]) -> dict[str, Any]:
+    """Return a copy of the parsed YAML mapping with `section.field=value` overrides applied.
+
+    Values are converted to the field's type; an unknown key is a ConfigError that suggests
+    close ones, a value of the wrong type a ConfigError naming the key.
+    """
+    merged: dict[str, Any] = {
+        k: dict(v) if isinstance(v, dict) else v for k, v in (data or {}).items()
+    }
+    keys = _dotted_keys()
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        if key not in keys:
+            close = difflib.get_close_matches(key, keys, n=3, cutoff=0.8)
+            hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+            raise ConfigError(f"--set {key}: unknown key{hint}")
+        section, name = key.split(".", 1)
+        value = _coerce(text, keys[key], f"--set {key}")
+        target = merged.setdefault(section, {})
+        if not isinstance(target, dict):
+            raise ConfigError(f"config: {section}: expected a mapping, got {type(target).__name__}")
+        target[name] = value
+    return merged
+
+
+def load_config(path: Path, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Read a training config YAML file, then apply `--set` overrides (`apply_overrides`).
+
+    ConfigError names the file or the --set key and the offending value.
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
@@ -216,4 +305,8 @@ def load_config(path: Path) -> TrainConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if overrides:
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
+        data = apply_overrides(data, overrides)
     return config_from_dict(data, str(path))

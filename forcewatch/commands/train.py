@@ -37,6 +37,15 @@ def train(
         Path | None,
         typer.Option(help="Lightning checkpoint to resume from (loaded with weights_only=True)."),
     ] = None,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="SECTION.KEY=VALUE",
+            help="Override one config value, typed like the field (repeatable), e.g. "
+            "--set trainer.max_epochs=3 --set model.hidden_size=64.",
+        ),
+    ] = None,
 ) -> None:
     """Train on a window dataset and print validation NLL and 3-sigma coverage."""
     with user_errors():
@@ -49,7 +58,7 @@ def train(
             raise ConfigError("give exactly one of --out (new mixture) or --add-to (mixture.json)")
         if weight is not None and add_to is None:
             raise ConfigError("--weight only applies with --add-to")
-        cfg = load_config(config)
+        cfg = load_config(config, overrides or ())
         if add_to is not None:
             report = add_member(add_to, cfg, data, weight=weight, resume=resume)
             where = add_to
