@@ -16,7 +16,7 @@ import forcewatch
 from forcewatch import commands
 
 # The verbs of DESIGN.md in pipeline order; modules not listed here come after them.
-VERB_ORDER = ("collect", "dataset", "train", "export", "calibrate", "demo", "plot", "bench")
+VERB_ORDER = ("collect", "info", "dataset", "train", "export", "calibrate", "demo", "plot", "bench")
 
 
 def _print_version(value: bool) -> None:
