@@ -3,16 +3,17 @@
 Each episode is simulated and written by a worker process to `<name>.mcap` (the MCAP writer
 writes a temporary file and renames it). `manifest.json` lists every file with its scenario, seed,
 surface, events and sha256. The whole folder is built beside the target and renamed into place,
-so a folder with a manifest is complete. Episode names are `<scenario>_s<seed>`.
+so a folder with a manifest is complete. Episode names are `<scenario>_s<seed>`. Ctrl-C keeps
+the episodes finished so far in `<name>.interrupted`, whose manifest says `"interrupted": true`.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import shutil
+import signal
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,19 @@ def write_manifest(out_dir: Path, entries: list[dict[str, Any]], info: dict[str,
     return final
 
 
+class CollectInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a collection; the finished episodes were kept in `folder`."""
+
+    def __init__(self, kept: int, requested: int, folder: Path) -> None:
+        super().__init__(f"kept {kept} of {requested} episodes in {folder}")
+        self.kept, self.requested, self.folder = kept, requested, folder
+
+
+def interrupted_dir(out_dir: Path) -> Path:
+    """Where an interrupted collection into out_dir keeps its finished episodes."""
+    return out_dir.with_name(f"{out_dir.name}.interrupted")
+
+
 def collect(
     jobs: Sequence[EpisodeJob],
     out_dir: Path,
@@ -111,6 +125,8 @@ def collect(
     episode and the manifest are written, so out_dir never mixes old and new episodes and a killed
     run leaves the previous collection intact. A non-empty out_dir without a manifest is not
     replaced (SimError). A failed episode aborts the collection with a SimError naming it.
+    Ctrl-C stops the workers at once; the finished episodes and a manifest listing them
+    (`"interrupted": true`) go to `<name>.interrupted` and CollectInterrupted says how many.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
@@ -123,41 +139,89 @@ def collect(
         shutil.rmtree(partial)
     partial.mkdir()
     entries: list[dict[str, Any]] = []
+
+    def finished(entry: dict[str, Any]) -> None:
+        entries.append(entry)
+        if on_done is not None:
+            on_done(entry)
+
     try:
         if workers <= 1:
             for job in jobs:
-                entry = _run_job(job, partial)
-                entries.append(entry)
-                if on_done is not None:
-                    on_done(entry)
+                finished(_run_job(job, partial))
         else:
-            # forkserver: workers fork from a clean server process, never from a parent that may
-            # hold threads (torch, BLAS) whose locks a plain fork would copy.
-            ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload(["sim_collect.runner", "sim_collect.mcap_writer"])
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                pending: dict[Future[dict[str, Any]], EpisodeJob] = {
-                    pool.submit(collect_one, job, str(partial)): job for job in jobs
-                }
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        job = pending.pop(fut)
-                        try:
-                            entry = fut.result()
-                        except SimError as exc:
-                            for other in pending:
-                                other.cancel()
-                            raise SimError(f"episode {job.name}: {exc}") from exc
-                        entries.append(entry)
-                        if on_done is not None:
-                            on_done(entry)
+            _run_pool(jobs, partial, workers, finished)
         write_manifest(partial, entries, info or {})
+    except KeyboardInterrupt:
+        kept = _keep_finished(partial, entries, {**(info or {}), "requested": len(jobs)})
+        raise CollectInterrupted(len(entries), len(jobs), kept) from None
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
     replace_dir(partial, out_dir)
     return out_dir / MANIFEST_NAME
+
+
+def _run_pool(
+    jobs: Sequence[EpisodeJob],
+    partial: Path,
+    workers: int,
+    finished: Callable[[dict[str, Any]], None],
+) -> None:
+    """Run the jobs in a process pool, calling `finished` in the parent as each one ends.
+
+    The pool is terminated on any exception (Ctrl-C included), so no worker outlives it.
+    """
+    # forkserver: workers fork from a clean server process, never from a parent that may
+    # hold threads (torch, BLAS) whose locks a plain fork would copy.
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["sim_collect.runner", "sim_collect.mcap_writer"])
+    pool = ctx.Pool(workers, initializer=_ignore_sigint)
+    try:
+        for name, entry, error in pool.imap_unordered(
+            _collect_tagged, [(job, str(partial)) for job in jobs]
+        ):
+            if error is not None:
+                raise SimError(f"episode {name}: {error}")
+            assert entry is not None
+            finished(entry)
+        pool.close()
+    except BaseException:
+        pool.terminate()  # stops running episodes now; their temporary files are removed later
+        raise
+    finally:
+        pool.join()
+
+
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent, which stops them (no traceback from each worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _collect_tagged(
+    args: tuple[EpisodeJob, str],
+) -> tuple[str, dict[str, Any] | None, str | None]:
+    """collect_one in a worker: (name, entry, None), or (name, None, message) on a SimError."""
+    job, out_dir = args
+    try:
+        return job.name, collect_one(job, out_dir), None
+    except SimError as exc:
+        return job.name, None, str(exc)
+
+
+def _keep_finished(partial: Path, entries: list[dict[str, Any]], info: dict[str, Any]) -> Path:
+    """Move the finished episodes of an interrupted run, with their manifest, beside out_dir."""
+    names = {str(e["file"]) for e in entries}
+    for path in partial.iterdir():
+        if path.name not in names:  # half-written episodes of stopped workers
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+    write_manifest(partial, entries, {**info, "interrupted": True})
+    kept = interrupted_dir(partial.parent / partial.name.removeprefix(".").removesuffix(".partial"))
+    replace_dir(partial, kept)
+    return kept
 
 
 def _run_job(job: EpisodeJob, out_dir: Path) -> dict[str, Any]:

@@ -1,5 +1,7 @@
 """Errors raised by training; messages name the file, field or batch and the reason."""
 
+from pathlib import Path
+
 from forcewatch.errors import ForcewatchError
 
 
@@ -13,3 +15,11 @@ class ConfigError(TrainingError):
 
 class ArtifactError(TrainingError):
     """A model or mixture artifact is missing, malformed, or fails its sha256 check."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C; `checkpoint` is the kept checkpoint to resume from (or None)."""
+
+    def __init__(self, checkpoint: Path | None) -> None:
+        super().__init__(f"training interrupted (checkpoint {checkpoint})")
+        self.checkpoint = checkpoint

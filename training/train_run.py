@@ -30,7 +30,7 @@ from pipeline.window_dataset import INFO_FILE, WindowDataset
 from training.artifacts import command_names_of, read_card, save_member, versions
 from training.config import TrainConfig
 from training.data import WindowDataModule, window_indices
-from training.errors import ArtifactError, TrainingError
+from training.errors import ArtifactError, TrainingError, TrainingInterrupted
 from training.evaluate import evaluate_split
 from training.mixture import (
     MIXTURE_FILE,
@@ -48,6 +48,7 @@ from training.module import ForceMDNModule
 from training.scorer import MemberScorer
 
 EVAL_FILE = "eval.json"
+INTERRUPTED_CKPT = "interrupted.ckpt"
 
 
 def launcher_is_rank_zero() -> bool:
@@ -78,6 +79,30 @@ class EpochHistory(Callback):
                 "val_nll": float(trainer.callback_metrics["val_nll"]),
             }
         )
+
+
+class InterruptCheckpoint(Callback):
+    """On Ctrl-C, saves a resumable checkpoint of where training stood (atomically, rank zero).
+
+    Lightning catches the KeyboardInterrupt, calls this hook and exits; `saved` is the path.
+    Under several processes a checkpoint would need every rank, so only last.ckpt is kept there.
+    """
+
+    def __init__(self, dirpath: Path) -> None:
+        self.dirpath = dirpath
+        self.saved: Path | None = None
+
+    def on_exception(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException
+    ) -> None:
+        if not isinstance(exception, KeyboardInterrupt) or trainer.world_size != 1:
+            return
+        self.dirpath.mkdir(parents=True, exist_ok=True)
+        final = self.dirpath / INTERRUPTED_CKPT
+        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+        trainer.save_checkpoint(tmp, weights_only=False)
+        tmp.replace(final)
+        self.saved = final
 
 
 @dataclass
@@ -124,10 +149,12 @@ def train_member(
         save_last=True,
     )
     history = EpochHistory()
+    on_interrupt = InterruptCheckpoint(log_dir / "checkpoints")
     callbacks: list[Callback] = [
         EarlyStopping(monitor="val_nll", mode="min", patience=t.patience, min_delta=t.min_delta),
         checkpoint,
         history,
+        on_interrupt,
         *_progress_bar(t.progress_bar),
     ]
     trainer = pl.Trainer(
@@ -153,7 +180,15 @@ def train_member(
         default_root_dir=log_dir,
     )
     start = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
+    except SystemExit:
+        if not trainer.interrupted:
+            raise
+        # Lightning turns Ctrl-C into sys.exit(1) after the hooks ran: resume from what is kept.
+        last = Path(checkpoint.dirpath or log_dir / "checkpoints") / "last.ckpt"
+        kept = on_interrupt.saved or (last if last.is_file() else None)
+        raise TrainingInterrupted(kept) from None
     wall = time.perf_counter() - start
     if not trainer.is_global_zero:
         return None
@@ -244,8 +279,11 @@ def train_new_mixture(
     staging = out.parent / f".{out.name}.partial"
     rank_zero = launcher_is_rank_zero()
     if rank_zero:
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
+        if resume is not None and _inside(resume, staging):
+            shutil.rmtree(staging / "member-000", ignore_errors=True)  # resume what was kept
+        else:
+            shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True, exist_ok=True)
     try:
         result = train_member(
             config, data_dir, staging / "member-000", staging / "logs" / "member-000", resume=resume
@@ -256,11 +294,18 @@ def train_new_mixture(
         write_mixture(staging / MIXTURE_FILE, entries, "data_share")
         report = evaluate_mixture(staging / MIXTURE_FILE, data_dir, config)
         replace_dir(staging, out)
+    except TrainingInterrupted:
+        raise  # keep the staging folder: its checkpoint resumes the run
     except BaseException:
         if rank_zero:  # a failed run leaves neither out nor a half-written staging folder
             shutil.rmtree(staging, ignore_errors=True)
         raise
     return report
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether `path` lies under `folder` (both resolved)."""
+    return Path(path).resolve().is_relative_to(Path(folder).resolve())
 
 
 def _next_member_name(mixture_dir: Path, entries: list[MemberEntry]) -> str:
@@ -315,8 +360,8 @@ def add_member(
     )
     name = _next_member_name(mixture_dir, entries)
     log_dir = mixture_dir / "logs" / name
-    if launcher_is_rank_zero():
-        shutil.rmtree(log_dir, ignore_errors=True)
+    if launcher_is_rank_zero() and not (resume is not None and _inside(resume, log_dir)):
+        shutil.rmtree(log_dir, ignore_errors=True)  # kept when resuming from its checkpoint
     result = train_member(config, data_dir, mixture_dir / name, log_dir, resume=resume)
     if result is None:
         return None
@@ -332,4 +377,10 @@ def add_member(
     return evaluate_mixture(mixture_path, data_dir, config)
 
 
-__all__ = ["TrainingError", "add_member", "train_member", "train_new_mixture"]
+__all__ = [
+    "TrainingError",
+    "TrainingInterrupted",
+    "add_member",
+    "train_member",
+    "train_new_mixture",
+]

@@ -29,14 +29,21 @@ CacheOption = Annotated[
 JobsOption = Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")]
 
 
+INTERRUPTED_EXIT = 130
+"""Exit status after Ctrl-C (128 + SIGINT), as shells report it."""
+
+
 @contextmanager
 def user_errors() -> Iterator[None]:
-    """Report a ForcewatchError as `error: <message>` and exit with status 1."""
+    """Report a ForcewatchError as `error: <message>` and exit with status 1; Ctrl-C: 130."""
     try:
         yield
     except ForcewatchError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(code=INTERRUPTED_EXIT) from None
 
 
 def run_reporting_errors(fn: Callable[[], T]) -> T:

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import INTERRUPTED_EXIT, user_errors
 
 
 def collect(
@@ -43,7 +43,7 @@ def collect(
     with user_errors():
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from sim_collect.collect import EpisodeJob
+        from sim_collect.collect import CollectInterrupted, EpisodeJob
         from sim_collect.collect import collect as run_collect
         from sim_collect.errors import ScenarioError
         from sim_collect.scenarios import SCENARIOS, SUITES, suite_episodes
@@ -92,9 +92,18 @@ def collect(
             def done(entry: dict[str, object]) -> None:
                 bar.update(task, advance=1, description=str(entry["file"]))
 
-            manifest = run_collect(
-                job_list, out, workers=min(workers, len(job_list)), info=info, on_done=done
-            )
+            try:
+                manifest = run_collect(
+                    job_list, out, workers=min(workers, len(job_list)), info=info, on_done=done
+                )
+            except CollectInterrupted as stop:
+                bar.stop()
+                typer.echo(
+                    f"interrupted: kept {stop.kept} of {stop.requested} episodes (finished ones, "
+                    f"listed in manifest.json) in {stop.folder}",
+                    err=True,
+                )
+                raise typer.Exit(code=INTERRUPTED_EXIT) from None
         typer.echo(f"wrote {len(job_list)} episodes and {manifest}")
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import INTERRUPTED_EXIT, user_errors
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "training" / "configs" / "default.yaml"
 
@@ -50,7 +51,7 @@ def train(
     """Train on a window dataset and print validation NLL and 3-sigma coverage."""
     with user_errors():
         from training.config import load_config
-        from training.errors import ConfigError
+        from training.errors import ConfigError, TrainingInterrupted
         from training.evaluate import format_report
         from training.train_run import add_member, train_new_mixture
 
@@ -59,13 +60,26 @@ def train(
         if weight is not None and add_to is None:
             raise ConfigError("--weight only applies with --add-to")
         cfg = load_config(config, overrides or ())
-        if add_to is not None:
-            report = add_member(add_to, cfg, data, weight=weight, resume=resume)
-            where = add_to
-        else:
-            assert out is not None
-            report = train_new_mixture(cfg, data, out, resume=resume)
-            where = out / "mixture.json"
+        try:
+            if add_to is not None:
+                report = add_member(add_to, cfg, data, weight=weight, resume=resume)
+                where = add_to
+            else:
+                assert out is not None
+                report = train_new_mixture(cfg, data, out, resume=resume)
+                where = out / "mixture.json"
+        except TrainingInterrupted as stop:
+            if stop.checkpoint is None:
+                typer.echo("interrupted before the first checkpoint; nothing to resume", err=True)
+            else:
+                args = ["forcewatch", "train", "--config", str(config), "--data", str(data)]
+                args += ["--out", str(out)] if out is not None else ["--add-to", str(add_to)]
+                args += ["--weight", str(weight)] if weight is not None else []
+                for item in overrides or ():
+                    args += ["--set", item]
+                args += ["--resume", str(stop.checkpoint)]
+                typer.echo(f"interrupted; resume with: {shlex.join(args)}", err=True)
+            raise typer.Exit(code=INTERRUPTED_EXIT) from None
         if report is None:  # not global rank zero under DDP
             return
         typer.echo(format_report(report))

@@ -1,0 +1,121 @@
+"""Ctrl-C (a real SIGINT to a real `forcewatch` process) during `collect` and `train`."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import torch
+
+from forcewatch.files import sha256_file
+from pipeline.readers import open_log
+from sim_collect.mcap_writer import WRENCH_TOPIC
+from training.synthetic import write_synthetic_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+FORCEWATCH = [sys.executable, "-m", "forcewatch"]
+ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _start(args: list[str], cwd: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [*FORCEWATCH, *args],
+        cwd=cwd,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_for(
+    proc: subprocess.Popen[str], ready: Callable[[], bool], limit_s: float = 120.0
+) -> None:
+    t0 = time.monotonic()
+    while not ready():
+        if proc.poll() is not None:
+            pytest.fail(f"exited early ({proc.returncode}): {proc.communicate()[1][-2000:]}")
+        if time.monotonic() - t0 > limit_s:
+            proc.kill()
+            pytest.fail("never got ready")
+        time.sleep(0.05)
+
+
+def test_collect_stops_within_a_second_and_keeps_finished_episodes(tmp_path: Path) -> None:
+    out = tmp_path / "episodes"
+    partial = tmp_path / ".episodes.partial"
+    args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1"]
+    proc = _start([*args, "--jobs", "2", "--out", str(out)], tmp_path)
+    _wait_for(proc, lambda: len(list(partial.glob("*.mcap"))) >= 2)
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    stopped_s = time.monotonic() - sent
+    assert proc.returncode == 130, err[-2000:]
+    assert stopped_s <= 1.0, f"took {stopped_s:.2f} s to stop"
+    kept_dir = tmp_path / "episodes.interrupted"
+    files = sorted(p.name for p in kept_dir.iterdir())
+    episodes = [f for f in files if f.endswith(".mcap")]
+    assert files == [*episodes, "manifest.json"]  # no half-written episode left
+    assert 2 <= len(episodes) < 40
+    assert err.strip().splitlines()[-1] == (
+        f"interrupted: kept {len(episodes)} of 40 episodes (finished ones, listed in "
+        f"manifest.json) in {kept_dir}"
+    )
+    manifest = json.loads((kept_dir / "manifest.json").read_text())
+    assert manifest["interrupted"] is True and manifest["requested"] == 40
+    assert sorted(e["file"] for e in manifest["episodes"]) == episodes
+    for entry in manifest["episodes"]:
+        path = kept_dir / entry["file"]
+        assert sha256_file(path) == entry["sha256"]
+        assert open_log(path).topics()[WRENCH_TOPIC].count == entry["samples"]
+    assert not out.exists() and not partial.exists()
+
+
+def test_train_keeps_a_checkpoint_that_the_printed_command_resumes(tmp_path: Path) -> None:
+    data = write_synthetic_dataset(tmp_path / "data", 2000, 600, episode_samples=1000, seed=1)
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        "model: {hidden_size: 8, num_components: 2}\ndata: {batch_size: 64}\n"
+        "trainer: {max_epochs: 1000, patience: 1000, max_time: null, progress_bar: none, "
+        "torch_threads: 1}\n"
+    )
+    out = tmp_path / "models"
+    ckpts = tmp_path / ".models.partial" / "logs" / "member-000" / "checkpoints"
+    proc = _start(["train", "--config", str(config), "--data", str(data), "--out", str(out)], REPO)
+    _wait_for(proc, lambda: (ckpts / "last.ckpt").is_file())
+    time.sleep(0.3)  # into the next epoch
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    prefix = "interrupted; resume with: "
+    assert last.startswith(prefix), err[-2000:]
+    command = shlex.split(last.removeprefix(prefix))
+    assert command[:2] == ["forcewatch", "train"]
+    resume = Path(command[command.index("--resume") + 1])
+    assert resume.is_file() and resume.parent == ckpts
+    assert not out.exists()  # nothing half-done where the mixture goes
+    state = torch.load(resume, map_location="cpu", weights_only=True)
+    epochs = int(state["epoch"]) + 2
+    resumed = subprocess.run(
+        [*FORCEWATCH, *command[1:], "--set", f"trainer.max_epochs={epochs}"],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    card = json.loads((out / "member-000" / "model.json").read_text())
+    assert card["metrics"]["global_steps"] > int(state["global_step"])
+    assert card["metrics"]["epochs"] == epochs
+    assert not (tmp_path / ".models.partial").exists()
