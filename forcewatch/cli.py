@@ -8,15 +8,49 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
-from typing import Annotated
+import sys
+from collections.abc import Sequence
+from typing import Annotated, Any
 
 import typer
+from typer._click.exceptions import ClickException  # typer vendors click and re-exports no base
+from typer.core import TyperGroup
 
 import forcewatch
 from forcewatch import commands
 
 # The verbs of DESIGN.md in pipeline order; modules not listed here come after them.
 VERB_ORDER = ("collect", "info", "dataset", "train", "export", "calibrate", "demo", "plot", "bench")
+
+
+class ForcewatchGroup(TyperGroup):
+    """The root command: usage errors are one `error: ...` line, like every other error."""
+
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        """Run the command; with standalone_mode, report click's errors as `error:` lines."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except typer.Abort:
+            typer.echo("interrupted", err=True)
+            sys.exit(130)
+        except ClickException as exc:  # usage errors: missing option, bad value, no such verb
+            if type(exc).__name__ != "NoArgsIsHelpError":  # its help text is already shown
+                ctx = getattr(exc, "ctx", None)
+                hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+                message = " ".join(exc.format_message().split())
+                typer.echo(f"error: {message}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        sys.exit(code if isinstance(code, int) else 0)
 
 
 def _print_version(value: bool) -> None:
@@ -29,6 +63,7 @@ def build_app() -> typer.Typer:
     """Create the typer app with every verb found in `forcewatch.commands`."""
     app = typer.Typer(
         name="forcewatch",
+        cls=ForcewatchGroup,
         help="Learn normal contact forces from robot logs and detect abnormal contact.",
         no_args_is_help=True,
         add_completion=False,
