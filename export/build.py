@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import platform
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -153,6 +153,17 @@ def bundle_manifest(
     }
 
 
+EXPORT_STEPS: tuple[str, ...] = (
+    "load mixture and validation windows",
+    f"export {ONNX_FILE}",
+    f"export {SCORE_ONNX_FILE}",
+    f"export {TORCHSCRIPT_FILE}",
+    "parity checks",
+    f"write {BUNDLE_FILE}",
+)
+"""The stages of export_bundle, in order, as passed to its `on_step`."""
+
+
 def export_bundle(
     mixture_path: Path | str,
     out_dir: Path | str,
@@ -160,6 +171,7 @@ def export_bundle(
     data_dir: Path | str | None = None,
     score_steps: int | None = None,
     gru: GruLayout = "per_member",
+    on_step: Callable[[int, str], None] | None = None,
 ) -> dict[str, Any]:
     """Export mixture.json to a bundle folder at `out_dir`; return bundle.json's content.
 
@@ -173,7 +185,14 @@ def export_bundle(
     measurement (tests/bench/bench_detector.py): a shared GRU costs (sum H)^2 per step, so with
     48-unit members and newest-1 scoring 2 members ran at 1.37x the bare graph shared and 1.26x
     per member, 4 members at 3.2x shared and 2.0x per member.
+    on_step(i, name) is called as stage i of EXPORT_STEPS begins (for progress display).
     """
+
+    def step(i: int) -> None:
+        if on_step is not None:
+            on_step(i, EXPORT_STEPS[i])
+
+    step(0)
     mix_path = Path(mixture_path)
     out = Path(out_dir)
     scorer, spec, mixture = load_scorer(mix_path, score_steps)
@@ -224,10 +243,12 @@ def export_bundle(
     try:
         if K:
             metadata["forcewatch.command_channels"] = json.dumps(spec.channels(spec.command_names))
+        step(1)
         facts = export_onnx(
             fused, tmp / ONNX_FILE, L=L, n_inputs=C, n_targets=D, metadata=metadata, n_commands=K
         )
         facts["fused"] = describe(fused)
+        step(2)
         if score_steps is None:  # FusedScoreOnly would be this graph minus mean and std
             score_facts = extract_score_graph(
                 tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE, SCORE_OUTPUT_NAMES
@@ -244,9 +265,11 @@ def export_bundle(
                 n_commands=K,
             )
         facts["score_graph"] = {"file": SCORE_ONNX_FILE, **score_facts}
+        step(3)
         export_torchscript(
             fused, tmp / TORCHSCRIPT_FILE, L=L, n_inputs=C, n_targets=D, n_commands=K
         )
+        step(4)
         parity = check_parity(
             scorer,
             [tmp / ONNX_FILE, tmp / SCORE_ONNX_FILE],
@@ -260,6 +283,7 @@ def export_bundle(
         files = {
             name: sha256_file(tmp / name) for name in (ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE)
         }
+        step(5)
         manifest = bundle_manifest(spec, mix_path, facts, parity, files, score_steps)
         atomic_write_json(tmp / BUNDLE_FILE, manifest)
         replace_dir(tmp, out)

@@ -13,7 +13,7 @@ import torch
 from onnx import TensorProto, helper
 from typer.testing import CliRunner
 
-from export.build import export_bundle
+from export.build import EXPORT_STEPS, export_bundle
 from export.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
 from export.errors import ExportError
 from export.onnx_export import check_gru_nodes
@@ -161,7 +161,11 @@ def test_gru_without_linear_before_reset_is_rejected() -> None:
 
 def test_one_member_export_without_dataset(tmp_path: Path) -> None:
     mixture = make_mixture(tmp_path / "models", members=1, seed=3)
-    manifest = export_bundle(mixture, tmp_path / "bundle")
+    steps: list[tuple[int, str]] = []
+    manifest = export_bundle(
+        mixture, tmp_path / "bundle", on_step=lambda i, name: steps.append((i, name))
+    )
+    assert steps == list(enumerate(EXPORT_STEPS))  # progress: every stage, in order
     assert manifest["outputs"]["member_scores"]["shape"] == ["B", 1]
     assert "synthetic windows" in manifest["parity"]["validation_source"]
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no temp leftovers

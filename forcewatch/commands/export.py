@@ -34,11 +34,26 @@ def export(
     """Export the mixture as one ONNX graph plus TorchScript, check parity, write bundle.json."""
     with user_errors():
         import torch
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from export.build import export_bundle
+        from export.build import EXPORT_STEPS, export_bundle
 
         torch.set_num_threads(1)
-        manifest = export_bundle(mixture, out, data_dir=data, score_steps=score_steps, gru=gru)
+        with Progress(
+            TextColumn("export"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.description}"),
+            transient=True,
+        ) as bar:
+            task = bar.add_task("", total=len(EXPORT_STEPS))
+
+            def step(i: int, name: str) -> None:
+                bar.update(task, completed=i, description=name)
+
+            manifest = export_bundle(
+                mixture, out, data_dir=data, score_steps=score_steps, gru=gru, on_step=step
+            )
         facts = manifest["export"]
         parity = manifest["parity"]
         typer.echo(
