@@ -55,15 +55,25 @@ def run_reporting_errors(fn: Callable[[], T]) -> T:
 
 @contextmanager
 def episode_progress(label: str) -> Iterator[Callable[[Any, int, int], None]]:
-    """A progress bar over scored episodes; yields `done(episode, n_done, total)` to call."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    """A progress bar over scored episodes; yields `done(episode, n_done, total)` to call.
+
+    Once every episode is scored the bar says so and keeps spinning while the verb finishes
+    (thresholds, tables, plots), so a long tail does not look like a hang.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn
 
     with Progress(
-        TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}")
+        SpinnerColumn(),
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
     ) as bar:
-        task = bar.add_task("", total=None)
+        task = bar.add_task("scoring episodes", total=None)
 
         def done(episode: Any, n_done: int, total: int) -> None:
-            bar.update(task, completed=n_done, total=total, description=str(episode.name))
+            last = n_done >= total
+            text = "all scored; finishing (thresholds, reports)" if last else str(episode.name)
+            bar.update(task, completed=n_done, total=total, description=text)
 
         yield done
