@@ -22,9 +22,18 @@ help: ## List the targets a newcomer would type
 
 setup: $(STAMP) ## Create .venv with pip and install forcewatch (editable) with the pinned versions
 
+# Where torch's CPU build (2.13.0+cpu, pinned in constraints.txt) comes from when no local wheel
+# has it, e.g. `make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu`; empty: pip's own.
+TORCH_INDEX ?=
+PIP_INSTALL := $(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt \
+	$(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
+
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	$(PIP_INSTALL) -e '.[dev]' || { echo "make setup: pip failed; if torch==2.13.0+cpu was not found, \
+	give the PyTorch CPU index: make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu" >&2; exit 1; }
+	$(BIN)/python -c "import sys, torch; sys.exit(torch.version.cuda and \
+	f'make setup: torch {torch.__version__} is a CUDA build; constraints.txt pins the CPU build')"
 	touch $@
 
 test: $(STAMP) ## Run the test suite
