@@ -26,6 +26,7 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
 
 def _start(args: list[str], cwd: Path) -> subprocess.Popen[str]:
+    """Start forcewatch in its own process group, as a shell starts a foreground job."""
     return subprocess.Popen(
         [*FORCEWATCH, *args],
         cwd=cwd,
@@ -33,7 +34,24 @@ def _start(args: list[str], cwd: Path) -> subprocess.Popen[str]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,
     )
+
+
+def _ctrl_c(proc: subprocess.Popen[str]) -> None:
+    """SIGINT to the whole process group, workers included, as Ctrl-C in a terminal sends it."""
+    os.killpg(proc.pid, signal.SIGINT)
+
+
+def _group_gone(pgid: int, limit_s: float = 5.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def _wait_for(
@@ -49,14 +67,17 @@ def _wait_for(
         time.sleep(0.05)
 
 
-def test_collect_stops_within_a_second_and_keeps_finished_episodes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_collect_stops_within_a_second_and_keeps_finished_episodes(
+    tmp_path: Path, jobs: int
+) -> None:
     out = tmp_path / "episodes"
     partial = tmp_path / ".episodes.partial"
     args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1"]
-    proc = _start([*args, "--jobs", "2", "--out", str(out)], tmp_path)
+    proc = _start([*args, "--jobs", str(jobs), "--out", str(out)], tmp_path)
     _wait_for(proc, lambda: len(list(partial.glob("*.mcap"))) >= 2)
     sent = time.monotonic()
-    proc.send_signal(signal.SIGINT)
+    _ctrl_c(proc)
     _, err = proc.communicate(timeout=30)
     stopped_s = time.monotonic() - sent
     assert proc.returncode == 130, err[-2000:]
@@ -78,6 +99,7 @@ def test_collect_stops_within_a_second_and_keeps_finished_episodes(tmp_path: Pat
         assert sha256_file(path) == entry["sha256"]
         assert open_log(path).topics()[WRENCH_TOPIC].count == entry["samples"]
     assert not out.exists() and not partial.exists()
+    assert _group_gone(proc.pid), "a worker outlived the interrupted collect"
 
 
 def test_train_keeps_a_checkpoint_that_the_printed_command_resumes(tmp_path: Path) -> None:
@@ -93,7 +115,7 @@ def test_train_keeps_a_checkpoint_that_the_printed_command_resumes(tmp_path: Pat
     proc = _start(["train", "--config", str(config), "--data", str(data), "--out", str(out)], REPO)
     _wait_for(proc, lambda: (ckpts / "last.ckpt").is_file())
     time.sleep(0.3)  # into the next epoch
-    proc.send_signal(signal.SIGINT)
+    _ctrl_c(proc)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
     last = err.strip().splitlines()[-1]
