@@ -186,11 +186,16 @@ def _message_topics(
         )
         out.append(summary)
         if info is None:
-            summary.readable, summary.messages = False, 0
-            summary.reason = f"topic {name} not found in {path.name} (have: {', '.join(infos)})"
+            summary.messages = 0
             summary.channels = [c for c, _ in uses.get(name, [])] + (
                 ["events"] if name == events else []
             )
+            if name == events and name not in uses:  # ingest reads such a log as all normal
+                summary.reason = f"topic {name} not in {path.name}: no events, all samples normal"
+                continue
+            summary.readable = False
+            have = ", ".join(sorted(infos)) or "no topics"
+            summary.reason = f"topic {name} not found in {path.name} (have: {have})"
             continue
         if name in uses and recipe is not None:
             _read_recipe_topic(reader, summary, uses[name], recipe)

@@ -200,3 +200,33 @@ def test_real_empty_bag_is_an_error() -> None:
     empty = REALDATA / "ros1" / "empty-file.bag"
     code, out = _info(str(empty))
     assert code == 1 and out.strip() == f"error: empty file (0 bytes): {empty}"
+
+
+def test_recipe_topics_a_log_lacks(tmp_path: Path) -> None:
+    # A simulated normal episode (sim_collect, no events) read with sim.yaml: no events topic
+    # is fine (all normal); a turtlesim bag has none of the recipe's topics.
+    from sim_collect.collect import EpisodeJob, collect
+
+    collect([EpisodeJob("flat", 0, 1.0)], tmp_path / "ep")
+    data = _json(
+        str(tmp_path / "ep" / "flat_s0.mcap"), "--recipe", str(REPO / "datasets" / "sim.yaml")
+    )
+    topics = {t["topic"]: t for t in data["topics"]}
+    assert all(topics[t]["readable"] for t in (WRENCH_TOPIC, TWIST_TOPIC, POSE_TOPIC))
+    assert topics[WRENCH_TOPIC]["stamp"] == "header" and topics[WRENCH_TOPIC]["messages"] == 1000
+    assert topics[EVENTS_TOPIC]["readable"] is None and topics[EVENTS_TOPIC]["messages"] == 0
+    assert topics[EVENTS_TOPIC]["reason"] == (
+        f"topic {EVENTS_TOPIC} not in flat_s0.mcap: no events, all samples normal"
+    )
+
+
+@needs_realdata
+def test_real_bag_lacks_the_recipe_topics() -> None:
+    data = _json(
+        str(REALDATA / "ros1" / "example.bag"), "--recipe", str(REPO / "datasets" / "sim.yaml")
+    )
+    wrench = {t["topic"]: t for t in data["topics"]}[WRENCH_TOPIC]
+    assert wrench["readable"] is False and wrench["channels"] == ["force", "torque"]
+    assert wrench["reason"].startswith(
+        f"topic {WRENCH_TOPIC} not found in example.bag (have: /rosout,"
+    )
