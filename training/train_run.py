@@ -294,8 +294,10 @@ def train_new_mixture(
         write_mixture(staging / MIXTURE_FILE, entries, "data_share")
         report = evaluate_mixture(staging / MIXTURE_FILE, data_dir, config)
         replace_dir(staging, out)
-    except TrainingInterrupted:
-        raise  # keep the staging folder: its checkpoint resumes the run
+    except TrainingInterrupted as stop:
+        if rank_zero and stop.checkpoint is None:  # nothing to resume from
+            shutil.rmtree(staging, ignore_errors=True)
+        raise  # else keep the staging folder: its checkpoint resumes the run
     except BaseException:
         if rank_zero:  # a failed run leaves neither out nor a half-written staging folder
             shutil.rmtree(staging, ignore_errors=True)
