@@ -2,7 +2,7 @@
 # pose of the flange in iiwa_link_0 (our world frame) and the Cartesian wrench at the flange
 # (our tool frame), exported from ROS topics with header stamps split into secs/nsecs columns,
 # ~8-10 ms apart with duplicates. There is no twist: the velocity is differentiated from the
-# pose (Savitzky-Golay) and rotated into the tool frame. One 30 s recording is cut into 5 s
+# pose (Savitzky-Golay over 90 ms at any grid rate) and rotated into the tool frame. One 30 s recording is cut into 5 s
 # chunks so the split by episode has episodes to deal out. The task-phase `.tag` column is not
 # an anomaly label, so the dataset has no events (all windows normal).
 name: kuka_iiwa
@@ -40,4 +40,4 @@ channels:
     fields: [.CartesianPose.pose.orientation.x, .CartesianPose.pose.orientation.y,
              .CartesianPose.pose.orientation.z, .CartesianPose.pose.orientation.w]
     stamp: {secs: .CartesianPose.header.stamp.secs, nsecs: .CartesianPose.header.stamp.nsecs}
-velocity: {source: pose, savgol_window: 9, savgol_order: 2}
+velocity: {source: pose, savgol_window_s: 0.09, savgol_order: 2}

@@ -366,7 +366,7 @@ def _segment_columns(recipe: Recipe, blocks: dict[str, F64]) -> dict[str, F64]:
             blocks["position"],
             q,
             1.0 / recipe.rate_hz,
-            recipe.velocity.savgol_window,
+            recipe.savgol_window,
             recipe.velocity.savgol_order,
         )
         for j, ax in enumerate("xyz"):
@@ -379,7 +379,7 @@ def min_segment_samples(recipe: Recipe) -> int:
     """Shortest segment kept: min_segment_s, one window, and the Savitzky-Golay window."""
     n = max(math.ceil(recipe.quality.min_segment_s * recipe.rate_hz), recipe.window.L)
     if recipe.velocity_source() == "pose":
-        n = max(n, recipe.velocity.savgol_window)
+        n = max(n, recipe.savgol_window)
     return n
 
 
@@ -425,7 +425,7 @@ class _Plan:
         a, b = self.kept[i]
         events, meta = self.segment_head(i)
         step = b - a if block_rows is None else max(1, block_rows)
-        ctx = recipe.velocity.savgol_window if recipe.velocity_source() == "pose" else 0
+        ctx = recipe.savgol_window if recipe.velocity_source() == "pose" else 0
         carry: F64 | None = None  # last quaternion of the previous block
         for k0 in range(a, b, step):
             k1 = min(b, k0 + step)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -122,12 +123,18 @@ class VelocitySpec:
     """Where the tool velocity comes from and how it is differentiated from poses.
 
     source: "twist" (lin_vel/ang_vel channels), "pose" (derived), "auto" (twist if mapped).
-    savgol_window: odd window in samples at the dataset rate; savgol_order: polynomial order.
+    savgol_window_s: window [s], so that a derivative on another grid spans the same time
+    (`savgol_samples`); savgol_order: polynomial order.
     """
 
     source: Literal["auto", "twist", "pose"] = "auto"
-    savgol_window: int = 9
+    savgol_window_s: float = 0.09
     savgol_order: int = 2
+
+    def savgol_samples(self, rate_hz: float) -> int:
+        """Odd window in samples on a grid at rate_hz: 2 floor(w rate / 2) + 1 (9 at 100 Hz for
+        0.09 s, 19 at 200 Hz)."""
+        return 2 * math.floor(self.savgol_window_s * rate_hz / 2.0 + 1e-9) + 1
 
 
 @dataclass(frozen=True)
@@ -200,6 +207,11 @@ class Recipe:
         data["window"].pop("stride")
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+    @property
+    def savgol_window(self) -> int:
+        """The Savitzky-Golay window in samples at the recipe's rate."""
+        return self.velocity.savgol_samples(self.rate_hz)
 
     def with_rate(self, rate_hz: float) -> Recipe:
         """The same recipe at another dataset rate."""
@@ -419,7 +431,8 @@ class _Parser:
         window = self.window(top.get("window", {}))
         split = self.split(top.get("split", {}))
         quality = self.quality(top.get("quality", {}))
-        velocity = self.velocity(top.get("velocity", {}))
+        rate_hz = self.number(top.get("rate_hz", 100.0), "rate_hz", positive=True)
+        velocity = self.velocity(top.get("velocity", {}), rate_hz)
         anti_alias = self.anti_alias(top.get("anti_alias", {}))
         events = None
         if top.get("events") is not None:
@@ -444,7 +457,7 @@ class _Parser:
             stamp=cast(
                 StampMode, self.string(top.get("stamp", "header"), "stamp", ("header", "log"))
             ),
-            rate_hz=self.number(top.get("rate_hz", 100.0), "rate_hz", positive=True),
+            rate_hz=rate_hz,
             window=window,
             split=split,
             quality=quality,
@@ -529,22 +542,40 @@ class _Parser:
             ),
         )
 
-    def velocity(self, value: Any) -> VelocitySpec:
-        d = self.mapping(value, "velocity", {"source", "savgol_window", "savgol_order"})
-        window = self.integer(d.get("savgol_window", 9), "velocity.savgol_window", lo=3)
+    def velocity(self, value: Any, rate_hz: float) -> VelocitySpec:
+        d = self.mapping(
+            value, "velocity", {"source", "savgol_window", "savgol_window_s", "savgol_order"}
+        )
+        if "savgol_window" in d:  # a count of samples, which meant another span at each rate
+            n = d["savgol_window"]
+            hint = ""
+            if isinstance(n, int) and not isinstance(n, bool):
+                hint = f" ({n} samples at {rate_hz:g} Hz = {n / rate_hz:g})"
+            raise self.fail(
+                "velocity.savgol_window",
+                f"is no longer read (it counted samples); give velocity.savgol_window_s in "
+                f"seconds instead{hint}",
+            )
+        window_s = self.number(
+            d.get("savgol_window_s", 0.09), "velocity.savgol_window_s", positive=True
+        )
         order = self.integer(d.get("savgol_order", 2), "velocity.savgol_order", lo=1)
-        if window % 2 == 0:
-            raise self.fail("velocity.savgol_window", f"must be odd, got {window}")
-        if order >= window:
-            raise self.fail("velocity.savgol_order", f"must be < savgol_window ({window})")
-        return VelocitySpec(
+        spec = VelocitySpec(
             source=cast(
                 Literal["auto", "twist", "pose"],
                 self.string(d.get("source", "auto"), "velocity.source", ("auto", "twist", "pose")),
             ),
-            savgol_window=window,
+            savgol_window_s=window_s,
             savgol_order=order,
         )
+        window, need = spec.savgol_samples(rate_hz), max(order + 1, 3)
+        if window < need:
+            raise self.fail(
+                "velocity.savgol_window_s",
+                f"{window_s:g} s is {window} samples at {rate_hz:g} Hz; order {order} needs "
+                f"at least {need} (give at least {need / rate_hz:g} s)",
+            )
+        return spec
 
     def anti_alias(self, value: Any) -> AntiAliasSpec:
         d = self.mapping(value, "anti_alias", set(AntiAliasSpec.__dataclass_fields__))

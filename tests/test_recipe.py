@@ -91,7 +91,16 @@ def test_unknown_nested_key_names_its_path(tmp_path: Path) -> None:
         ({"window": {"L": 1}}, "window.L: must be >= 2, got 1"),
         ({"split": {"train": 0.5, "val": 0.1, "test": 0.1}}, "split: train + val + test must be 1"),
         ({"stamp": "receive"}, "stamp: must be one of header, log, got 'receive'"),
-        ({"velocity": {"savgol_window": 8}}, "velocity.savgol_window: must be odd, got 8"),
+        (
+            {"velocity": {"savgol_window": 9}},
+            "velocity.savgol_window: is no longer read (it counted samples); give "
+            "velocity.savgol_window_s in seconds instead (9 samples at 100 Hz = 0.09)",
+        ),
+        (
+            {"velocity": {"savgol_window_s": 0.02, "savgol_order": 3}},
+            "velocity.savgol_window_s: 0.02 s is 3 samples at 100 Hz; order 3 needs at least 4 "
+            "(give at least 0.04 s)",
+        ),
         ({"format": "hdf5"}, "format: must be one of auto, mcap, ros1, ros2, csv, parquet"),
         ({"sources": []}, "sources: must be a non-empty list of paths or globs"),
         ({"extras": {"label": {"field": "x"}}}, "extras: unknown key 'label'"),
