@@ -294,6 +294,26 @@ def evaluate(
     }
 
 
+MIN_NORMAL_EPISODES = 10  # fewer: the guaranteed per-episode alpha 1/(n+1) exceeds 0.09
+
+
+def normal_shortfall(method: dict[str, Any]) -> str | None:
+    """What the normal episodes lack for the conformal guarantee at the false-alarm target
+    (None when it holds): how many more episodes of their mean length, in minutes."""
+    alpha = float(method["alpha_episode_target"])
+    if float(method["alpha_guaranteed"]) <= alpha + 1e-12:
+        return None
+    n, mean_s = int(method["n_normal_episodes"]), float(method["mean_episode_s"])
+    need = math.ceil(1.0 / alpha - 1.0 - 1e-9)  # smallest n with (n + 1)(1 - alpha) <= n
+    bound = float(method["far_bound_per_hour"])
+    return (
+        f"{n} normal episode{'s' if n != 1 else ''} ({n * mean_s / 60:.1f} min of normal work) "
+        f"bound false alarms to {bound:.3g}/h, not the {method['target_far_per_hour']:g}/h "
+        f"target: add {need - n} more normal episodes of about {mean_s:.0f} s "
+        f"({(need - n) * mean_s / 60:.0f} min), or raise --target-far"
+    )
+
+
 def gain_law_of(episodes: Sequence[ScoredEpisode]) -> tuple[float, float, float]:
     """(alpha, beta, k_max) of the controller: from the episodes' metadata, else GainLaw's."""
     from sim_collect.gains import GainLaw
@@ -345,9 +365,7 @@ def calibrate_scored(
     1 + contact_loss_drop_margin. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
-    if not events:
-        raise CalibrationError("no event episodes to measure detection on")
-    if not any(ep.events for ep in events):
+    if events and not any(ep.events for ep in events):
         raise CalibrationError("the event episodes hold no abnormal events")
     chosen = choose_calibration(normal, rate_hz, settings)
     alpha, beta, k_max = gain_law_of(list(events) + list(normal))

@@ -1,8 +1,9 @@
 """Calibration from files: episodes in, calibration.json (in the bundle) and plots out.
 
-`calibrate_bundle` reads held-out episodes (MCAP through a dataset recipe at their recorded rate,
-or canonical Parquet), scores them with the bundle's runtime, chooses and evaluates the
-calibration with `export.calibrate`, writes it into the bundle and draws Fig. 6/7-style plots.
+`calibrate_bundle` reads held-out episodes (any format a dataset recipe reads, or canonical
+Parquet) at the rate `feed_rate_for` gives, scores them with the bundle's runtime, chooses and
+evaluates the calibration with `export.calibrate`, writes it into the bundle and draws
+Fig. 6/7-style plots.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +34,30 @@ if TYPE_CHECKING:
     from export.evaluate import EpisodeScores
 
 EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3", ".csv")
+TABLE_SUFFIXES = (".csv", ".parquet")
+MESSAGE_FEED_HZ = 1000.0  # the controller rate a message log (MCAP, bag) is fed at by default
+
+
+def feed_rate_for(
+    path: Path, recipe: Recipe, asked_hz: float | None, bundle_rate_hz: float
+) -> float | None:
+    """Rate [Hz] an episode file is fed to the runtime at (None: a canonical episode's own).
+
+    asked_hz when given. Otherwise a message log with a measured twist is fed at the
+    controller's 1 kHz, as recorded; a table (CSV, Parquet) or a pose-derived velocity at the
+    bundle's dataset rate: one sample per period, so the runtime's windows are exactly the
+    dataset's (its anti-alias filter, resampling and Savitzky-Golay derivative); a canonical
+    Parquet episode at its stored rate.
+    """
+    from pipeline.ingest import is_canonical
+
+    if asked_hz is not None:
+        return asked_hz
+    if path.suffix == ".parquet" and is_canonical(path):
+        return None
+    if path.suffix.lower() in TABLE_SUFFIXES or recipe.velocity_source() == "pose":
+        return bundle_rate_hz
+    return MESSAGE_FEED_HZ
 
 
 def resolve_episodes(spec: str | Path) -> list[Path]:
@@ -64,7 +89,8 @@ def read_for_runtime(
     cache_dir: Path | None = None,
     sha256: str | None = None,
 ) -> EpisodeLog:
-    """An episode at the rate the runtime is fed (its recorded 1 kHz by default).
+    """An episode at the rate the runtime is fed (`feed_rate_for`; None: the recipe's rate, or a
+    canonical episode's own, which must equal rate_hz when that is given).
 
     With cache_dir, the ingested episode is kept there as canonical Parquet named by the
     dataset cache's key (`pipeline.build.cache_key`) and the rate, so calibrating and
@@ -72,11 +98,11 @@ def read_for_runtime(
     1 kHz costs about 1 s per 12 s episode). sha256: the source's, when the caller has it.
     """
     from pipeline.build import cache_key
-    from pipeline.ingest import read_episode, source_sha256, write_canonical
+    from pipeline.ingest import is_canonical, read_episode, source_sha256, write_canonical
     from pipeline.recipe import load_recipe
 
-    if path.suffix == ".parquet":
-        return read_episode(path, recipe, rate_hz=None)
+    if path.suffix == ".parquet" and is_canonical(path):
+        return read_episode(path, recipe, rate_hz=rate_hz)
     if cache_dir is None:
         return read_episode(path, recipe, rate_hz=rate_hz)
     rec = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
@@ -176,34 +202,110 @@ def write_plots(
     return paths
 
 
+def plot_episode_file(
+    bundle_dir: Path,
+    path: Path,
+    recipe: Recipe,
+    rate_hz: float | None,
+    out: Path,
+) -> Path:
+    """PNG of one episode file through the bundle (`export.plots.plot_detection`): force with
+    the predicted band, the score and, for a calibrated bundle, A with the threshold."""
+    from export.plots import plot_detection
+    from export.threshold import integrate
+    from pipeline.schema import is_abnormal_event
+
+    info = load_bundle(bundle_dir)
+    cal = Calibration.load(info.calibration_path) if info.is_calibrated else None
+    runtime = DetectorRuntime(bundle_dir, calibration=cal or Calibration.uncalibrated(info.rate_hz))
+    log = read_for_runtime(path, recipe, feed_rate_for(path, recipe, rate_hz, info.rate_hz))
+    t_s, force, pred = episode_windows(runtime, log, path.stem)
+    if t_s.size == 0:
+        raise CalibrationError(
+            f"{path}: shorter than one window ({runtime.L} periods at {info.rate_hz:g} Hz)"
+        )
+    _, _, outputs = episode_outputs(runtime, log, path.stem)
+    score = outputs["score"].astype(np.float64)
+    t0 = int(log.t_ns[0])
+    events = [
+        (e.kind, (e.start_ns - t0) / 1e9, (e.end_ns - t0) / 1e9)
+        for e in log.events
+        if is_abnormal_event(e.kind)
+    ]
+    a = None if cal is None else integrate(score, cal.rule)
+    state = "" if cal is not None else " (uncalibrated: no threshold)"
+    return plot_detection(
+        out,
+        t_s,
+        force,
+        pred,
+        runtime.bundle.target_names,
+        score,
+        a,
+        None if cal is None else cal.rule.score_reference,
+        None if cal is None else cal.threshold,
+        events,
+        f"{path.name} through {Path(bundle_dir).name}{state}",
+    )
+
+
+def _resolve_all(specs: str | Path | Sequence[str | Path]) -> list[Path]:
+    """Episode files of one spec or several (`resolve_episodes`), in order, without repeats."""
+    items = [specs] if isinstance(specs, (str, Path)) else list(specs)
+    return list(dict.fromkeys(p for spec in items for p in resolve_episodes(spec)))
+
+
+def _common_feed_rate(results: Sequence[EpisodeScores], settings: CalibrationSettings) -> float:
+    """The one rate the normal episodes were fed at, which the reflex and the contact-loss rule
+    count their samples in; CalibrationError naming the rates when they need one and differ."""
+    rates = sorted({r.feed_rate_hz for r in results})
+    if len(rates) > 1 and (settings.reflex or settings.contact_loss is not None):
+        listed = ", ".join(f"{r:g}" for r in rates)
+        raise CalibrationError(
+            f"the normal episodes are fed at different rates ({listed} Hz); the reflex and "
+            "the contact-loss rule count samples at one: pass --rate-hz"
+        )
+    return rates[0] if rates else settings.feed_rate_hz
+
+
 def calibrate_bundle(
     bundle_dir: Path | str,
-    normal: str | Path,
-    events: str | Path,
+    normal: str | Path | Sequence[str | Path],
+    events: str | Path | Sequence[str | Path] | None = None,
     *,
     recipe: str | Path,
     settings: CalibrationSettings | None = None,
     reports_dir: Path | None = None,
-    rate_hz: float | None = 1000.0,
+    rate_hz: float | None = None,
     max_plots: int = 5,
     cache_dir: Path | None = None,
     jobs: int = 1,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
-) -> tuple[Calibration, list[Path]]:
-    """Calibrate a bundle on episode files; return the calibration and the plots written.
+    allow_few_normal: bool = False,
+) -> tuple[Calibration, list[Path], list[str]]:
+    """Calibrate a bundle on episode files; return the calibration, the plots and warnings.
 
     Episodes of `normal` without abnormal events are the normal set; episodes of `events` with
-    at least one abnormal event are the event set (the two may name the same folder).
+    at least one abnormal event are the event set (the two may name the same folder; without
+    events only false alarms are measured). Each file is fed at `feed_rate_for`'s rate (rate_hz
+    when given). Fewer than MIN_NORMAL_EPISODES normal episodes is an error unless
+    allow_few_normal; a false-alarm bound short of the target, and calibration files that were
+    training sources (`export.provenance`), are warnings.
     """
+    from export.calibrate import MIN_NORMAL_EPISODES, choose_calibration, normal_shortfall
+    from export.evaluate import score_files
+    from export.provenance import training_overlap
+    from pipeline.recipe import load_recipe
+
     root = Path(bundle_dir)
     settings = settings or CalibrationSettings()
     info = load_bundle(root)
+    rec = load_recipe(recipe)
     runtime = DetectorRuntime(
         root, calibration=Calibration.uncalibrated(info.rate_hz, settings.stale_periods)
     )
-    normal_paths, event_paths = resolve_episodes(normal), resolve_episodes(events)
-    from export.evaluate import score_files
-
+    normal_paths = _resolve_all(normal)
+    event_paths = [] if events is None else _resolve_all(events)
     unique = list(dict.fromkeys([*normal_paths, *event_paths]))
     results = {
         Path(r.path): r
@@ -212,20 +314,44 @@ def calibrate_bundle(
         )
     }
     scored: dict[Path, ScoredEpisode] = {p: r.bundle for p, r in results.items()}
-    normal_set = [scored[p] for p in normal_paths if not scored[p].events]
+    normal_free = [p for p in normal_paths if not scored[p].events]
+    normal_set = [scored[p] for p in normal_free]
     event_set = [scored[p] for p in event_paths if scored[p].events]
     if not normal_set:
         raise CalibrationError(
             f"{normal}: none of the {len(normal_paths)} episodes is free of abnormal events"
         )
-    provenance = {
-        "normal_files": [str(p) for p in normal_paths if not scored[p].events],
+    if event_paths and not event_set:
+        raise CalibrationError(
+            f"{events}: none of the {len(event_paths)} episodes holds an abnormal event "
+            "(leave --events out to calibrate on normal episodes only)"
+        )
+    settings = replace(
+        settings, feed_rate_hz=_common_feed_rate([results[p] for p in normal_free], settings)
+    )
+    warnings: list[str] = []
+    shortfall = normal_shortfall(choose_calibration(normal_set, info.rate_hz, settings).method)
+    if shortfall is not None:
+        if len(normal_set) < MIN_NORMAL_EPISODES and not allow_few_normal:
+            raise CalibrationError(
+                f"{shortfall}; fewer than {MIN_NORMAL_EPISODES} normal episodes give no "
+                "usable guarantee (--allow-few-normal calibrates on them anyway)"
+            )
+        warnings.append(shortfall)
+    overlap = training_overlap(info, [(str(p), results[p].sha256) for p in unique])
+    for o in overlap:
+        warnings.append(
+            f"{o.path} is a source of {o.member}'s dataset {o.dataset} "
+            f"({', '.join(o.splits)}): calibrate on recordings the model never saw"
+        )
+    provenance: dict[str, Any] = {
+        "normal_files": [str(p) for p in normal_free],
         "event_files": [str(p) for p in event_paths if scored[p].events],
         "recipe": str(recipe),
     }
-    reflex_normal = [
-        results[p].streams["force_rate"].s for p in normal_paths if not scored[p].events
-    ]
+    if overlap:
+        provenance["training_overlap"] = sorted({o.path for o in overlap})
+    reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
     contact_normal = contact_drop_normal = None
     if settings.contact_loss is not None:
         from export.contact_loss import COMMAND_Z
@@ -237,11 +363,7 @@ def calibrate_bundle(
             settings.contact_loss, command=command, feed_rate_hz=settings.feed_rate_hz
         )
         settings = replace(settings, contact_loss=template)
-        statistics = [
-            episode_contact_statistics(results[p], template)
-            for p in normal_paths
-            if not scored[p].events
-        ]
+        statistics = [episode_contact_statistics(results[p], template) for p in normal_free]
         contact_normal = [run for run, _ in statistics]
         contact_drop_normal = [drop for _, drop in statistics]
     cal = calibrate_scored(
@@ -258,18 +380,21 @@ def calibrate_bundle(
     plots: list[Path] = []
     if reports_dir is not None:
         # One normal episode, then one episode per event kind, then more events.
-        chosen = [p for p in normal_paths if not scored[p].events][:1]
+        chosen = normal_free[:1]
         with_events = [p for p in event_paths if scored[p].events]
         kinds: dict[str, Path] = {}
         for p in with_events:
             kinds.setdefault(scored[p].events[0][0], p)
         rest = [p for p in with_events if p not in kinds.values()]
         chosen += [*kinds.values(), *rest][: max(max_plots - 1, 0)]
-        logs = [read_for_runtime(p, recipe, rate_hz, cache_dir) for p in chosen]
+        logs = [
+            read_for_runtime(p, rec, feed_rate_for(p, rec, rate_hz, info.rate_hz), cache_dir)
+            for p in chosen
+        ]
         plots = write_plots(
             runtime,
             cal,
             [(log, scored[p]) for log, p in zip(logs, chosen, strict=True)],
             reports_dir,
         )
-    return cal, plots
+    return cal, plots, warnings

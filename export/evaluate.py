@@ -216,6 +216,7 @@ class EpisodeScores:
     if_ticks: FloatArray = field(default_factory=lambda: np.zeros(0))
     if_features: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
     contact: ContactTrace | None = None
+    feed_rate_hz: float = 0.0  # the rate its samples were fed to the runtime at
 
 
 _WORKER: dict[str, Any] = {}
@@ -240,14 +241,14 @@ def _init_worker(
 
 
 def _score_path(path: str) -> EpisodeScores:
-    from export.calibration_run import read_for_runtime
+    from export.calibration_run import feed_rate_for, read_for_runtime
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
     digest = source_sha256(p)
-    log = read_for_runtime(
-        p, _WORKER["recipe"], _WORKER["rate_hz"], _WORKER["cache_dir"], sha256=digest
-    )
+    recipe = _WORKER["recipe"]
+    rate = feed_rate_for(p, recipe, _WORKER["rate_hz"], runtime.bundle.rate_hz)
+    log = read_for_runtime(p, recipe, rate, _WORKER["cache_dir"], sha256=digest)
     scored = score_episode(runtime, log, p.stem)
     base = EpisodeScores(
         path=path,
@@ -257,6 +258,7 @@ def _score_path(path: str) -> EpisodeScores:
         duration_s=scored.duration_s,
         events=list(scored.events),
         bundle=scored,
+        feed_rate_hz=float(log.metadata.get("rate_hz") or rate or recipe.rate_hz),
     )
     reflex: ReflexRule = _WORKER["reflex"]
     base.streams = {"force_rate": force_rate_stream(log, reflex.lag_s, reflex.persist_s)}
@@ -484,7 +486,7 @@ def evaluate_bundle(
     *,
     recipe: Path,
     calibration_paths: Sequence[Path] | None = None,
-    rate_hz: float | None = 1000.0,
+    rate_hz: float | None = None,
     jobs: int = 1,
     grace_s: float = GRACE_S,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,

@@ -234,3 +234,53 @@ def plot_fig7(
         _shade(a, events)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_detection(
+    path: Path,
+    t_s: NDArray[np.float64],
+    force: NDArray[Any],
+    band: NDArray[Any],
+    names: Sequence[str],
+    score: NDArray[np.float64],
+    abnormal: NDArray[np.float64] | None,
+    reference: float | None,
+    threshold: float | None,
+    events: Spans,
+    title: str,
+) -> Path:
+    """One episode through a bundle, at model ticks t_s (K,): each force channel (K, D) [N]
+    with the predicted mean and ± 3σ of the newest step (band (K, 2, D)), the score (K,) [nat]
+    and, when calibrated, its reference and A (K,) [nat*s] with the threshold."""
+    plt = _pyplot()
+    d = force.shape[1]
+    rows = d + 1 + (abnormal is not None)
+    fig, axes = plt.subplots(rows, 1, figsize=(11, 1.9 * rows + 0.6), sharex=True, squeeze=False)
+    for j in range(d):
+        ax = axes[j, 0]
+        _band(ax, t_s, band[:, 0, j], band[:, 1, j], 0.8)
+        ax.plot(t_s, force[:, j], color="black", lw=0.7, label="measured")
+        ax.set_ylabel(f"{names[j]} [N]")
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[0, 0].set_title(title)
+    ax = axes[d, 0]
+    ax.plot(t_s, score, color="black", lw=0.8, label="score log p [nat]")
+    _score_limits(ax, score, 6.0)
+    if reference is not None:
+        ax.axhline(reference, color="tab:orange", ls="--", label="score reference")
+        low, high = ax.get_ylim()
+        ax.set_ylim(min(low, reference - 1.0), high)
+    ax.set_ylabel("score [nat]")
+    ax.legend(loc="lower left", fontsize=7)
+    if abnormal is not None:
+        ax = axes[d + 1, 0]
+        ax.plot(t_s, abnormal, color="tab:purple", lw=1.0, label="abnormal score A [nat·s]")
+        if threshold is not None:
+            ax.axhline(threshold, color="tab:red", ls="--", label="threshold")
+        ax.set_ylabel("A [nat·s]")
+        ax.legend(loc="upper left", fontsize=7)
+    for a in axes[:, 0]:
+        _shade(a, events)
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    return _save(fig, path)

@@ -13,20 +13,46 @@ from forcewatch.errors import ForcewatchError
 
 T = TypeVar("T")
 
-SIM_RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "sim.yaml"
-
-# Options of the verbs that feed episodes to the runtime (calibrate, evaluate).
+# Options of the verbs that feed episodes to the runtime (calibrate, evaluate, plot).
 RecipeOption = Annotated[
-    Path, typer.Option(help="Dataset recipe that maps the episodes' topics to channels.")
+    Path | None,
+    typer.Option(
+        help="Dataset recipe that maps the episodes' topics to channels (default: the recipe "
+        "the bundle's dataset was built from)."
+    ),
 ]
 FeedRateOption = Annotated[
-    float, typer.Option(help="Rate at which episodes are fed to the runtime \\[Hz].")
+    float | None,
+    typer.Option(
+        help="Rate at which episodes are fed to the runtime \\[Hz] (default: 1000 for MCAP/bag "
+        "logs with a measured twist; the bundle's rate for CSV/Parquet tables and pose-derived "
+        "velocity, so the runtime gets exactly the dataset's preprocessing; a canonical "
+        "episode's own rate)."
+    ),
 ]
 CacheOption = Annotated[
     Path | None,
     typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
 ]
 JobsOption = Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")]
+
+
+def recipe_for(bundle: Path, recipe: Path | None) -> Path:
+    """The recipe given, else the one the bundle's dataset was built from; ForcewatchError
+    (one line) when neither is known."""
+    if recipe is not None:
+        return recipe
+    from export.bundle import load_bundle
+    from export.errors import BundleError
+    from export.provenance import bundle_recipe
+
+    found = bundle_recipe(load_bundle(bundle))
+    if found is None:
+        raise BundleError(
+            f"{bundle}: the recipe of the bundle's dataset is not found (dataset moved?); "
+            "pass --recipe"
+        )
+    return found
 
 
 @contextmanager

@@ -10,12 +10,12 @@ from typing import Annotated
 import typer
 
 from forcewatch.commands._common import (
-    SIM_RECIPE,
     CacheOption,
     FeedRateOption,
     JobsOption,
     RecipeOption,
     episode_progress,
+    recipe_for,
     user_errors,
 )
 
@@ -23,15 +23,20 @@ from forcewatch.commands._common import (
 def calibrate(
     bundle: Annotated[Path, typer.Argument(help="Bundle folder written by `forcewatch export`.")],
     normal: Annotated[
-        str,
+        list[str],
         typer.Option(
-            help="Folder or glob of held-out episodes; those without abnormal "
-            "events set the false-alarm rate."
+            help="Files, folders or globs (absolute or relative; repeatable) of held-out "
+            "episodes in any format the recipe reads; those without abnormal events set the "
+            "false-alarm rate."
         ),
     ],
     events: Annotated[
-        str, typer.Option(help="Folder or glob of episodes with labelled abnormal events.")
-    ],
+        list[str] | None,
+        typer.Option(
+            help="Files, folders or globs of episodes with labelled abnormal events "
+            "(repeatable); without them only false alarms are measured, no latency."
+        ),
+    ] = None,
     target_far: Annotated[
         float, typer.Option(help="Target false alarms per hour of normal work.")
     ] = 1.0,
@@ -41,12 +46,16 @@ def calibrate(
     reference_quantile: Annotated[
         float, typer.Option(help="Quantile of normal scores used as the score reference.")
     ] = 0.01,
-    recipe: RecipeOption = SIM_RECIPE,
-    rate_hz: FeedRateOption = 1000.0,
+    recipe: RecipeOption = None,
+    rate_hz: FeedRateOption = None,
     cache: CacheOption = None,
-    reports: Annotated[Path, typer.Option(help="Folder for the calibration plots.")] = Path(
-        "build/reports/calibration"
-    ),
+    reports: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder for the calibration plots (default: build/reports/calibration/<bundle "
+            "folder name>)."
+        ),
+    ] = None,
     jobs: JobsOption = 0,
     reflex: Annotated[
         bool,
@@ -96,12 +105,26 @@ def calibrate(
     contact_loss_drop_margin: Annotated[
         float, typer.Option(help="Relative margin on the drop trigger's conformal quantile.")
     ] = 0.25,
+    allow_few_normal: Annotated[
+        bool,
+        typer.Option(
+            help="Calibrate on fewer than 10 normal episodes anyway (the threshold is then "
+            "their maximum and the false-alarm target is not guaranteed)."
+        ),
+    ] = False,
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
         from export.calibrate import CalibrationSettings
         from export.calibration_run import calibrate_bundle
         from export.contact_loss import ContactLossRule
+        from export.errors import CalibrationError
+
+        if contact_loss_drop and not contact_loss:
+            raise CalibrationError("--contact-loss-drop needs --contact-loss")
+        recipe = recipe_for(bundle, recipe)
+        if reports is None:
+            reports = Path("build/reports/calibration") / Path(bundle).resolve().name
 
         settings = CalibrationSettings(
             target_far_per_hour=target_far,
@@ -118,13 +141,12 @@ def calibrate(
             contact_loss_margin=contact_loss_margin,
             contact_loss_drop=contact_loss_drop,
             contact_loss_drop_margin=contact_loss_drop_margin,
-            feed_rate_hz=rate_hz,
         )
         with episode_progress("calibrate") as done:
-            cal, plots = calibrate_bundle(
+            cal, plots, warnings = calibrate_bundle(
                 bundle,
                 normal,
-                events,
+                events or None,
                 recipe=recipe,
                 settings=settings,
                 reports_dir=reports,
@@ -132,7 +154,10 @@ def calibrate(
                 cache_dir=cache,
                 jobs=jobs or os.cpu_count() or 1,
                 on_done=done,
+                allow_few_normal=allow_few_normal,
             )
+        for line in warnings:
+            typer.echo(f"warning: {line}", err=True)
         fig, meth = cal.figures, cal.method
         lat = fig["detection_latency_ms"]
         typer.echo(
@@ -150,10 +175,13 @@ def calibrate(
         )
         med = "n/a" if lat["median"] is None else f"{lat['median']:.0f}"
         mx = "n/a" if lat["max"] is None else f"{lat['max']:.0f}"
-        typer.echo(
-            f"events: {fig['n_events']}, misses {fig['misses']}, detection latency "
-            f"median {med} ms, max {mx} ms"
-        )
+        if fig["event_episodes"]:
+            typer.echo(
+                f"events: {fig['n_events']}, misses {fig['misses']}, detection latency "
+                f"median {med} ms, max {mx} ms"
+            )
+        else:
+            typer.echo("events: none given (--events), so no detection latency")
         for ev in fig["events"]:
             got = "missed" if ev["latency_ms"] is None else f"{ev['latency_ms']:.0f} ms"
             typer.echo(f"  {ev['episode']}: {ev['kind']} at {ev['onset_s']:.2f} s -> {got}")

@@ -9,12 +9,12 @@ from typing import Annotated
 import typer
 
 from forcewatch.commands._common import (
-    SIM_RECIPE,
     CacheOption,
     FeedRateOption,
     JobsOption,
     RecipeOption,
     episode_progress,
+    recipe_for,
     user_errors,
 )
 
@@ -25,7 +25,7 @@ def evaluate(
         list[str],
         typer.Argument(help="Episode files, folders or globs to score (never tuned on)."),
     ],
-    recipe: RecipeOption = SIM_RECIPE,
+    recipe: RecipeOption = None,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="Write the full report as JSON here.")
     ] = None,
@@ -36,7 +36,7 @@ def evaluate(
             "the bundle's calibration.json records)."
         ),
     ] = None,
-    rate_hz: FeedRateOption = 1000.0,
+    rate_hz: FeedRateOption = None,
     cache: CacheOption = None,
     jobs: JobsOption = 0,
 ) -> None:
@@ -51,6 +51,7 @@ def evaluate(
         from forcewatch.files import atomic_write_json
 
         load_calibration(bundle)  # fail before any work on an uncalibrated bundle
+        recipe = recipe_for(bundle, recipe)
         files = list(dict.fromkeys(p for spec in paths for p in resolve_episodes(spec)))
         cal = (
             None
