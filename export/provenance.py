@@ -71,16 +71,20 @@ def member_datasets(bundle: BundleInfo) -> list[Path]:
 
 
 def bundle_recipe(bundle: BundleInfo) -> Path | None:
-    """The recipe the first member's dataset was built from (its info.json `provenance.recipe`,
-    relative to the working folder or this repository), or None when it cannot be found."""
+    """The recipe calibration.json records (`method.recipe`), else the one the first member's
+    dataset was built from (info.json `provenance.recipe`), each tried as given, then relative
+    to the working folder and this repository; None when none is found."""
     repo = Path(__file__).resolve().parents[1]
+    recorded: list[str] = []
+    if bundle.is_calibrated:
+        method = json.loads(bundle.calibration_path.read_text()).get("method", {})
+        recorded += [str(method["recipe"])] if method.get("recipe") else []
     for folder in member_datasets(bundle):
         info = json.loads((folder / "info.json").read_text())
-        recorded = info.get("provenance", {}).get("recipe")
-        if not recorded:
-            continue
+        recorded += [str(info["provenance"]["recipe"])] if info["provenance"].get("recipe") else []
+    for text in recorded:
         for base in (Path.cwd(), repo):
-            candidate = base / str(recorded)
+            candidate = base / text  # an absolute path stays itself
             if candidate.is_file():
                 return candidate.resolve()
     return None

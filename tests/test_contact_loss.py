@@ -246,6 +246,7 @@ def test_cli_calibrate_contact_loss_and_evaluate(tmp_path: Path) -> None:
     write_canonical(held / "loss.parquet", ep)
     recipe = str(REPO / "datasets" / "sim.yaml")
     args = ["calibrate", str(bundle), "--normal", str(cal_dir), "--events", str(cal_dir)]
+    args += ["--allow-few-normal"]
     args += ["--recipe", recipe, "--reports", str(tmp_path / "r"), "--jobs", "1"]
     res = CliRunner().invoke(build_app(), [*args, "--contact-loss"])
     assert res.exit_code == 0, res.output

@@ -151,6 +151,7 @@ def _with_target(ep: EpisodeLog) -> EpisodeLog:
 def _calibrate(bundle: Path, episodes: Path, reports: Path, *extra: str) -> Result:
     """`forcewatch calibrate` on one folder of normal and event episodes."""
     args = ["calibrate", str(bundle), "--normal", str(episodes), "--events", str(episodes)]
+    args += ["--allow-few-normal"]
     args += ["--recipe", str(REPO / "datasets" / "sim.yaml"), "--reports", str(reports)]
     return CliRunner().invoke(build_app(), [*args, *extra])
 

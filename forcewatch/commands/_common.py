@@ -38,8 +38,8 @@ JobsOption = Annotated[int, typer.Option(help="Worker processes (0: one per CPU)
 
 
 def recipe_for(bundle: Path, recipe: Path | None) -> Path:
-    """The recipe given, else the one the bundle's dataset was built from; ForcewatchError
-    (one line) when neither is known."""
+    """The recipe given, else the one calibration.json records, else the one the bundle's
+    dataset was built from; ForcewatchError (one line) when none is found."""
     if recipe is not None:
         return recipe
     from export.bundle import load_bundle
@@ -49,8 +49,8 @@ def recipe_for(bundle: Path, recipe: Path | None) -> Path:
     found = bundle_recipe(load_bundle(bundle))
     if found is None:
         raise BundleError(
-            f"{bundle}: the recipe of the bundle's dataset is not found (dataset moved?); "
-            "pass --recipe"
+            f"{bundle}: neither calibration.json nor the bundle's dataset names a recipe that "
+            "is still there; pass --recipe"
         )
     return found
 

@@ -116,12 +116,14 @@ def calibrate(
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
         from export.calibrate import CalibrationSettings
-        from export.calibration_run import calibrate_bundle
+        from export.calibration_run import calibrate_bundle, resolve_episodes
         from export.contact_loss import ContactLossRule
         from export.errors import CalibrationError
 
         if contact_loss_drop and not contact_loss:
             raise CalibrationError("--contact-loss-drop needs --contact-loss")
+        for spec in [*normal, *(events or [])]:
+            resolve_episodes(spec)  # a bad path fails before the recipe is looked for
         recipe = recipe_for(bundle, recipe)
         if reports is None:
             reports = Path("build/reports/calibration") / Path(bundle).resolve().name

@@ -51,8 +51,8 @@ def evaluate(
         from forcewatch.files import atomic_write_json
 
         load_calibration(bundle)  # fail before any work on an uncalibrated bundle
-        recipe = recipe_for(bundle, recipe)
         files = list(dict.fromkeys(p for spec in paths for p in resolve_episodes(spec)))
+        recipe = recipe_for(bundle, recipe)
         cal = (
             None
             if not calibration_episodes
