@@ -22,9 +22,18 @@ help: ## List the targets a newcomer would type
 
 setup: $(STAMP) ## Create .venv with pip and install forcewatch (editable) with the pinned versions
 
+# Where torch's CPU build (2.13.0+cpu, pinned in constraints.txt) comes from when no local wheel
+# has it, e.g. `make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu`; empty: pip's own.
+TORCH_INDEX ?=
+PIP_INSTALL := $(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt \
+	$(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
+
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	$(PIP_INSTALL) -e '.[dev]' || { echo "make setup: pip failed; if torch==2.13.0+cpu was not found, \
+	give the PyTorch CPU index: make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu" >&2; exit 1; }
+	$(BIN)/python -c "import sys, torch; sys.exit(torch.version.cuda and \
+	f'make setup: torch {torch.__version__} is a CUDA build; constraints.txt pins the CPU build')"
 	touch $@
 
 test: $(STAMP) ## Run the test suite
@@ -119,7 +128,10 @@ SCORE_STEPS ?= 1
 # ends, which the closed loop needs to be back in NORMAL within 1/beta + 1 s (issue-10 note).
 # --contact-loss: the model-free contact-loss rule (export/contact_loss.py), OR'ed like the reflex;
 # margin 0.1 chosen on the tuning seeds 4 050 037- (0.25 caught 4 of 6 contact losses there).
-CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1
+# --contact-loss-drop gated on height_over_path: the fast trigger on a table that falls away, not
+# on coming off the step's threshold (gate measured on 4 100 037-, figures in the issue-9 note).
+CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1 \
+	--contact-loss-drop --contact-loss-gate height_over_path
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)

@@ -101,6 +101,24 @@ def command_samples(
     return episode.stack(names)
 
 
+def aux_samples(
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str
+) -> NDArray[np.float64] | None:
+    """(N, A) samples of the channels the runtime's rules read beyond the graph
+    (`DetectorRuntime.aux_names`; None when it names none); CalibrationError naming the
+    episode and the channel when one is missing."""
+    names = list(runtime.aux_names)
+    if not names:
+        return None
+    for channel in names:
+        if channel not in episode.columns:
+            raise CalibrationError(
+                f"episode {name!r} has no channel {channel!r}, which the contact-loss rule's "
+                "gate reads (map it in the recipe's extras)"
+            )
+    return episode.stack(names)
+
+
 def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:
     """Feed every sample of `episode` to `runtime` and record each model tick's score.
 
@@ -109,6 +127,7 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
     vel = episode.stack(list(runtime.bundle.input_names))
     force = episode.stack(list(runtime.bundle.target_names))
     command = command_samples(runtime, episode, name)
+    aux = aux_samples(runtime, episode, name)
     t_ns = np.asarray(episode.t_ns, dtype=np.int64)
     runtime.reset()
     ticks: list[int] = []
@@ -117,7 +136,11 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
     last_ticks = 0
     for i in range(t_ns.shape[0]):
         det = runtime.update(
-            int(t_ns[i]), vel[i], force[i], None if command is None else command[i]
+            int(t_ns[i]),
+            vel[i],
+            force[i],
+            None if command is None else command[i],
+            None if aux is None else aux[i],
         )
         if runtime.ticks != last_ticks:  # a window was scored (or its scoring faulted)
             last_ticks = runtime.ticks
@@ -294,6 +317,26 @@ def evaluate(
     }
 
 
+MIN_NORMAL_EPISODES = 10  # fewer: the guaranteed per-episode alpha 1/(n+1) exceeds 0.09
+
+
+def normal_shortfall(method: dict[str, Any]) -> str | None:
+    """What the normal episodes lack for the conformal guarantee at the false-alarm target
+    (None when it holds): how many more episodes of their mean length, in minutes."""
+    alpha = float(method["alpha_episode_target"])
+    if float(method["alpha_guaranteed"]) <= alpha + 1e-12:
+        return None
+    n, mean_s = int(method["n_normal_episodes"]), float(method["mean_episode_s"])
+    need = math.ceil(1.0 / alpha - 1.0 - 1e-9)  # smallest n with (n + 1)(1 - alpha) <= n
+    bound = float(method["far_bound_per_hour"])
+    return (
+        f"{n} normal episode{'s' if n != 1 else ''} ({n * mean_s / 60:.1f} min of normal work) "
+        f"bound false alarms to {bound:.3g}/h, not the {method['target_far_per_hour']:g}/h "
+        f"target: add {need - n} more normal episodes of about {mean_s:.0f} s "
+        f"({(need - n) * mean_s / 60:.0f} min), or raise --target-far"
+    )
+
+
 def gain_law_of(episodes: Sequence[ScoredEpisode]) -> tuple[float, float, float]:
     """(alpha, beta, k_max) of the controller: from the episodes' metadata, else GainLaw's."""
     from sim_collect.gains import GainLaw
@@ -345,9 +388,7 @@ def calibrate_scored(
     1 + contact_loss_drop_margin. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
-    if not events:
-        raise CalibrationError("no event episodes to measure detection on")
-    if not any(ep.events for ep in events):
+    if events and not any(ep.events for ep in events):
         raise CalibrationError("the event episodes hold no abnormal events")
     chosen = choose_calibration(normal, rate_hz, settings)
     alpha, beta, k_max = gain_law_of(list(events) + list(normal))

@@ -45,6 +45,7 @@ from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episod
 from export.contact_loss import (
     COMMAND_Z,
     FORCE_Z,
+    GATE_CHANNELS,
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
@@ -194,11 +195,25 @@ def latency_summary(events: Sequence[dict[str, Any]]) -> dict[str, Any]:
 @dataclass(frozen=True)
 class ContactTrace:
     """What the contact-loss rule reads of one episode: sample times tick_s (N,) [s from the
-    first sample], force_z (N,) [N] and command_z (N,) [N] (None: the bundle reads none)."""
+    first sample], force_z (N,) [N], command_z (N,) [N] (None: the bundle reads none) and
+    the gate channels (export.contact_loss.GATE_CHANNELS) the episode has, (N,) each."""
 
     tick_s: FloatArray
     force_z: FloatArray
     command_z: FloatArray | None
+    gates: dict[str, FloatArray] = field(default_factory=dict)
+
+    def gate(self, rule: ContactLossRule, name: str) -> FloatArray | None:
+        """The rule's gate channel (None: the rule has no gate); CalibrationError naming the
+        episode when the rule has one the episode lacks."""
+        if rule.gate is None:
+            return None
+        if rule.gate not in self.gates:
+            raise CalibrationError(
+                f"episode {name!r} has no channel {rule.gate!r}, which the contact-loss rule's "
+                "gate reads (map it in the recipe's extras)"
+            )
+        return self.gates[rule.gate]
 
 
 @dataclass
@@ -216,6 +231,7 @@ class EpisodeScores:
     if_ticks: FloatArray = field(default_factory=lambda: np.zeros(0))
     if_features: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
     contact: ContactTrace | None = None
+    feed_rate_hz: float = 0.0  # the rate its samples were fed to the runtime at
 
 
 _WORKER: dict[str, Any] = {}
@@ -240,14 +256,14 @@ def _init_worker(
 
 
 def _score_path(path: str) -> EpisodeScores:
-    from export.calibration_run import read_for_runtime
+    from export.calibration_run import feed_rate_for, read_for_runtime
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
     digest = source_sha256(p)
-    log = read_for_runtime(
-        p, _WORKER["recipe"], _WORKER["rate_hz"], _WORKER["cache_dir"], sha256=digest
-    )
+    recipe = _WORKER["recipe"]
+    rate = feed_rate_for(p, recipe, _WORKER["rate_hz"], runtime.bundle.rate_hz)
+    log = read_for_runtime(p, recipe, rate, _WORKER["cache_dir"], sha256=digest)
     scored = score_episode(runtime, log, p.stem)
     base = EpisodeScores(
         path=path,
@@ -257,6 +273,7 @@ def _score_path(path: str) -> EpisodeScores:
         duration_s=scored.duration_s,
         events=list(scored.events),
         bundle=scored,
+        feed_rate_hz=float(log.metadata.get("rate_hz") or rate or recipe.rate_hz),
     )
     reflex: ReflexRule = _WORKER["reflex"]
     base.streams = {"force_rate": force_rate_stream(log, reflex.lag_s, reflex.persist_s)}
@@ -266,6 +283,11 @@ def _score_path(path: str) -> EpisodeScores:
             base.streams["force_rate"].tick_s,
             np.asarray(log.columns[FORCE_Z], dtype=np.float64),
             np.asarray(log.columns[COMMAND_Z], dtype=np.float64) if command else None,
+            {
+                g: np.asarray(log.columns[g], dtype=np.float64)
+                for g in GATE_CHANNELS
+                if g in log.columns
+            },
         )
     if _WORKER["baselines"]:
         res = residual_stream(log)
@@ -344,7 +366,7 @@ def episode_contact_statistics(
     drop (N,)), 0 before the bundle's first tick (the runtime arms the rule then): what
     calibration takes maxima of."""
     tr = _contact_trace(ep)
-    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule)
+    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule, tr.gate(rule, ep.name))
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
     return np.where(before, 0.0, run), np.where(before, 0.0, drop)
@@ -354,7 +376,7 @@ def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bo
     """The contact-loss flag (N,) on the feed's samples as the runtime raises it: the rule
     runs from the first sample, its flag counts from the bundle's first tick."""
     tr = _contact_trace(ep)
-    _, flag = contact_loss_stream(tr.force_z, tr.command_z, rule)
+    _, flag = contact_loss_stream(tr.force_z, tr.command_z, rule, tr.gate(rule, ep.name))
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     return flag & (tr.tick_s >= first)
 
@@ -484,7 +506,7 @@ def evaluate_bundle(
     *,
     recipe: Path,
     calibration_paths: Sequence[Path] | None = None,
-    rate_hz: float | None = 1000.0,
+    rate_hz: float | None = None,
     jobs: int = 1,
     grace_s: float = GRACE_S,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,

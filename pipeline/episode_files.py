@@ -65,7 +65,7 @@ def open_companions(src: Path, recipe: Recipe) -> dict[str, tuple[Path, LogReade
                 f"{src}: file {path.name} of channel {', '.join(names)} not found beside it "
                 f"(file: {template})"
             )
-        out[template] = (path, open_log(path, recipe.layout))
+        out[template] = (path, open_log(path, typestore=recipe.typestore, table=recipe.layout))
     return out
 
 

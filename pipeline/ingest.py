@@ -446,7 +446,7 @@ def _segment_columns(recipe: Recipe, blocks: dict[str, F64]) -> dict[str, F64]:
             blocks["position"],
             q,
             1.0 / recipe.rate_hz,
-            recipe.velocity.savgol_window,
+            recipe.savgol_window,
             recipe.velocity.savgol_order,
         )
         for j, ax in enumerate("xyz"):
@@ -459,7 +459,7 @@ def min_segment_samples(recipe: Recipe) -> int:
     """Shortest segment kept: min_segment_s, one window, and the Savitzky-Golay window."""
     n = max(math.ceil(recipe.quality.min_segment_s * recipe.rate_hz), recipe.window.L)
     if recipe.velocity_source() == "pose":
-        n = max(n, recipe.velocity.savgol_window)
+        n = max(n, recipe.savgol_window)
     return n
 
 
@@ -505,7 +505,7 @@ class _Plan:
         a, b = self.kept[i]
         events, meta = self.segment_head(i)
         step = b - a if block_rows is None else max(1, block_rows)
-        ctx = recipe.velocity.savgol_window if recipe.velocity_source() == "pose" else 0
+        ctx = recipe.savgol_window if recipe.velocity_source() == "pose" else 0
         carry: F64 | None = None  # last quaternion of the previous block
         for k0 in range(a, b, step):
             k1 = min(b, k0 + step)
@@ -573,7 +573,7 @@ def _plan_named(
         raise ReaderError(f"{src}: file not found")
     _check_format(src, recipe)
     digest = sha256 or episode_sha256(src, recipe)
-    reader = open_log(src, recipe.layout)
+    reader = open_log(src, typestore=recipe.typestore, table=recipe.layout)
     readers = open_companions(src, recipe)
     streams: dict[str, tuple[_Group, GridStore]] = {}
     per_topic: dict[str, StreamCounts] = {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ ORIENTATION_KINDS = {"quat_wxyz": 4, "quat_xyzw": 4, "euler_xyz": 3}
 # Scalar channels a recipe may add (pipeline.schema EXTRA); integer ones are held, not blended.
 EXTRA_CHANNELS: dict[str, str] = {
     "target_force.z": "linear",
+    "height_over_path": "linear",
     "stiffness_scale": "linear",
     "mode": "hold",
     "abnormal_score": "linear",
@@ -157,12 +159,18 @@ class VelocitySpec:
     """Where the tool velocity comes from and how it is differentiated from poses.
 
     source: "twist" (lin_vel/ang_vel channels), "pose" (derived), "auto" (twist if mapped).
-    savgol_window: odd window in samples at the dataset rate; savgol_order: polynomial order.
+    savgol_window_s: window [s], so that a derivative on another grid spans the same time
+    (`savgol_samples`); savgol_order: polynomial order.
     """
 
     source: Literal["auto", "twist", "pose"] = "auto"
-    savgol_window: int = 9
+    savgol_window_s: float = 0.09
     savgol_order: int = 2
+
+    def savgol_samples(self, rate_hz: float) -> int:
+        """Odd window in samples on a grid at rate_hz: 2 floor(w rate / 2) + 1 (9 at 100 Hz for
+        0.09 s, 19 at 200 Hz)."""
+        return 2 * math.floor(self.savgol_window_s * rate_hz / 2.0 + 1e-9) + 1
 
 
 @dataclass(frozen=True)
@@ -195,6 +203,7 @@ class Recipe:
     description: str = ""
     extras: dict[str, ChannelSpec] = field(default_factory=dict)
     command: tuple[str, ...] = ()  # extras that become the model's conditioning input
+    typestore: str | None = None  # rosbags store for bag types without a stored definition
     table: TableLayout | None = None  # how text tables are split (None: comma CSV, header)
 
     @property
@@ -231,6 +240,8 @@ class Recipe:
                 for key in ("unit", "rate_hz"):
                     if isinstance(stamp, dict) and stamp[key] is None:
                         stamp.pop(key)
+        if data["typestore"] is None:  # likewise
+            data.pop("typestore")
         return cast(dict[str, Any], json.loads(json.dumps(data, default=str)))
 
     @property
@@ -253,6 +264,11 @@ class Recipe:
         data["window"].pop("stride")
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+    @property
+    def savgol_window(self) -> int:
+        """The Savitzky-Golay window in samples at the recipe's rate."""
+        return self.velocity.savgol_samples(self.rate_hz)
 
     def with_rate(self, rate_hz: float) -> Recipe:
         """The same recipe at another dataset rate."""
@@ -480,6 +496,7 @@ class _Parser:
                 "extras",
                 "command",
                 "table",
+                "typestore",
             },
         )
         for key in ("sources", "channels"):
@@ -502,7 +519,8 @@ class _Parser:
         window = self.window(top.get("window", {}))
         split = self.split(top.get("split", {}))
         quality = self.quality(top.get("quality", {}))
-        velocity = self.velocity(top.get("velocity", {}))
+        rate_hz = self.number(top.get("rate_hz", 100.0), "rate_hz", positive=True)
+        velocity = self.velocity(top.get("velocity", {}), rate_hz)
         anti_alias = self.anti_alias(top.get("anti_alias", {}))
         events = None
         if top.get("events") is not None:
@@ -527,7 +545,7 @@ class _Parser:
             stamp=cast(
                 StampMode, self.string(top.get("stamp", "header"), "stamp", ("header", "log"))
             ),
-            rate_hz=self.number(top.get("rate_hz", 100.0), "rate_hz", positive=True),
+            rate_hz=rate_hz,
             window=window,
             split=split,
             quality=quality,
@@ -537,6 +555,7 @@ class _Parser:
             extras=extras,
             command=command,
             table=self.table(top["table"]) if top.get("table") is not None else None,
+            typestore=self.typestore(top.get("typestore")),
         )
         self.check(recipe)
         return recipe
@@ -579,6 +598,15 @@ class _Parser:
             raise self.fail("table.comment", f"must be one character, got {comment!r}")
         skip = self.integer(d.get("skip_rows", 0), "table.skip_rows", lo=0)
         return TableLayout(sep, header, names, comment, skip)
+
+    def typestore(self, value: Any) -> str | None:
+        """A rosbags type store name (rosbags.typesys.Stores, e.g. ros2_foxy), or None."""
+        if value is None:
+            return None
+        from rosbags.typesys import Stores
+
+        names = tuple(s.value for s in Stores if s is not Stores.EMPTY)
+        return self.string(value, "typestore", names)
 
     def window(self, value: Any) -> WindowSpec:
         d = self.mapping(value, "window", {"L", "stride"})
@@ -645,22 +673,40 @@ class _Parser:
             raise self.fail(where, f"must be a list of channel names, got {value!r}")
         return value
 
-    def velocity(self, value: Any) -> VelocitySpec:
-        d = self.mapping(value, "velocity", {"source", "savgol_window", "savgol_order"})
-        window = self.integer(d.get("savgol_window", 9), "velocity.savgol_window", lo=3)
+    def velocity(self, value: Any, rate_hz: float) -> VelocitySpec:
+        d = self.mapping(
+            value, "velocity", {"source", "savgol_window", "savgol_window_s", "savgol_order"}
+        )
+        if "savgol_window" in d:  # a count of samples, which meant another span at each rate
+            n = d["savgol_window"]
+            hint = ""
+            if isinstance(n, int) and not isinstance(n, bool):
+                hint = f" ({n} samples at {rate_hz:g} Hz = {n / rate_hz:g})"
+            raise self.fail(
+                "velocity.savgol_window",
+                f"is no longer read (it counted samples); give velocity.savgol_window_s in "
+                f"seconds instead{hint}",
+            )
+        window_s = self.number(
+            d.get("savgol_window_s", 0.09), "velocity.savgol_window_s", positive=True
+        )
         order = self.integer(d.get("savgol_order", 2), "velocity.savgol_order", lo=1)
-        if window % 2 == 0:
-            raise self.fail("velocity.savgol_window", f"must be odd, got {window}")
-        if order >= window:
-            raise self.fail("velocity.savgol_order", f"must be < savgol_window ({window})")
-        return VelocitySpec(
+        spec = VelocitySpec(
             source=cast(
                 Literal["auto", "twist", "pose"],
                 self.string(d.get("source", "auto"), "velocity.source", ("auto", "twist", "pose")),
             ),
-            savgol_window=window,
+            savgol_window_s=window_s,
             savgol_order=order,
         )
+        window, need = spec.savgol_samples(rate_hz), max(order + 1, 3)
+        if window < need:
+            raise self.fail(
+                "velocity.savgol_window_s",
+                f"{window_s:g} s is {window} samples at {rate_hz:g} Hz; order {order} needs "
+                f"at least {need} (give at least {need / rate_hz:g} s)",
+            )
+        return spec
 
     def anti_alias(self, value: Any) -> AntiAliasSpec:
         d = self.mapping(value, "anti_alias", set(AntiAliasSpec.__dataclass_fields__))
