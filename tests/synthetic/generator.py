@@ -240,6 +240,8 @@ def make_episode(
     for j, name in enumerate(("pos.x", "pos.y", "pos.z", "quat.w", "quat.x", "quat.y", "quat.z")):
         columns[name] = pose[:, j]
     columns["target_force.z"] = np.full(n, NORMAL_FORCE)
+    # The tool pressed 4 mm below its reference path, as in the simulated cell.
+    columns["height_over_path"] = np.full(n, -0.004)
     columns["stiffness_scale"] = np.ones(n)
     columns["mode"] = np.zeros(n)
     metadata = {
