@@ -102,7 +102,7 @@ def test_recipe_fields_a_file_lacks_are_not_readable(episode: EpisodeLog, tmp_pa
     data = _json(str(path), "--recipe", str(REPO / "datasets" / "sim.yaml"))
     state = {t["topic"]: t for t in data["topics"]}["/controller/state"]
     assert state["readable"] is False
-    assert state["channels"] == ["target_force.z", "stiffness_scale", "mode"]
+    assert state["channels"] == ["target_force.z", "height_over_path", "stiffness_scale", "mode"]
     assert state["reason"].startswith("field target_force not found in std_msgs/msg/String")
 
 
