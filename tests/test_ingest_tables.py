@@ -163,7 +163,7 @@ def test_recipe_stamp_unit_keys_are_checked(tmp_path: Path) -> None:
 
 
 RSS_SCRIPT = """
-import resource, sys
+import sys
 from pipeline.errors import PipelineError
 from pipeline.ingest import ingest_to_canonical
 from pipeline.recipe import load_recipe
@@ -173,7 +173,9 @@ try:
 except PipelineError as exc:
     outcome = "refused: " + str(exc)
 print(outcome)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# VmHWM: the peak RSS of this process image only. ru_maxrss also counts the memory the parent
+# (a pytest worker that may hold torch) had when it spawned this one.
+print(next(ln.split()[1] for ln in open("/proc/self/status") if ln.startswith("VmHWM:")))
 """
 
 

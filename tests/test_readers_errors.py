@@ -215,7 +215,7 @@ def test_no_header_stamp(files: dict[str, Path]) -> None:
         list(open_log(files["mcap"]).read_fields(STATE_TOPIC, ["mode"]))
     assert _message(exc) == (
         f"forcewatch/ControllerState on {STATE_TOPIC} in a.mcap has no header stamp (the "
-        "message has: t_ns, mode, stiffness_scale, target_force); use stamp 'log'"
+        "message has: t_ns, mode, stiffness_scale, target_force, height_over_path); use stamp 'log'"
     )
     # A JSON field holding int nanoseconds can be the stamp.
     chunks = list(open_log(files["mcap"]).read_fields(STATE_TOPIC, ["mode"], stamp="t_ns"))
