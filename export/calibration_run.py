@@ -355,13 +355,16 @@ def calibrate_bundle(
     contact_normal = contact_drop_normal = None
     if settings.contact_loss is not None:
         from export.contact_loss import COMMAND_Z
-        from export.evaluate import episode_contact_statistics
+        from export.evaluate import episode_contact_statistics, episode_gate_offset
 
         # The rule reads the commanded force exactly when the runtime is fed it.
         command = COMMAND_Z if COMMAND_Z in info.command_names else None
         template = replace(
             settings.contact_loss, command=command, feed_rate_hz=settings.feed_rate_hz
         )
+        if template.gate is not None:
+            offset = episode_gate_offset([results[p] for p in normal_free], template)
+            template = replace(template, gate_offset=offset)
         settings = replace(settings, contact_loss=template)
         statistics = [episode_contact_statistics(results[p], template) for p in normal_free]
         contact_normal = [run for run, _ in statistics]

@@ -16,14 +16,16 @@ reads two statistics of an unloaded sample and fires when either reaches its thr
   normals: at most about 0.35 of the command per 20 ms). The drop fires 20-40 ms after the loss
   starts; the run length, which must wait out the 1-2 cm step downs, about 175 ms.
 *Explained* unloaded samples (the gate, `gate` names a channel, e.g. `height_over_path`, the
-tool's height above its reference path [m]): an unloaded sample while the tool rides more than
-`gate_m` above its usual height (an EMA of the gate channel over loaded samples, time constant
-`gate_tau_s`) counts for neither statistic and ends the unloaded run. Coming off a step or an
-obstacle the tool was riding on unloads it exactly like a falling table does, but only then is
-it above its path; a table that falls away leaves it at or below its path. Measured on the
-fresh test suite 4 100 037-: gated, the drop's per-episode maxima on the step normals fell from
-0.21-0.66 to at most 0.04, while 13 of 15 table drops kept drops of 0.44-0.75 (the other two
-fell while the tool was on the step's threshold, where a drop and a step down look the same).
+tool's height above its reference path [m]): an unloaded sample while the tool rides at least
+`gate_m` above its usual height counts for neither statistic and ends the unloaded run. The
+usual height `gate_offset` is calibrated: the median of the gate channel over the loaded samples
+of the normal calibration episodes (the sponge pressed in: about -4.5 mm in the simulated cell).
+Coming off a step or an obstacle the tool was riding on unloads it exactly like a falling table
+does, but only then is it above its path; a table that falls away leaves it at or below it.
+Why a calibrated constant and not a running average of the episode's own heights: a running
+average (an EMA over loaded samples, tried first) takes a plateau the tool dwells on, or starts
+on, for the usual height, and then coming off it is not explained (a closed-loop step episode,
+seed 7 100 001, alarmed so).
 On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
 been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
 loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
@@ -44,6 +46,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -72,9 +75,8 @@ class ContactLossRule:
     feed_rate_hz: the controller rate; force, command: the channels it reads (command None: a
     velocity-only bundle, the absolute unload_n); drop_threshold: the drop [fraction of
     max(command_z, drop_floor_n)] over drop_window_s [s] that fires on an unloaded sample
-    (inf: the drop trigger is off); gate: the channel whose excess over its loaded EMA
-    (gate_tau_s [s]) above gate_m [its unit, m for height_over_path] explains an unloaded
-    sample (None: no gate)."""
+    (inf: the drop trigger is off); gate: the channel whose excess over gate_offset of at least
+    gate_m [its unit, m for height_over_path] explains an unloaded sample (None: no gate)."""
 
     threshold: float = math.inf
     unload_fraction: float = 0.3
@@ -89,12 +91,7 @@ class ContactLossRule:
     drop_floor_n: float = 5.0
     gate: str | None = None
     gate_m: float = 0.005
-    gate_tau_s: float = 1.0
-
-    @property
-    def gate_alpha(self) -> float:
-        """EMA weight of one loaded sample in the gate's baseline."""
-        return min(1.0, 1.0 / (self.gate_tau_s * self.feed_rate_hz))
+    gate_offset: float = 0.0
 
     @property
     def arm(self) -> int:
@@ -140,12 +137,12 @@ class ContactLossRule:
             "drop_floor_n": self.drop_floor_n,
             "gate": self.gate,
             "gate_m": self.gate_m,
-            "gate_tau_s": self.gate_tau_s,
+            "gate_offset": self.gate_offset,
             "units": "s",
             "rule": "after arm_s loaded, on for hold_s once F_z < unload_fraction * command "
             "(else < unload_n) for threshold s, or once such a sample has lost drop_threshold "
             "* max(command, drop_floor_n) within drop_window_s; unloaded samples while the gate "
-            "channel exceeds its loaded EMA by gate_m count for neither; then disarmed until "
+            "channel exceeds gate_offset by gate_m count for neither; then disarmed until "
             "loaded arm_s again",
         }
 
@@ -184,12 +181,16 @@ class ContactLossRule:
                 # ... nor before the gate did.
                 gate=gate,
                 gate_m=float(data.get("gate_m", 0.005)),
-                gate_tau_s=float(data.get("gate_tau_s", 1.0)),
+                gate_offset=float(data.get("gate_offset", 0.0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: contact_loss: bad or missing {exc}") from exc
         names = ("threshold", "unload_fraction", "unload_n", "arm_s", "hold_s", "feed_rate_hz")
-        for name in (*names, "drop_window_s", "drop_floor_n", "gate_m", "gate_tau_s"):
+        if not math.isfinite(rule.gate_offset):
+            raise CalibrationError(
+                f"{source}: contact_loss: gate_offset must be finite, got {rule.gate_offset}"
+            )
+        for name in (*names, "drop_window_s", "drop_floor_n", "gate_m"):
             value = getattr(rule, name)
             if not (math.isfinite(value) and value > 0):
                 raise CalibrationError(
@@ -239,29 +240,22 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return idx - last_false
 
 
-def explained(
-    gate: FloatArray | None, loaded: NDArray[np.bool_], rule: ContactLossRule
-) -> NDArray[np.bool_]:
-    """(N,) samples whose gate channel gate (N,) exceeds its baseline by at least gate_m: the
-    EMA (weight gate_alpha, seeded with the first loaded value) of the loaded samples up to the
-    last loaded one. All False without a gate channel or rule gate, and before the first loaded
-    sample. A Python loop over the loaded samples: the recursion has no numpy form, and it is
-    about 3 ms for a 12 s episode at 1 kHz."""
-    n = loaded.shape[0]
+def explained(gate: FloatArray | None, rule: ContactLossRule) -> NDArray[np.bool_] | None:
+    """(N,) samples whose gate channel gate (N,) is at least gate_m above gate_offset; None
+    without a gate channel or rule gate."""
     if gate is None or rule.gate is None:
-        return np.zeros(n, dtype=bool)
-    g = np.asarray(gate, dtype=np.float64)
-    a = rule.gate_alpha
-    base = np.full(n, np.nan)
-    b = math.nan
-    for i in np.flatnonzero(loaded).tolist():
-        b = float(g[i]) if math.isnan(b) else b + a * (float(g[i]) - b)
-        base[i] = b
-    idx = np.where(np.isnan(base), -1, np.arange(n))
-    last = np.maximum.accumulate(idx)
-    held = np.where(last >= 0, base[np.maximum(last, 0)], np.nan)
-    with np.errstate(invalid="ignore"):
-        return np.asarray(g - held >= rule.gate_m, dtype=bool)
+        return None
+    return np.asarray(np.asarray(gate, dtype=np.float64) - rule.gate_offset >= rule.gate_m)
+
+
+def gate_offset(gates: Sequence[FloatArray], loaded: Sequence[NDArray[np.bool_]]) -> float:
+    """The usual height: the median of the gate channels gates (N_i,) over their loaded samples
+    loaded (N_i,) of the normal episodes; CalibrationError when no sample is loaded."""
+    values = [np.asarray(g, dtype=np.float64)[m] for g, m in zip(gates, loaded, strict=True)]
+    pooled = np.concatenate(values) if values else np.zeros(0)
+    if pooled.size == 0:
+        raise CalibrationError("the contact-loss gate needs loaded samples in the normal episodes")
+    return float(np.median(pooled))
 
 
 def contact_loss_stream(
@@ -302,7 +296,9 @@ def _stream(
 ) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
     """(run statistic (N,) [s], flag (N,), drop statistic (N,)) of the batch rule."""
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
-    unloaded = unloaded & ~explained(gate, loaded, rule)
+    ex = explained(gate, rule)
+    if ex is not None:  # an explained unloaded sample is neither unloaded nor loaded
+        unloaded = unloaded & ~ex
     n = unloaded.shape[0]
     run_u, run_l = _run_lengths(unloaded), _run_lengths(loaded)
     drop_all = np.where(unloaded, drop_fraction(force_z, command_z, rule), 0.0)
@@ -338,7 +334,6 @@ class ContactLoss:
         self.rule = rule
         # Without a drop trigger (the default) no window of past forces is kept per sample.
         self._drop_on = math.isfinite(rule.drop_threshold)
-        self._alpha = rule.gate_alpha
         self.reset()
 
     def reset(self) -> None:
@@ -348,7 +343,6 @@ class ContactLoss:
         self._unloaded = 0
         self._hold = 0
         self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
-        self._base = math.nan  # the gate channel's EMA over loaded samples
         self.statistic = 0.0  # [s] the current unloaded run while armed
         self.drop = 0.0  # the drop of the current sample while armed and unloaded (0: off)
 
@@ -366,14 +360,14 @@ class ContactLoss:
         else:
             unloaded = force_z < rule.unload_fraction * command_z
             scale = max(command_z, rule.drop_floor_n)
-        if gate is not None and rule.gate is not None:
-            # The baseline follows every loaded sample, held or not, as the batch form's does.
-            if not unloaded and force_z >= rule.unload_n:
-                b = self._base
-                self._base = gate if math.isnan(b) else b + self._alpha * (gate - b)
-            elif unloaded and gate - self._base >= rule.gate_m:
-                unloaded = False  # explained: counts for neither run
-                force_z = -math.inf  # ... nor as loaded
+        if (
+            unloaded
+            and gate is not None
+            and rule.gate is not None
+            and gate - rule.gate_offset >= rule.gate_m
+        ):
+            unloaded = False  # explained: counts for neither run
+            force_z = -math.inf  # ... nor as loaded
         if self._hold > 0:
             self._hold -= 1
             self.statistic = 0.0

@@ -49,6 +49,8 @@ from export.contact_loss import (
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    gate_offset,
+    unloaded_loaded,
 )
 from export.errors import CalibrationError
 from export.reflex import ReflexRule
@@ -370,6 +372,21 @@ def episode_contact_statistics(
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
     return np.where(before, 0.0, run), np.where(before, 0.0, drop)
+
+
+def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
+    """The rule's gate_offset on normal episodes: the median of its gate channel over their
+    loaded samples from each bundle's first tick (`export.contact_loss.gate_offset`)."""
+    gates, loaded = [], []
+    for ep in episodes:
+        tr = _contact_trace(ep)
+        g = tr.gate(rule, ep.name)
+        assert g is not None  # the rule has a gate
+        first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
+        _, mask = unloaded_loaded(tr.force_z, tr.command_z, rule)
+        gates.append(g)
+        loaded.append(mask & (tr.tick_s >= first))
+    return gate_offset(gates, loaded)
 
 
 def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bool_]:

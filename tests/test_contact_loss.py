@@ -19,6 +19,8 @@ from export.contact_loss import (
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    gate_offset,
+    unloaded_loaded,
 )
 from export.errors import BundleError, CalibrationError
 from export.evaluate import ContactTrace, EpisodeScores, judge
@@ -361,11 +363,11 @@ def test_the_gate_explains_coming_off_a_step_not_a_falling_table() -> None:
     fz, height = _step_and_drop()
     cmd = np.full_like(fz, 10.0)
     rule = ContactLossRule(0.05, command="target_force.z", drop_threshold=0.5)
-    gated = replace(rule, gate="height_over_path", gate_m=0.005)
+    gated = replace(rule, gate="height_over_path", gate_m=0.005, gate_offset=-0.004)
     # Ungated, both unloadings fire on the drop, the first 10 ms after the fall starts.
     _, flag = contact_loss_stream(fz, cmd, rule)
     assert 1200 <= np.flatnonzero(flag)[0] <= 1215 and flag[3000:3020].any()
-    # Gated, coming off the step (12 mm above its loaded average) counts for neither trigger:
+    # Gated, coming off the step (12 mm above the usual -4 mm) counts for neither trigger:
     # the drop never reaches it and the run restarts once the tool is back near its path.
     _, gflag = contact_loss_stream(fz, cmd, gated, height)
     assert not gflag[:2900].any()
@@ -384,14 +386,25 @@ def test_the_gate_explains_coming_off_a_step_not_a_falling_table() -> None:
     assert np.array_equal(np.array(got), gflag)
 
 
-def test_the_gate_baseline_follows_a_slow_change_of_height() -> None:
-    # The path is 10 mm off for the whole episode (a sponge thicker than planned): the EMA
-    # over loaded samples starts at the first loaded value, so nothing is explained.
+def test_the_gate_offset_is_calibrated_from_the_loaded_normal_samples() -> None:
+    # A sponge 15 mm thicker than planned: every height is 15 mm up. With the usual height
+    # left at 0 the falling table looks like coming off a step for its first 70 ms, so the rule
+    # fires late, on the run; calibrated on the loaded samples (the median, -4 + 15 mm), it
+    # fires exactly as before.
     fz, height = _step_and_drop()
     rule = ContactLossRule(0.05, drop_threshold=0.5, gate="height_over_path", gate_m=0.005)
-    _, offset = contact_loss_stream(fz, None, rule, height + 0.010)
-    _, plain = contact_loss_stream(fz, None, rule, height)
-    assert np.array_equal(offset, plain)
+    _, plain = contact_loss_stream(fz, None, replace(rule, gate_offset=-0.004), height)
+    _, uncalibrated = contact_loss_stream(fz, None, rule, height + 0.015)
+    first = int(np.flatnonzero(plain)[0])
+    assert 3000 < first < 3020 and np.flatnonzero(uncalibrated)[0] > first + 50
+    _, loaded = unloaded_loaded(fz, None, rule)
+    offset = gate_offset([height + 0.015], [loaded])
+    assert offset == pytest.approx(0.011)
+    _, calibrated = contact_loss_stream(fz, None, replace(rule, gate_offset=offset), height + 0.015)
+    assert np.array_equal(calibrated, plain)
+    with pytest.raises(CalibrationError, match="needs loaded samples"):
+        gate_offset([height], [np.zeros_like(loaded)])
+    rule = replace(rule, gate_offset=offset)
     assert ContactLossRule.from_json(rule.to_json(), "x") == rule
     old = {k: v for k, v in rule.to_json().items() if not k.startswith("gate")}
     assert ContactLossRule.from_json(old, "old.json").gate is None
@@ -402,7 +415,7 @@ def test_the_gate_baseline_follows_a_slow_change_of_height() -> None:
 def test_runtime_reads_the_gate_from_aux(tmp_path: Path) -> None:
     fz, height = _step_and_drop()
     bundle = make_toy_bundle(tmp_path / "b", L=4)
-    rule = ContactLossRule(0.05, drop_threshold=0.5, gate="height_over_path")
+    rule = ContactLossRule(0.05, drop_threshold=0.5, gate="height_over_path", gate_offset=-0.004)
     calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, contact_loss=rule)
     rt = DetectorRuntime(bundle)
     assert rt.aux_names == ("height_over_path",)

@@ -115,7 +115,10 @@ def calibrate(
     ] = None,
     contact_loss_gate_m: Annotated[
         float,
-        typer.Option(help="Height above the gate channel's loaded average that explains \\[m]."),
+        typer.Option(
+            help="Height above the gate channel's usual value (its median over the normal "
+            "episodes' loaded samples) that explains \\[m]."
+        ),
     ] = 0.005,
     allow_few_normal: Annotated[
         bool,
@@ -224,7 +227,7 @@ def calibrate(
                 else ""
             )
             gate = (
-                f", not while {cl.gate} is >= {cl.gate_m:g} above its loaded average"
+                f", not while {cl.gate} is >= {cl.gate_m:g} above its usual {cl.gate_offset:.4g}"
                 if cl.gate
                 else ""
             )
