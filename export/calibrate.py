@@ -84,39 +84,39 @@ class ScoredEpisode:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
-def command_samples(
-    runtime: DetectorRuntime, episode: EpisodeLog, name: str
+def _channel_samples(
+    episode: EpisodeLog, names: Sequence[str], name: str, needed_by: str
 ) -> NDArray[np.float64] | None:
-    """(N, C) command samples the bundle's `command` input needs (None for a velocity-only
-    bundle); CalibrationError naming the episode and the channel when one is missing."""
-    names = list(runtime.bundle.command_names)
+    """(N, len(names)) samples of channels `names` (None when there are none);
+    CalibrationError naming the episode, the channel and what needs it when one is missing."""
     if not names:
         return None
     for channel in names:
         if channel not in episode.columns:
             raise CalibrationError(
-                f"episode {name!r} has no channel {channel!r}, which the bundle's command "
-                "input needs (map it in the recipe's extras)"
+                f"episode {name!r} has no channel {channel!r}, which {needed_by} needs "
+                "(map it in the recipe's extras)"
             )
-    return episode.stack(names)
+    return episode.stack(list(names))
+
+
+def command_samples(
+    runtime: DetectorRuntime, episode: EpisodeLog, name: str
+) -> NDArray[np.float64] | None:
+    """(N, C) command samples the bundle's `command` input needs (None for a velocity-only
+    bundle); CalibrationError naming the episode and the channel when one is missing."""
+    return _channel_samples(
+        episode, runtime.bundle.command_names, name, "the bundle's command input"
+    )
 
 
 def aux_samples(
     runtime: DetectorRuntime, episode: EpisodeLog, name: str
 ) -> NDArray[np.float64] | None:
     """(N, A) samples of the channels the runtime's rules read beyond the graph
-    (`DetectorRuntime.aux_names`; None when it names none); CalibrationError naming the
-    episode and the channel when one is missing."""
-    names = list(runtime.aux_names)
-    if not names:
-        return None
-    for channel in names:
-        if channel not in episode.columns:
-            raise CalibrationError(
-                f"episode {name!r} has no channel {channel!r}, which the contact-loss rule's "
-                "gate reads (map it in the recipe's extras)"
-            )
-    return episode.stack(names)
+    (`DetectorRuntime.aux_names`; None when it names none); CalibrationError as for
+    `command_samples`."""
+    return _channel_samples(episode, runtime.aux_names, name, "the contact-loss rule's gate")
 
 
 def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:

@@ -213,7 +213,7 @@ class ContactTrace:
         if rule.gate not in self.gates:
             raise CalibrationError(
                 f"episode {name!r} has no channel {rule.gate!r}, which the contact-loss rule's "
-                "gate reads (map it in the recipe's extras)"
+                "gate needs (map it in the recipe's extras)"
             )
         return self.gates[rule.gate]
 

@@ -18,7 +18,7 @@ import pytest
 import yaml
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.writer import CompressionType, IndexType, Writer
-from rosbags.rosbag2 import Reader, StoragePlugin
+from rosbags.rosbag2 import Reader
 from rosbags.rosbag2 import Writer as Rosbag2Writer
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -30,6 +30,7 @@ from pipeline.ingest import read_episode
 from pipeline.readers import open_log
 from pipeline.readers.mcap import McapLogReader
 from pipeline.recipe import load_recipe
+from tests.synthetic.writers import write_service_event_bag
 
 N = 30
 VALUES = [0.25 + i for i in range(N)]  # one "<i>.25" text per message in JSON
@@ -61,20 +62,8 @@ def _values(path: Path) -> list[float]:
 
 
 def _service_event_mcap(tmp_path: Path) -> Path:
-    """A ROS2 bag with mcap storage (rosbags), holding a service-event and a Float64 topic."""
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    typs = get_types_from_msg("int64 a\nint64 b", "example_interfaces/srv/AddTwoInts_Event")
-    store.register(typs)
-    (event_type,) = typs
-    types: Any = store.types
-    bag = tmp_path / "srv"
-    with Rosbag2Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        event = writer.add_connection("/add/_service_event", event_type, typestore=store)
-        value = writer.add_connection("/w", "std_msgs/msg/Float64", typestore=store)
-        writer.write(event, 1, store.serialize_cdr(types[event_type](a=1, b=2), event_type))
-        msg = types["std_msgs/msg/Float64"](data=2.5)
-        writer.write(value, 2, store.serialize_cdr(msg, "std_msgs/msg/Float64"))
-    (mcap,) = bag.glob("*.mcap")
+    """The .mcap of a ROS2 bag with mcap storage holding a service-event and a Float64 topic."""
+    (mcap,) = write_service_event_bag(tmp_path / "srv", "mcap").glob("*.mcap")
     return mcap
 
 

@@ -353,22 +353,7 @@ def test_ros2_declared_count_mismatch_is_an_error(tmp_path: Path, episode: Episo
 
 
 def test_ros2_service_event_topics_are_filtered(tmp_path: Path) -> None:
-    from rosbags.rosbag2 import Writer
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    # rosbags names the type example_interfaces/srv/msg/AddTwoInts_Event
-    typs = get_types_from_msg("int64 a\nint64 b", "example_interfaces/srv/AddTwoInts_Event")
-    store.register(typs)
-    (event_type,) = typs
-    types: Any = store.types
-    path = tmp_path / "srv"
-    with Writer(path, version=9) as writer:
-        event = writer.add_connection("/add/_service_event", event_type, typestore=store)
-        wrench = writer.add_connection("/w", "std_msgs/msg/Float64", typestore=store)
-        writer.write(event, 1, store.serialize_cdr(types[event_type](a=1, b=2), event_type))
-        value = types["std_msgs/msg/Float64"](data=2.5)
-        writer.write(wrench, 2, store.serialize_cdr(value, "std_msgs/msg/Float64"))
+    path = writers.write_service_event_bag(tmp_path / "srv")
     reader = open_log(path)
     assert isinstance(reader, Rosbag2LogReader)
     assert list(reader.topics()) == ["/w"]

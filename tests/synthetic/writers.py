@@ -526,3 +526,25 @@ __all__ = [
     "write_rosbag1",
     "write_rosbag2",
 ]
+
+
+def write_service_event_bag(path: Path, storage: Literal["sqlite3", "mcap"] = "sqlite3") -> Path:
+    """A rosbag2 folder (rosbags writer, Humble types) holding one message of the ROS2 service-
+    event topic /add/_service_event and one std_msgs/Float64 2.5 on /w, at log times 1 and 2."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    # rosbags names the type example_interfaces/srv/msg/AddTwoInts_Event
+    typs = get_types_from_msg("int64 a\nint64 b", "example_interfaces/srv/AddTwoInts_Event")
+    store.register(typs)
+    (event_type,) = typs
+    types: Any = store.types
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        event = writer.add_connection("/add/_service_event", event_type, typestore=store)
+        value = writer.add_connection("/w", "std_msgs/msg/Float64", typestore=store)
+        writer.write(event, 1, store.serialize_cdr(types[event_type](a=1, b=2), event_type))
+        msg = types["std_msgs/msg/Float64"](data=2.5)
+        writer.write(value, 2, store.serialize_cdr(msg, "std_msgs/msg/Float64"))
+    return path
