@@ -72,7 +72,8 @@ class ScoredEpisode:
     """Tick-rate output of the runtime on one episode.
 
     tick_s: (K,) tick times [s] from the episode's first sample; score: (K,) [nat], nan where
-    the runtime faulted; fault: (K,) bool; events: abnormal events with times in s from start.
+    the runtime faulted; fault: (K,) bool; events: abnormal events with times in s from start;
+    released_s: per event, when the disturbance physically ended [s] (None: not known).
     """
 
     name: str
@@ -82,6 +83,7 @@ class ScoredEpisode:
     duration_s: float
     events: list[tuple[str, float, float]] = field(default_factory=list)
     metadata: dict[str, Any] = field(default_factory=dict)
+    released_s: list[float | None] = field(default_factory=list)
 
 
 def _channel_samples(
@@ -148,11 +150,9 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
             scores.append(det.score)
             faults.append(not math.isfinite(det.score))
     t0 = int(t_ns[0])
-    events = [
-        (ev.kind, (ev.start_ns - t0) / 1e9, (ev.end_ns - t0) / 1e9)
-        for ev in episode.events
-        if is_abnormal_event(ev.kind)
-    ]
+    abnormal = [ev for ev in episode.events if is_abnormal_event(ev.kind)]
+    events = [(ev.kind, (ev.start_ns - t0) / 1e9, (ev.end_ns - t0) / 1e9) for ev in abnormal]
+    released = [None if ev.released_ns is None else (ev.released_ns - t0) / 1e9 for ev in abnormal]
     return ScoredEpisode(
         name=name,
         tick_s=(np.asarray(ticks, dtype=np.int64) - t0) / 1e9,
@@ -161,6 +161,7 @@ def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> S
         duration_s=float(t_ns[-1] - t0) / 1e9,
         events=events,
         metadata=dict(episode.metadata),
+        released_s=released,
     )
 
 

@@ -95,10 +95,12 @@ def read_for_runtime(
     With cache_dir, the ingested episode is kept there as canonical Parquet named by the
     dataset cache's key (`pipeline.build.cache_key`) and the rate, so calibrating and
     evaluating several bundles on the same files decodes each file once (MCAP decoding at
-    1 kHz costs about 1 s per 12 s episode). sha256: the source's, when the caller has it.
+    1 kHz costs about 1 s per 12 s episode). The key covers the episode's other files (channel
+    `file`), so a changed partner file is decoded again. sha256: `pipeline.ingest.episode_sha256`
+    of the episode, when the caller has it.
     """
     from pipeline.build import cache_key
-    from pipeline.ingest import is_canonical, read_episode, source_sha256, write_canonical
+    from pipeline.ingest import episode_sha256, is_canonical, read_episode, write_canonical
     from pipeline.recipe import load_recipe
 
     if path.suffix == ".parquet" and is_canonical(path):
@@ -106,7 +108,7 @@ def read_for_runtime(
     if cache_dir is None:
         return read_episode(path, recipe, rate_hz=rate_hz)
     rec = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
-    key = cache_key(rec, sha256 or source_sha256(path))
+    key = cache_key(rec, sha256 or episode_sha256(path, rec))
     entry = Path(cache_dir) / f"{key}-{rate_hz or 'recipe'}hz.parquet"
     if entry.is_file():
         return read_episode(entry, rec, rate_hz=None)

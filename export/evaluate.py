@@ -14,8 +14,15 @@ Judging rules (`detector_report`), per detector:
   latency runs from the ground-truth start to the first such tick.
 - A false alarm is a rising edge of the flag in an episode without abnormal events
   (`normal.false_alarms`); its rate per hour has a one-sided 95 % Poisson upper bound.
-- `outside_event_alarms`: rising edges in event episodes outside every [start, end + grace);
-  `outside_alarms` lists them ({episode, scenario, t_s}) so that each can be looked at.
+- `outside_event_alarms`: rising edges in event episodes outside every [start, stop + grace),
+  where stop is the later of the event's end and its release (`released_ns`, when the
+  disturbance physically ended: the tray taken away, the forearm withdrawn), as the closed
+  loop's `outside_entries` count them; `outside_alarms` lists them ({episode, scenario, t_s})
+  so that each can be looked at. A tray the arm stopped touching still sits in the workspace
+  until its release, and the arm may touch it again below the contact onset that ends the
+  event, so an alarm before the release is not an alarm away from the event. So that the
+  difference stays visible, `alarms_before_release` counts the rising edges in
+  [end + grace, release + grace), which the end-only rule counted as outside too.
 """
 
 from __future__ import annotations
@@ -56,7 +63,7 @@ from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration
-from pipeline.ingest import source_sha256
+from pipeline.ingest import episode_sha256
 from pipeline.recipe import load_recipe
 
 GRACE_S = 0.5
@@ -78,12 +85,17 @@ def poisson_upper95(count: int, hours: float) -> float | None:
 
 
 def match_events(
-    tick_s: FloatArray, flag: NDArray[np.bool_], events: Sequence[EventSpan], grace_s: float
+    tick_s: FloatArray,
+    flag: NDArray[np.bool_],
+    events: Sequence[EventSpan],
+    grace_s: float,
+    released_s: Sequence[float | None] = (),
 ) -> tuple[list[dict[str, Any]], int]:
     """(per-event {kind, start_s, end_s, detected, latency_ms}, rising edges outside events).
 
     tick_s (K,) [s] and flag (K,) are one detector's output on one episode; events hold
-    (kind, start_s, end_s) of its abnormal events.
+    (kind, start_s, end_s) of its abnormal events, released_s their release times [s] (see
+    `event_mask`).
     """
     rows: list[dict[str, Any]] = []
     for kind, start, end in events:
@@ -99,31 +111,39 @@ def match_events(
                 "latency_ms": latency,
             }
         )
-    return rows, len(outside_alarm_times(tick_s, flag, event_mask(tick_s, events, grace_s)))
+    inside = event_mask(tick_s, events, grace_s, released_s)
+    return rows, len(outside_alarm_times(tick_s, flag, inside))
 
 
 def outside_alarm_times(
     tick_s: FloatArray, flag: NDArray[np.bool_], inside: NDArray[np.bool_]
 ) -> list[float]:
     """Times [s] (ticks tick_s (K,)) of the rising edges of flag (K,) where inside (K,) is
-    False: the alarms away from every event's [start, end + grace)."""
+    False: the alarms away from every event (see `event_mask`)."""
     edges = rising_edges(flag)
     return [float(tick_s[i]) for i in edges if not inside[i]]
 
 
 def event_mask(
-    tick_s: FloatArray, events: Sequence[EventSpan], grace_s: float
+    tick_s: FloatArray,
+    events: Sequence[EventSpan],
+    grace_s: float,
+    released_s: Sequence[float | None] = (),
 ) -> NDArray[np.bool_]:
-    """(K,) True at ticks inside some event's [start, end + grace_s)."""
+    """(K,) True at ticks inside some event's [start, stop + grace_s), stop the later of its
+    end and its release released_s[i] [s] (None or absent: the end)."""
     inside = np.zeros(tick_s.shape[0], dtype=bool)
-    for _, start, end in events:
-        inside |= (tick_s >= start) & (tick_s < end + grace_s)
+    for i, (_, start, end) in enumerate(events):
+        release = released_s[i] if i < len(released_s) else None
+        stop = end if release is None else max(end, release)
+        inside |= (tick_s >= start) & (tick_s < stop + grace_s)
     return inside
 
 
 @dataclass(frozen=True)
 class FlaggedEpisode:
-    """One detector's flag on one episode: tick_s (K,) [s from first sample], flag (K,) bool."""
+    """One detector's flag on one episode: tick_s (K,) [s from first sample], flag (K,) bool;
+    released_s: per event, its release [s] (None: not known)."""
 
     name: str
     scenario: str
@@ -131,12 +151,13 @@ class FlaggedEpisode:
     events: list[EventSpan]
     tick_s: FloatArray
     flag: NDArray[np.bool_]
+    released_s: list[float | None] = field(default_factory=list)
 
 
 def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S) -> dict[str, Any]:
     """The REPORT of one detector over episodes (module docstring), with per-kind summaries."""
     events: list[dict[str, Any]] = []
-    outside = 0
+    outside = before_release = 0
     normal_n, normal_alarms, normal_s = 0, 0, 0.0
     per_scenario: dict[str, dict[str, Any]] = {}
     outside_list: list[dict[str, Any]] = []
@@ -144,9 +165,13 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
         if ep.events:
             rows, _ = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
             events += [{"episode": ep.name, "scenario": ep.scenario, **r} for r in rows]
-            inside = event_mask(ep.tick_s, ep.events, grace_s)
+            inside = event_mask(ep.tick_s, ep.events, grace_s, ep.released_s)
             times = outside_alarm_times(ep.tick_s, ep.flag, inside)
             outside += len(times)
+            end_only = outside_alarm_times(
+                ep.tick_s, ep.flag, event_mask(ep.tick_s, ep.events, grace_s)
+            )
+            before_release += len(end_only) - len(times)
             outside_list += [{"episode": ep.name, "scenario": ep.scenario, "t_s": t} for t in times]
             continue
         alarms = int(rising_edges(ep.flag).size)
@@ -174,6 +199,7 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
         },
         "outside_event_alarms": outside,
         "outside_alarms": outside_list,
+        "alarms_before_release": before_release,
         "summary": latency_summary(events),
         "per_kind": per_kind,
         "per_scenario": per_scenario,
@@ -229,6 +255,7 @@ class EpisodeScores:
     duration_s: float
     events: list[EventSpan]
     bundle: ScoredEpisode
+    released_s: list[float | None] = field(default_factory=list)
     streams: dict[str, Stream] = field(default_factory=dict)
     if_ticks: FloatArray = field(default_factory=lambda: np.zeros(0))
     if_features: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -262,8 +289,8 @@ def _score_path(path: str) -> EpisodeScores:
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
-    digest = source_sha256(p)
     recipe = _WORKER["recipe"]
+    digest = episode_sha256(p, recipe)  # with the episode's other files (channel `file`)
     rate = feed_rate_for(p, recipe, _WORKER["rate_hz"], runtime.bundle.rate_hz)
     log = read_for_runtime(p, recipe, rate, _WORKER["cache_dir"], sha256=digest)
     scored = score_episode(runtime, log, p.stem)
@@ -275,6 +302,7 @@ def _score_path(path: str) -> EpisodeScores:
         duration_s=scored.duration_s,
         events=list(scored.events),
         bundle=scored,
+        released_s=list(scored.released_s),
         feed_rate_hz=float(log.metadata.get("rate_hz") or rate or recipe.rate_hz),
     )
     reflex: ReflexRule = _WORKER["reflex"]
@@ -352,7 +380,9 @@ def score_files(
 
 
 def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> FlaggedEpisode:
-    return FlaggedEpisode(ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag)
+    return FlaggedEpisode(
+        ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag, list(ep.released_s)
+    )
 
 
 def _contact_trace(ep: EpisodeScores) -> ContactTrace:
@@ -576,7 +606,7 @@ def format_tables(result: dict[str, Any]) -> list[str]:
     w = max(len(n) for n in dets) + 2
     lines = [
         f"{'detector':<{w}}detected  median ms  <=70 ms   false alarms (normal)"
-        "       per h (95% up)  outside events"
+        "       per h (95% up)  outside events (+ before release)"
     ]
     for name, rep in dets.items():
         s, n = rep["summary"], rep["normal"]
@@ -586,6 +616,7 @@ def format_tables(result: dict[str, Any]) -> list[str]:
             f"{name:<{w}}{s['detected']:>3}/{s['n']:<5}{_ms(s['median_latency_ms']):>9}  "
             f"{s['within_70ms']:>3}/{s['n']:<5} {n['false_alarms']:>4} in {n['minutes']:5.1f} min"
             f" ({n['episodes']} ep.)   {per_h:>5} ({up:>4})  {rep['outside_event_alarms']:>5}"
+            f" (+{rep.get('alarms_before_release', 0)})"
         )
     kinds = sorted({k for rep in dets.values() for k in rep["per_kind"]})
     if kinds:

@@ -55,6 +55,24 @@ def test_match_events_latency_grace_and_outside_alarms() -> None:
     assert rows[0]["latency_ms"] == 0.0 and outside == 1
 
 
+def test_alarms_before_the_release_are_not_outside_the_event() -> None:
+    """The tray the arm stopped touching at 3.0 s is taken away at 5.0 s: an alarm at 4.0 s is
+    part of the event (counted in alarms_before_release), one at 6.0 s is outside it."""
+    events = [("collision", 2.0, 3.0)]
+    flag = _flag((2.1, 2.3), (4.0, 4.1), (6.0, 6.1))
+    _, end_only = match_events(T, flag, events, 0.5)
+    _, with_release = match_events(T, flag, events, 0.5, [5.0])
+    assert (end_only, with_release) == (2, 1)
+    # A release before the end (or unknown) leaves the end as the stop.
+    assert match_events(T, flag, events, 0.5, [2.5])[1] == 2
+    assert match_events(T, flag, events, 0.5, [None])[1] == 2
+    ep = FlaggedEpisode("e", "collision", 10.0, events, T, flag, [5.0])
+    rep = detector_report([ep])
+    assert rep["outside_event_alarms"] == 1 and rep["alarms_before_release"] == 1
+    ((alarm,),) = [rep["outside_alarms"]]
+    assert alarm["t_s"] == pytest.approx(6.0, abs=0.011)
+
+
 def test_detector_report_counts_rising_edges_on_normal_episodes() -> None:
     normal = [
         FlaggedEpisode("n0", "flat", 10.0, [], T, _flag((0.0, 0.2), (5.0, 5.1), (5.2, 5.3))),

@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 import yaml
 
+from export.calibration_run import read_for_runtime
 from pipeline.align import design_anti_alias
 from pipeline.errors import ReaderError, SchemaError
 from pipeline.ingest import ingest_file
@@ -548,6 +549,16 @@ def test_one_signal_per_file_is_joined_by_stamp_into_one_episode(tmp_path: Path)
     assert code == 0 and "(0 reused from cache)" in output  # the other file is part of the key
     (source,) = json.loads((tmp_path / "ds" / "info.json").read_text())["provenance"]["sources"]
     assert source["sha256"] != first
+    # evaluate's and calibrate's feed cache is keyed by both files as well: a changed partner
+    # file is read again, not served from the entry of the old one.
+    cache = tmp_path / "feed"
+    before = read_for_runtime(episodes / "trial1_force.csv", rec, None, cache)
+    frame = pd.read_csv(episodes / "trial1_vel.csv")
+    frame["lin_vel.x"] += 0.5
+    frame.to_csv(episodes / "trial1_vel.csv", index=False)
+    after = read_for_runtime(episodes / "trial1_force.csv", rec, None, cache)
+    shift = np.asarray(after.columns["lin_vel.x"]) - np.asarray(before.columns["lin_vel.x"])
+    assert np.allclose(shift, 0.5) and len(list(cache.iterdir())) == 2
     (episodes / "trial1_vel.csv").unlink()
     code, output = cli_dataset(rec.path, tmp_path / "ds2")
     assert code == 1 and not (tmp_path / "ds2").exists()
