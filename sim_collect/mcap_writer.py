@@ -4,10 +4,17 @@ Topics (log_time and header stamp = the sample's `t_ns`):
 - `/ft_sensor/wrench` geometry_msgs/msg/WrenchStamped, frame_id "tool" (force.*, torque.*)
 - `/tcp/twist` geometry_msgs/msg/TwistStamped, frame_id "tool" (lin_vel.*, ang_vel.*)
 - `/tcp/pose` geometry_msgs/msg/PoseStamped, frame_id "world" (pos.*, quat.*), if present
-- `/controller/state` JSON (t_ns, mode, stiffness_scale, target_force, height_over_path,
-  abnormal_score), the keys whose columns are present
-- `/scenario/events` JSON (kind, start_ns, end_ns and, when known, released_ns: when the
-  disturbance physically ended), one message per event at log_time start_ns
+- `/controller/state` std_msgs/msg/String holding a JSON object (t_ns, mode, stiffness_scale,
+  target_force, height_over_path, abnormal_score), the keys whose columns are present
+- `/scenario/events` std_msgs/msg/String holding a JSON object (kind, start_ns, end_ns and,
+  when known, released_ns: when the disturbance physically ended), one message per event at
+  log_time start_ns
+
+Every channel is CDR with a ros2msg schema, so ROS 2 tools (rosbags' AnyReader, `ros2 bag`,
+Foxglove) open the file; the two JSON channels carry channel metadata `content_type:
+application/json` and their JSON schema (`json_schema`), by which `pipeline.readers.mcap`
+hands their messages on as decoded objects. (Earlier files had JSON-encoded channels with
+jsonschema schemas; the readers still take them, AnyReader does not.)
 - metadata record "episode": the episode's metadata, str values verbatim, others JSON-encoded.
 
 Other columns (label, event, ...) are not written: labels follow from the events.
@@ -27,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -37,6 +45,7 @@ from numpy.typing import NDArray
 
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import SchemaError
+from pipeline.readers.mcap import CONTENT_TYPE_KEY, JSON_CONTENT_TYPE
 from pipeline.schema import FORCE_NAMES, TORQUE_NAMES, VELOCITY_NAMES
 
 WRENCH_TOPIC = "/ft_sensor/wrench"
@@ -51,8 +60,12 @@ WORLD_FRAME = "world"
 WRENCH_TYPE = "geometry_msgs/msg/WrenchStamped"
 TWIST_TYPE = "geometry_msgs/msg/TwistStamped"
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
+STRING_TYPE = "std_msgs/msg/String"
+STRING_MSGDEF = "string data\n"
 STATE_SCHEMA_NAME = "forcewatch/ControllerState"
 EVENT_SCHEMA_NAME = "forcewatch/ScenarioEvent"
+_CDR_LE = b"\x00\x01\x00\x00"
+_UINT32 = struct.Struct("<I")
 
 POSITION_NAMES: tuple[str, ...] = ("pos.x", "pos.y", "pos.z")
 # geometry_msgs/Quaternion field order is x, y, z, w.
@@ -194,6 +207,12 @@ def encode_stamped_cdr(
     return rec.tobytes(), size
 
 
+def cdr_string(text: bytes) -> bytes:
+    """A std_msgs/msg/String CDR_LE payload holding `text` (UTF-8): encapsulation, uint32
+    length with the NUL, the bytes, NUL (what mcap_ros2's encoder writes)."""
+    return _CDR_LE + _UINT32.pack(len(text) + 1) + text + b"\x00"
+
+
 def _state_json(t_ns: int, fields: list[tuple[str, float]]) -> bytes:
     parts = [f'"t_ns":{t_ns}']
     for key, value in fields:
@@ -201,7 +220,7 @@ def _state_json(t_ns: int, fields: list[tuple[str, float]]) -> bytes:
             parts.append(f'"mode":{int(value)}')
         elif math.isfinite(value):
             parts.append(f'"{key}":{float(value)!r}')
-    return ("{" + ",".join(parts) + "}").encode()
+    return cdr_string(("{" + ",".join(parts) + "}").encode())
 
 
 class McapEpisodeWriter:
@@ -257,21 +276,14 @@ class McapEpisodeWriter:
             POSE_TOPIC: self._writer.register_schema(
                 POSE_TYPE, SchemaEncoding.ROS2, POSE_MSGDEF.encode()
             ),
-            STATE_TOPIC: self._writer.register_schema(
-                STATE_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(STATE_JSON_SCHEMA).encode()
-            ),
-            EVENTS_TOPIC: self._writer.register_schema(
-                EVENT_SCHEMA_NAME, SchemaEncoding.JSONSchema, json.dumps(EVENT_JSON_SCHEMA).encode()
-            ),
         }
-        self._encodings = {
-            WRENCH_TOPIC: MessageEncoding.CDR,
-            TWIST_TOPIC: MessageEncoding.CDR,
-            POSE_TOPIC: MessageEncoding.CDR,
-            STATE_TOPIC: MessageEncoding.JSON,
-            EVENTS_TOPIC: MessageEncoding.JSON,
-        }
+        string_schema = self._writer.register_schema(
+            STRING_TYPE, SchemaEncoding.ROS2, STRING_MSGDEF.encode()
+        )
+        self._schema_ids[STATE_TOPIC] = self._schema_ids[EVENTS_TOPIC] = string_schema
         self._frames = {WRENCH_TOPIC: TOOL_FRAME, TWIST_TOPIC: TOOL_FRAME, POSE_TOPIC: WORLD_FRAME}
+        self._json_schemas = {STATE_TOPIC: STATE_JSON_SCHEMA, EVENTS_TOPIC: EVENT_JSON_SCHEMA}
+        self._cdr = MessageEncoding.CDR
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._n_samples = 0
@@ -295,19 +307,23 @@ class McapEpisodeWriter:
         cid = self._channels.get(topic)
         if cid is None:
             meta = {"frame_id": self._frames[topic]} if topic in self._frames else {}
-            cid = self._writer.register_channel(
-                topic, self._encodings[topic], self._schema_ids[topic], meta
-            )
+            if topic in self._json_schemas:
+                meta = {
+                    CONTENT_TYPE_KEY: JSON_CONTENT_TYPE,
+                    "json_schema": json.dumps(self._json_schemas[topic], sort_keys=True),
+                }
+            cid = self._writer.register_channel(topic, self._cdr, self._schema_ids[topic], meta)
             self._channels[topic] = cid
             self._sequence[topic] = 0
         return cid
 
     def write_event(self, event: Event) -> None:
-        """One /scenario/events message (JSON `Event.to_json`) at log_time start_ns."""
+        """One /scenario/events message (a String of JSON `Event.to_json`) at log_time
+        start_ns."""
         cid = self._channel(EVENTS_TOPIC)
         seq = self._sequence[EVENTS_TOPIC]
         self._sequence[EVENTS_TOPIC] = seq + 1
-        data = json.dumps(event.to_json()).encode()
+        data = cdr_string(json.dumps(event.to_json()).encode())
         self._writer.add_message(
             channel_id=cid,
             log_time=int(event.start_ns),

@@ -20,11 +20,14 @@ from sim_collect.mcap_writer import (
     POSE_MSGDEF,
     POSE_TOPIC,
     STATE_TOPIC,
+    STRING_MSGDEF,
+    STRING_TYPE,
     TWIST_MSGDEF,
     TWIST_TOPIC,
     WRENCH_MSGDEF,
     WRENCH_TOPIC,
     McapEpisodeWriter,
+    cdr_string,
     encode_stamped_cdr,
     write_episode_mcap,
 )
@@ -35,19 +38,19 @@ GEOMETRY = (WRENCH_TOPIC, TWIST_TOPIC, POSE_TOPIC)
 
 
 def read_all(path: Path, seeking: bool = True) -> dict[str, list[tuple[int, int, Any]]]:
-    """topic -> [(log_time, publish_time, decoded)] in file order; JSON decoded by json."""
+    """topic -> [(log_time, publish_time, decoded)] in file order; the JSON in the Strings of
+    channels marked content_type application/json decoded by json."""
     out: dict[str, list[tuple[int, int, Any]]] = {}
     with path.open("rb") as f:
         cls = SeekingReader if seeking else NonSeekingReader
         reader = cls(f, decoder_factories=[DecoderFactory()])
         ros2 = DecoderFactory()
         for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.message_encoding == "json":
-                value: Any = json.loads(message.data)
-            else:
-                decoder = ros2.decoder_for(channel.message_encoding, schema)
-                assert decoder is not None
-                value = decoder(message.data)
+            decoder = ros2.decoder_for(channel.message_encoding, schema)
+            assert decoder is not None
+            value: Any = decoder(message.data)
+            if channel.metadata.get("content_type") == "application/json":
+                value = json.loads(value.data)
             out.setdefault(channel.topic, []).append(
                 (message.log_time, message.publish_time, value)
             )
@@ -116,7 +119,15 @@ def test_round_trip_values_stamps_frames_events_metadata(tmp_path: Path, episode
     assert schemas[TWIST_TOPIC].name == "geometry_msgs/msg/TwistStamped"
     assert schemas[POSE_TOPIC].name == "geometry_msgs/msg/PoseStamped"
     assert {schemas[t].encoding for t in GEOMETRY} == {"ros2msg"}
-    assert {schemas[t].encoding for t in (STATE_TOPIC, EVENTS_TOPIC)} == {"jsonschema"}
+    # The JSON topics are std_msgs/String (a ros2msg schema, CDR) marked as JSON, with the
+    # JSON schema of their objects in the channel metadata: every channel is ROS 2.
+    assert {schemas[t].encoding for t in (STATE_TOPIC, EVENTS_TOPIC)} == {"ros2msg"}
+    assert {schemas[t].name for t in (STATE_TOPIC, EVENTS_TOPIC)} == {"std_msgs/msg/String"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    marked = {c.topic: c.metadata for c in summary.channels.values() if "json_schema" in c.metadata}
+    assert set(marked) == {STATE_TOPIC, EVENTS_TOPIC}
+    assert {m["content_type"] for m in marked.values()} == {"application/json"}
+    assert json.loads(marked[STATE_TOPIC]["json_schema"])["required"] == ["t_ns"]
     assert summary.statistics is not None
     stats = summary.statistics.channel_message_counts
     counts = {summary.channels[cid].topic: n for cid, n in stats.items()}
@@ -263,3 +274,9 @@ def test_simulator_episode_round_trips(tmp_path: Path):
     np.testing.assert_array_equal(
         [s["stiffness_scale"] for s in state], ep.columns["stiffness_scale"]
     )
+
+
+@pytest.mark.parametrize("text", ["", "{}", '{"kind":"collision","start_ns":1}', "é" * 3])
+def test_string_payloads_are_byte_identical_to_mcap_ros2(text: str) -> None:
+    encoder = serialize_dynamic(STRING_TYPE, STRING_MSGDEF)[STRING_TYPE]
+    assert cdr_string(text.encode()) == bytes(encoder({"data": text}))

@@ -214,7 +214,7 @@ def test_no_header_stamp(files: dict[str, Path]) -> None:
     with pytest.raises(ReaderError) as exc:
         list(open_log(files["mcap"]).read_fields(STATE_TOPIC, ["mode"]))
     assert _message(exc) == (
-        f"forcewatch/ControllerState on {STATE_TOPIC} in a.mcap has no header stamp (the "
+        f"JSON in std_msgs/msg/String on {STATE_TOPIC} in a.mcap has no header stamp (the "
         "message has: t_ns, mode, stiffness_scale, target_force, height_over_path); use stamp 'log'"
     )
     # A JSON field holding int nanoseconds can be the stamp.
@@ -225,7 +225,10 @@ def test_no_header_stamp(files: dict[str, Path]) -> None:
 def test_non_json_topic(files: dict[str, Path]) -> None:
     with pytest.raises(ReaderError) as exc:
         list(open_log(files["mcap"]).read_json(WRENCH_TOPIC))
-    assert _message(exc) == f"topic {WRENCH_TOPIC} in a.mcap is not JSON (encoding cdr)"
+    assert _message(exc) == (
+        f"topic {WRENCH_TOPIC} in a.mcap is not JSON (encoding cdr; expected JSON, or "
+        "std_msgs/msg/String with channel metadata content_type: application/json)"
+    )
     with pytest.raises(ReaderError) as exc:
         list(open_log(files["ros2"]).read_json(WRENCH_TOPIC))
     assert _message(exc) == (

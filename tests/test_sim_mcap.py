@@ -1,4 +1,4 @@
-"""Simulated episodes on disk: MCAP read back with mcap's reader, the collect and plot verbs."""
+"""Simulated episodes on disk: MCAP read back with rosbags' AnyReader; collect and plot."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader
-from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
 from typer.testing import CliRunner
 
 from forcewatch.cli import build_app
@@ -21,22 +21,21 @@ from sim_collect.runner import run_episode
 
 
 def _read(path: Path) -> tuple[dict[str, list[Any]], dict[str, str], dict[str, str]]:
-    """Decoded messages per topic, schema name per topic, and the episode metadata record."""
-    factory = DecoderFactory()
+    """Decoded messages per topic, type per topic, and the episode metadata record.
+
+    Messages are read with rosbags' AnyReader, as a ROS 2 user would open the file (it refuses
+    files with a channel that is not ROS 2); the JSON in the String topics is decoded by json.
+    """
     by_topic: dict[str, list[Any]] = {}
     schemas: dict[str, str] = {}
-    with path.open("rb") as f:
-        for schema, channel, message in NonSeekingReader(f).iter_messages():
-            assert schema is not None
-            schemas[channel.topic] = schema.name
-            if channel.message_encoding == "cdr":
-                decoder = factory.decoder_for("cdr", schema)
-                assert decoder is not None, channel.topic
-                decoded = decoder(message.data)
-            else:
-                assert channel.message_encoding == "json"
-                decoded = json.loads(message.data)
-            by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
+    with AnyReader([path]) as reader:
+        for conn in reader.connections:
+            schemas[conn.topic] = conn.msgtype
+        for conn, timestamp, raw in reader.messages(connections=reader.connections):
+            decoded: Any = reader.deserialize(raw, conn.msgtype)
+            if conn.msgtype == "std_msgs/msg/String":
+                decoded = json.loads(decoded.data)
+            by_topic.setdefault(conn.topic, []).append((timestamp, decoded))
     with path.open("rb") as f:
         meta = {r.name: dict(r.metadata) for r in NonSeekingReader(f).iter_metadata()}
     return by_topic, schemas, meta["episode"]
@@ -49,6 +48,7 @@ def test_episode_mcap_has_types_rates_frames_and_events(tmp_path: Path) -> None:
     assert schemas["/ft_sensor/wrench"] == "geometry_msgs/msg/WrenchStamped"
     assert schemas["/tcp/twist"] == "geometry_msgs/msg/TwistStamped"
     assert schemas["/tcp/pose"] == "geometry_msgs/msg/PoseStamped"
+    assert schemas["/controller/state"] == schemas["/scenario/events"] == "std_msgs/msg/String"
     for topic, frame in (
         ("/ft_sensor/wrench", "tool"),
         ("/tcp/twist", "tool"),
@@ -68,6 +68,10 @@ def test_episode_mcap_has_types_rates_frames_and_events(tmp_path: Path) -> None:
     np.testing.assert_allclose(wrench[:, 2], ep.columns["force.z"])
     state = topics["/controller/state"]
     assert len(state) == 3000 and {"mode", "stiffness_scale", "target_force"} <= set(state[0][1])
+    np.testing.assert_array_equal([m["t_ns"] for _, m in state], [t for t, _ in state])
+    np.testing.assert_array_equal(
+        [m["target_force"] for _, m in state], ep.columns["target_force.z"]
+    )
     (ev,) = [m for _, m in topics["/scenario/events"]]
     assert ev["kind"] == "dragging" and ev["start_ns"] == ep.events[0].start_ns
     # The pull is still on at the end of 3 s: no released_ns is written.

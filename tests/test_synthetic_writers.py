@@ -115,9 +115,9 @@ def test_mcap_ros2_is_the_sim_writer(tmp_path: Path, episode: EpisodeLog):
     with path.open("rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
             decoder = factory.decoder_for(channel.message_encoding, schema)
-            value = decoder(message.data) if decoder else json.loads(message.data)
-            rows.setdefault(channel.topic, []).append((message.log_time, value))
-    check(episode, rows)
+            assert decoder is not None, channel.topic  # every channel is ROS 2, JSON ones too
+            rows.setdefault(channel.topic, []).append((message.log_time, decoder(message.data)))
+    check(episode, rows, json_strings=True)
 
 
 @pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])

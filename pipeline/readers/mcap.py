@@ -8,6 +8,9 @@ CRC does not match, are scanned with mcap's streaming StreamReader. Chunk and da
 are validated wherever the file has them (mcap leaves this off unless asked), so a flipped bit
 is an error, not a wrong number.
 ROS2 service-event topics are left out of the topics, as in the ROS2 bag reader.
+A std_msgs/msg/String channel whose metadata says `content_type: application/json` (the JSON
+topics of `sim_collect`'s episodes, so that ROS 2 tools open them) is handed on as the decoded
+JSON of each message's `data`, like a JSON-encoded channel.
 """
 
 from __future__ import annotations
@@ -59,6 +62,25 @@ _READ_ERRORS = (
     ZstdError,
     RuntimeError,  # lz4.frame's error for damaged data
 )
+
+
+CONTENT_TYPE_KEY = "content_type"
+JSON_CONTENT_TYPE = "application/json"
+STRING_TYPE = "std_msgs/msg/String"
+
+
+def is_json_string(channel: Channel, schema: Schema | None) -> bool:
+    """Whether a channel is a std_msgs/msg/String channel marked as holding JSON objects."""
+    return (
+        schema is not None
+        and schema.name == STRING_TYPE
+        and channel.metadata.get(CONTENT_TYPE_KEY) == JSON_CONTENT_TYPE
+    )
+
+
+def _json_of_string(decode: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    """A decoder giving the JSON value of a decoded String's `data`."""
+    return lambda data: json.loads(decode(data).data)
 
 
 class _JsonDecoderFactory(DecoderFactory):
@@ -189,7 +211,10 @@ class McapLogReader:
 
     def _where(self, topic: str) -> Callable[[Hashable], Where]:
         names: dict[Hashable, str] = {
-            c.id: self._msgtype(c) or c.message_encoding for c in self._channels_of(topic)
+            c.id: f"JSON in {STRING_TYPE}"
+            if is_json_string(c, self._index.schemas.get(c.schema_id))
+            else self._msgtype(c) or c.message_encoding
+            for c in self._channels_of(topic)
         }
         return lambda key: Where(self.path.name, topic, names.get(key, "message"))
 
@@ -255,7 +280,7 @@ class McapLogReader:
                     f"{schema.name if schema else ''} ({exc})"
                 ) from None
             if decoder is not None:
-                return decoder
+                return _json_of_string(decoder) if is_json_string(channel, schema) else decoder
         schema_encoding = schema.encoding if schema is not None else "none"
         raise ReaderError(
             f"no decoder for topic {channel.topic} in {self.path.name} (message encoding "
@@ -298,10 +323,12 @@ class McapLogReader:
     def read_json(self, topic: str) -> Iterator[tuple[int, dict[str, object]]]:
         """(log time ns, object) for each message of a JSON channel; checks the topic here."""
         for channel in self._channels_of(topic):
-            if channel.message_encoding != "json":
+            schema = self._index.schemas.get(channel.schema_id)
+            if channel.message_encoding != "json" and not is_json_string(channel, schema):
                 raise ReaderError(
                     f"topic {topic} in {self.path.name} is not JSON "
-                    f"(encoding {channel.message_encoding})"
+                    f"(encoding {channel.message_encoding}; expected JSON, or {STRING_TYPE} "
+                    f"with channel metadata {CONTENT_TYPE_KEY}: {JSON_CONTENT_TYPE})"
                 )
         return self._json_objects(topic)
 
