@@ -210,8 +210,13 @@ def _flip_digit(path: Path, value: float) -> None:
     [
         ({"compression": CompressionType.NONE, "chunk_size": 256}, "Chunk"),
         ({"use_chunking": False, "enable_data_crcs": True}, "DataEnd"),
+        # Chunked and indexed (the seeking path) with chunk CRCs off: only the data CRC is set.
+        (
+            {"compression": CompressionType.NONE, "enable_crcs": False, "enable_data_crcs": True},
+            "DataEnd",
+        ),
     ],
-    ids=["chunk-crc", "data-crc"],
+    ids=["chunk-crc", "data-crc", "data-crc-chunked"],
 )
 def test_flipped_bit_in_a_checksummed_mcap_is_an_error(
     tmp_path: Path, options: dict[str, Any], record: str

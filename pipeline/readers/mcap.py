@@ -27,10 +27,11 @@ from typing import IO, Any
 from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import InvalidMagic, McapError
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Metadata, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from zstandard import ZstdError
@@ -64,6 +65,7 @@ _READ_ERRORS = (
 )
 
 
+_DATA_END_OPCODE = int(Opcode.DATA_END)
 CONTENT_TYPE_KEY = "content_type"
 JSON_CONTENT_TYPE = "application/json"
 STRING_TYPE = "std_msgs/msg/String"
@@ -116,6 +118,7 @@ class McapLogReader:
         check_file(path)
         self._index = self._read_index()
         self._factories = _decoder_factories()
+        self._data_crc_checked = False
         self.service_event_topics = sorted(
             {c.topic for c in self._index.channels.values() if self._is_service_event(c)}
         )
@@ -263,9 +266,20 @@ class McapLogReader:
                     continue
                 stream.seek(chunk_index.chunk_start_offset + 1 + 8)  # opcode and length
                 chunk = Chunk.read(ReadDataStream(stream))
+                if chunk.uncompressed_crc == 0 and not self._data_crc_checked:
+                    self._check_data_crc(stream)  # a chunk without a CRC of its own
                 for record in breakup_chunk(chunk, validate_crc=True):
                     if isinstance(record, McapMessage) and record.channel_id in ids:
                         yield record
+
+    def _check_data_crc(self, stream: IO[bytes]) -> None:
+        """Check the data-section CRC once (the seeking path meets a chunk written without a
+        CRC: only the DataEnd record's CRC, if any, protects its bytes)."""
+        crc = _data_section_crc(stream)
+        self._data_crc_checked = True
+        if crc is not None and crc[0] != crc[1]:
+            error = CRCValidationError(crc[0], crc[1], DataEnd(data_section_crc=crc[0]))
+            raise truncated(self.path, error)
 
     def _decoder(self, channel_id: int) -> Callable[[bytes], Any]:
         """The decoder of a channel from the ros2msg, ros1msg and JSON decoder factories."""
@@ -359,6 +373,27 @@ def _summary_crc_ok(stream: IO[bytes]) -> bool:
         return expected == 0
     stream.seek(int(summary_start))
     return zlib.crc32(stream.read(end - int(summary_start))) == expected
+
+
+def _data_section_crc(stream: IO[bytes]) -> tuple[int, int] | None:
+    """(expected, calculated) CRC-32 of the data section (the bytes before the DataEnd record
+    that sits just before the summary); None when that record holds 0 (no CRC) or is not there."""
+    end = stream.seek(0, io.SEEK_END) - 8 - 4  # magic, then the footer's summary_crc
+    stream.seek(end - 16)
+    summary_start = int(struct.unpack("<Q", stream.read(8))[0])
+    at = summary_start - 13  # DataEnd: opcode, length 4, data_section_crc
+    if at < 8:
+        return None
+    stream.seek(at)
+    opcode, length, expected = struct.unpack("<BQI", stream.read(13))
+    if opcode != _DATA_END_OPCODE or length != 4 or expected == 0:
+        return None
+    stream.seek(0)
+    crc, left = 0, at
+    while left > 0 and (block := stream.read(min(left, 1 << 20))):
+        crc = zlib.crc32(block, crc)
+        left -= len(block)
+    return int(expected), crc
 
 
 def _summary_complete(summary: Any) -> bool:
