@@ -384,7 +384,11 @@ class _Parser:
     def stamp(self, value: Any, where: str) -> Stamp:
         if isinstance(value, str):
             return cast(StampMode, self.string(value, where, ("header", "log")))
-        d = self.mapping(value, where, {"secs", "nsecs", "column", "unit", "rate_hz"})
+        d = self.mapping(value, where, {"secs", "nsecs", "column", "field", "unit", "rate_hz"})
+        if "field" in d:  # a message field: the same as a column of a table
+            if "column" in d:
+                raise self.fail(where, "give either field (messages) or column (tables)")
+            d = {("column" if k == "field" else k): v for k, v in d.items()}
         if "column" in d:
             if "secs" in d or "nsecs" in d:
                 raise self.fail(where, "give either column or secs+nsecs, not both")

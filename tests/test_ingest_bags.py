@@ -29,7 +29,7 @@ from pipeline.errors import ReaderError, RecipeError
 from pipeline.ingest import read_episode
 from pipeline.readers import open_log
 from pipeline.readers.mcap import McapLogReader
-from pipeline.recipe import load_recipe
+from pipeline.recipe import ColumnStamp, load_recipe
 from tests.synthetic.writers import write_service_event_bag
 
 N = 30
@@ -492,3 +492,62 @@ def test_cli_reports_a_damaged_db3_in_one_line(damaged_db3: Path, tmp_path: Path
         f"error: truncated or damaged file: {damaged_db3} (database disk image is malformed)"
     )
     assert not out.exists()
+
+
+# -- 1 for messages: an integer stamp field in a declared unit ------------------------------------
+
+
+def _stamped_json_mcap(path: Path) -> Path:
+    """N JSON messages {"f", "t_us" (microseconds), "n" (a 1 kHz sample counter), "s"} on /f."""
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="test")
+        channel = writer.register_channel(
+            "/f", "json", writer.register_schema("s", "jsonschema", b"{}")
+        )
+        for i, value in enumerate(VALUES):
+            t = i * 1_000_000
+            msg = {"f": value, "t_us": 5_000_000 + i * 1000, "n": i, "s": "x"}
+            writer.add_message(channel, log_time=t, data=json.dumps(msg).encode(), publish_time=t)
+        writer.finish()  # type: ignore[no-untyped-call]
+    return path
+
+
+def _stamps(path: Path, stamp: str) -> list[int]:
+    chunks = list(open_log(path).read_fields("/f", ["f"], stamp=stamp))
+    return [int(t) for c in chunks for t in c.t_ns]
+
+
+def test_a_message_stamp_field_is_read_in_its_declared_unit(tmp_path: Path) -> None:
+    path = _stamped_json_mcap(tmp_path / "units.mcap")
+    us = [(5_000_000 + i * 1000) * 1000 for i in range(N)]
+    assert _stamps(path, "t_us") == [5_000_000 + i * 1000 for i in range(N)]  # taken as ns
+    assert _stamps(path, "unit=us:t_us") == us
+    assert _stamps(path, "unit=index@1000.0:n") == [i * 1_000_000 for i in range(N)]
+    with pytest.raises(ReaderError, match=r"stamp field s of .* is not a number"):
+        _stamps(path, "unit=ms:s")
+    # The recipe spells it {field: t_us, unit: us} for a message topic.
+    spec = {
+        "name": "units",
+        "sources": ["*.mcap"],
+        "format": "mcap",
+        "rate_hz": 100,
+        "window": {"L": 20, "stride": 1},
+        "channels": {
+            "force": {
+                "topic": "/f",
+                "fields": ["f", "f", "f"],
+                "stamp": {"field": "t_us", "unit": "us"},
+            },
+            "lin_vel": {"topic": "/f", "fields": ["f", "f", "f"], "stamp": "log"},
+            "ang_vel": {"topic": "/f", "fields": ["f", "f", "f"], "stamp": "log"},
+        },
+    }
+    recipe_path = tmp_path / "units.yaml"
+    recipe_path.write_text(yaml.safe_dump(spec))
+    stamp = load_recipe(recipe_path).channels["force"].stamp
+    assert isinstance(stamp, ColumnStamp) and stamp.reader_arg() == "unit=us:t_us"
+    spec["channels"]["force"]["stamp"] = {"field": "t_us", "column": "t_us"}  # type: ignore[index]
+    recipe_path.write_text(yaml.safe_dump(spec))
+    with pytest.raises(RecipeError, match="give either field"):
+        load_recipe(recipe_path)

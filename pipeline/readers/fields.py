@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.errors import ReaderError
 from pipeline.readers.base import FieldChunk
+from pipeline.readers.stamps import SPLIT_PREFIX, UNIT_NS, parse_stamp_arg
 
 _SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 _INDEX = re.compile(r"\[(\d+)\]")
@@ -152,7 +153,9 @@ def compile_access(sample: object, fields: Sequence[str], stamp: str, where: Whe
     """Check `fields` and `stamp` on `sample` and compile the getters for its message type.
 
     `stamp` is "log", "header" (header.stamp) or a field path holding a Time (sec/nanosec or
-    secs/nsecs), int nanoseconds or float seconds.
+    secs/nsecs), int nanoseconds or float seconds; `unit=<unit>[@<rate_hz>]:<path>` (a recipe's
+    `stamp: {field: path, unit: ms}`) reads a number field in that unit (`index`: a sample
+    counter at rate_hz).
     """
     if not fields:
         raise ReaderError(f"no fields asked for on {where.topic} in {where.file}")
@@ -162,6 +165,12 @@ def compile_access(sample: object, fields: Sequence[str], stamp: str, where: Whe
             raise ReaderError(f"field {path} of {where} is not numeric ({_describe(value)})")
     if stamp == "log":
         return FieldAccess(_row_getter(sample, fields), LOG)
+    if stamp.startswith("unit="):
+        return FieldAccess(
+            _row_getter(sample, fields), COMPUTED, _unit_getter(sample, stamp, where)
+        )
+    if stamp.startswith(SPLIT_PREFIX):
+        raise ReaderError(f"stamp {stamp!r} of {where}: secs + nsecs stamps are for tables")
     parts = _time_parts(sample, stamp, where)
     if parts is not None and _plain(sample, [*fields, *parts]):
         return FieldAccess(_row_getter(sample, [*fields, *parts]), SPLIT)
@@ -205,6 +214,25 @@ def _stamp_getter(sample: object, stamp: str, where: Where) -> Callable[[Any], i
     if isinstance(value, float | np.floating):
         return lambda msg: round(float(get(msg)) * _NS)
     raise ReaderError(f"stamp field {path} of {where} is not a time ({_describe(value)})")
+
+
+def _unit_getter(sample: object, stamp: str, where: Where) -> Callable[[Any], int]:
+    """A per-message getter of the stamp in ns of a number field in a declared unit."""
+    spec = parse_stamp_arg(stamp, where.file)
+    (path,) = spec.columns
+    value = _resolve(sample, path, where)
+    if not _is_number(value):
+        raise ReaderError(f"stamp field {path} of {where} is not a number ({_describe(value)})")
+    get = _path_getter(path)
+    if spec.unit == "index":
+        assert spec.rate_hz is not None
+        period_ns = _NS / spec.rate_hz
+        return lambda msg: round(float(get(msg)) * period_ns)
+    assert spec.unit is not None
+    scale = UNIT_NS[spec.unit]
+    if isinstance(value, int | np.integer):
+        return lambda msg: int(get(msg)) * scale
+    return lambda msg: round(float(get(msg)) * scale)
 
 
 def _time_getter(get: Getter, sec: str, nsec: str) -> Callable[[Any], int]:
