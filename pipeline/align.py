@@ -188,7 +188,10 @@ class StreamResampler:
     """Resample one stream of pieces onto the grid k * period_ns, segment by segment.
 
     width: number of value columns. taps: FIR from `design_anti_alias`, or None; hold: take the
-    last sample at or before each grid stamp instead of interpolating (no filter). A segment
+    last sample at or before each grid stamp instead of interpolating (no filter); mean: each
+    grid value is the mean of the segment's samples in [kP - P/2, kP + P/2) (recipe
+    `anti_alias.method: mean`, the detector runtime's own decimation; no taps, no interpolation,
+    a period without samples gives no grid value). A segment
     never borrows samples from another: at a gap the filter is flushed (edges padded by odd
     reflection of the last samples, like filtfilt's "odd" padding) and restarted, and at least
     one grid index is left between two segments, so even a gap shorter than the period splits.
@@ -201,14 +204,16 @@ class StreamResampler:
         taps: F64 | None,
         *,
         hold: bool = False,
+        mean: bool = False,
         store: GridStore | None = None,
         label: str = "stream",
     ) -> None:
         self.period_ns = period_ns
         self.label = label  # names file, topic and stamp in errors
         self.width = width
-        self.taps = None if hold else taps
         self.hold = hold  # zero-order hold (integer codes such as the controller mode)
+        self.mean = mean and not hold
+        self.taps = None if hold or self.mean else taps
         self._half = 0 if taps is None else (len(taps) - 1) // 2
         self.store = store if store is not None else GridStore(width)  # the resampled output
         self._active = False
@@ -227,12 +232,16 @@ class StreamResampler:
         self._anchor_v: F64 | None = None
         self._next_k: int | None = None
         self._origin = 0
+        self._bin: tuple[int, F64, int] | None = None  # mean: open period (k, sum, count)
 
     def push(self, t_ns: I64, values: F64) -> None:
         """Feed consecutive samples of the current segment: (n,) int64 stamps, (n, width)."""
         if not self._active:
             self.start_segment()
         if len(t_ns) == 0:
+            return
+        if self.mean:
+            self._average(t_ns, values)
             return
         if self.taps is None:
             self._interpolate(t_ns, values)
@@ -258,10 +267,43 @@ class StreamResampler:
         self._pending_t = pending[len(y) :]
         self._interpolate(pending[: len(y)], np.asarray(y, dtype=np.float64))
 
+    def _average(self, t_ns: I64, values: F64) -> None:
+        """Period means of consecutive samples; the last period stays open for the next push."""
+        P = self.period_ns
+        k = (t_ns + P // 2) // P
+        if self._bin is None and self._emitted_k is not None:
+            keep = k >= self._emitted_k + 2  # a grid index between segments, as when filtering
+            t_ns, values, k = t_ns[keep], values[keep], k[keep]
+            if len(k) == 0:
+                return
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(k)) + 1])
+        sums = np.add.reduceat(np.asarray(values, np.float64), starts, axis=0)
+        counts = np.diff(np.concatenate([starts, [len(k)]]))
+        ks = k[starts]
+        if self._bin is not None:
+            k0, s0, n0 = self._bin
+            if int(ks[0]) == k0:
+                sums[0] = s0 + sums[0]
+                counts[0] += n0
+            else:
+                self._emit_means(np.array([k0], np.int64), s0[None, :], np.array([n0]))
+        self._emit_means(ks[:-1], sums[:-1], counts[:-1])
+        self._bin = (int(ks[-1]), sums[-1].copy(), int(counts[-1]))
+
+    def _emit_means(self, k: I64, sums: F64, counts: NDArray[np.int64]) -> None:
+        if len(k) == 0:
+            return
+        self.store.append(np.asarray(k, np.int64), sums / counts[:, None])
+        self._emitted_k = int(k[-1])
+
     def end_segment(self) -> None:
         """Flush the filter of the current segment (if any) and close it."""
         if not self._active:
             return
+        if self.mean and self._bin is not None:
+            k0, s0, n0 = self._bin
+            self._emit_means(np.array([k0], np.int64), s0[None, :], np.array([n0]))
+            self._bin = None
         if self.taps is not None and self._history is not None and self._half > 0:
             h = self._history  # odd extension after the last sample
             pad = 2.0 * h[-1] - h[-2 : -self._half - 2 : -1]

@@ -242,15 +242,22 @@ def _stream_group(
                 "read in; give the unit (stamp: {column: ..., unit: ...}: s, ms, us, ns, "
                 "or index with rate_hz)"
             )
+        spec = recipe.anti_alias
+        # mean: period means when the source is min_ratio x faster, like the Kaiser filter
+        mean = (
+            spec.method == "mean"
+            and source_hz is not None
+            and source_hz >= spec.min_ratio * recipe.rate_hz
+        )
         taps = (
             None
-            if source_hz is None
-            else design_anti_alias(source_hz, recipe.rate_hz, recipe.anti_alias)
+            if source_hz is None or spec.method == "mean"
+            else design_anti_alias(source_hz, recipe.rate_hz, spec)
         )
         store = GridStore(width, spill)
         label = f"{source}: topic {group.topic or '(table)'} stamp {_stamp_label(group)}"
         return StreamResampler(
-            recipe.period_ns, width, taps, hold=group.hold, store=store, label=label
+            recipe.period_ns, width, taps, hold=group.hold, mean=mean, store=store, label=label
         )
 
     def take(pieces: list[Piece]) -> None:

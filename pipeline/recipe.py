@@ -175,12 +175,19 @@ class VelocitySpec:
 
 @dataclass(frozen=True)
 class AntiAliasSpec:
-    """Linear-phase FIR low-pass applied before decimation (cutoff relative to output Nyquist)."""
+    """The low-pass before decimation: a linear-phase Kaiser FIR (cutoff relative to output
+    Nyquist), or the mean of the samples in each grid period.
+
+    method: "kaiser" (zero-phase FIR; its half-length is future the runtime cannot have: about
+    90 ms at 1 kHz -> 100 Hz), or "mean" (bins [kP - P/2, kP + P/2), exactly what the detector
+    runtime does with a faster feed, so the deployed and the training inputs are the same).
+    """
 
     cutoff: float = 0.8
     transition: float = 0.4
     attenuation_db: float = 60.0
     min_ratio: float = 1.5  # filter only when the source is this many times faster than the rate
+    method: Literal["kaiser", "mean"] = "kaiser"
 
 
 @dataclass(frozen=True)
@@ -242,6 +249,8 @@ class Recipe:
                         stamp.pop(key)
         if data["typestore"] is None:  # likewise
             data.pop("typestore")
+        if data["anti_alias"]["method"] == "kaiser":  # likewise
+            data["anti_alias"].pop("method")
         return cast(dict[str, Any], json.loads(json.dumps(data, default=str)))
 
     @property
@@ -727,6 +736,10 @@ class _Parser:
                 hi=120.0,
             ),
             min_ratio=self.number(d.get("min_ratio", a.min_ratio), "anti_alias.min_ratio", lo=1.0),
+            method=cast(
+                Literal["kaiser", "mean"],
+                self.string(d.get("method", a.method), "anti_alias.method", ("kaiser", "mean")),
+            ),
         )
 
     def check(self, r: Recipe) -> None:

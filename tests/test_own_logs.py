@@ -1,5 +1,6 @@
 """Own robot logs without the simulator: CSV with a pose-derived velocity through calibrate and
-plot, and the train/serve parity of the runtime path (the same episode scored both ways)."""
+plot, and the train/serve parity of the runtime path (the same episode scored both ways, a
+table fed at the dataset rate and a 1 kHz MCAP fed at its own)."""
 
 from __future__ import annotations
 
@@ -21,11 +22,13 @@ from pipeline.build import build_dataset
 from pipeline.ingest import read_episode, write_canonical
 from pipeline.recipe import Recipe, load_recipe
 from pipeline.window_dataset import WindowDataset
+from sim_collect.mcap_writer import write_episode_mcap
 from tests.bundle_factory import OracleScorer, make_module_bundle
 from tests.synthetic.generator import make_episode
 from tests.synthetic.writers import write_csv
 
 SOURCE_HZ = 200.0  # the log's rate; the dataset's is 100 Hz
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _recipe(folder: Path, file: str = "own.yaml", **patch: Any) -> Recipe:
@@ -95,6 +98,60 @@ def test_runtime_path_scores_an_episode_exactly_as_the_dataset(own: dict[str, Pa
     # Every window but the last (a period is scored once the next one has begun).
     assert scored.score.shape[0] == expected.shape[0] - 1
     np.testing.assert_allclose(scored.score, expected[:-1], rtol=1e-5, atol=1e-4)
+
+
+def _mcap_recipe(root: Path, source: Path, method: str) -> Recipe:
+    """datasets/sim.yaml on one file, every window in train, with the anti-alias `method`."""
+    data: dict[str, Any] = yaml.safe_load((REPO / "datasets" / "sim.yaml").read_text())
+    data.update(
+        sources=[str(source)],
+        split={"seed": 0, "train": 1.0, "val": 0.0, "test": 0.0},
+        anti_alias={"method": method},
+    )
+    path = root / f"mcap-{method}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_recipe(path)
+
+
+@pytest.fixture(scope="module")
+def fast_feed(own: dict[str, Path]) -> dict[str, Any]:
+    """A 1 kHz MCAP episode and its runtime scores, fed sample by sample at 1 kHz."""
+    root = own["root"] / "fast"
+    episode = write_episode_mcap(root / "ep.mcap", make_episode(5, 3.0, rate_hz=1000.0))
+    runtime = DetectorRuntime(own["bundle"], require_calibration=False)
+    recipe = _mcap_recipe(root, episode, "mean")
+    scored = score_episode(runtime, read_for_runtime(episode, recipe, 1000.0), "ep").score
+    return {"root": root, "episode": episode, "runtime": runtime, "scored": scored}
+
+
+def _mcap_dataset_scores(feed: dict[str, Any], method: str) -> Any:
+    out = feed["root"] / f"ds-{method}"
+    build_dataset(_mcap_recipe(feed["root"], feed["episode"], method), out)
+    velocity, force = WindowDataset.open(out).split("train").windows()
+    return feed["runtime"].score_windows(velocity, force)["score"]
+
+
+def test_a_1khz_feed_scores_exactly_as_a_dataset_of_period_means(
+    fast_feed: dict[str, Any],
+) -> None:
+    """anti_alias.method: mean decimates as the runtime does, so the deployed and the training
+    inputs of a fast feed are the same."""
+    expected = _mcap_dataset_scores(fast_feed, "mean")
+    scored = fast_feed["scored"]
+    # The same windows from the first full one on (the runtime scores a period once the next
+    # one has begun, so it may lack the dataset's last).
+    n = scored.shape[0]
+    assert expected.shape[0] - 1 <= n <= expected.shape[0] and n > 200
+    np.testing.assert_allclose(scored, expected[:n], rtol=1e-5, atol=1e-4)
+
+
+def test_a_kaiser_dataset_is_not_what_a_1khz_runtime_sees(fast_feed: dict[str, Any]) -> None:
+    """The default zero-phase FIR smooths with ~90 ms of samples the runtime cannot have yet."""
+    expected = _mcap_dataset_scores(fast_feed, "kaiser")
+    scored = fast_feed["scored"]
+    n = scored.shape[0]
+    assert expected.shape[0] - 1 <= n <= expected.shape[0]
+    assert float(np.max(np.abs(scored - expected[:n]))) > 1e-2
 
 
 def test_savgol_window_spans_the_same_time_on_a_faster_feed(own: dict[str, Path]) -> None:
