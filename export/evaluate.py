@@ -21,9 +21,7 @@ Judging rules (`detector_report`), per detector:
 from __future__ import annotations
 
 import math
-import multiprocessing
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +54,7 @@ from export.errors import CalibrationError
 from export.reflex import ReflexRule
 from export.runtime import DetectorRuntime
 from export.threshold import Calibration
+from pipeline.executor import Executor, LocalExecutor
 from pipeline.ingest import source_sha256
 from pipeline.recipe import load_recipe
 
@@ -321,31 +320,32 @@ def score_files(
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
     cache_dir: Path | None = None,
     baselines: bool = True,
+    executor: Executor | None = None,
 ) -> list[EpisodeScores]:
-    """Score every file with the bundle (and the baselines), in `jobs` processes; input order.
+    """Score every file with the bundle (and the baselines), in `jobs` processes (or on
+    `executor`: one task per file, each worker builds its runtime once); input order.
 
     baselines=False: scores only, with the bundle uncalibrated (what calibration needs).
     """
     cache = None if cache_dir is None else str(cache_dir)
     args = (str(bundle_dir), str(recipe), rate_hz, cache, baselines)
     names = [str(p) for p in paths]
-    out: list[EpisodeScores] = []
-    if jobs <= 1 or len(names) <= 1:
-        _init_worker(*args)
-        for n in names:
-            out.append(_score_path(n))
-            if on_done is not None:
-                on_done(out[-1], len(out), len(names))
-        return out
-    ctx = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(
-        max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=args
-    ) as pool:
-        for res in pool.map(_score_path, names, chunksize=1):
-            out.append(res)
-            if on_done is not None:
-                on_done(res, len(out), len(names))
-    return out
+    results: dict[int, EpisodeScores] = {}
+
+    def done(index: int, res: EpisodeScores) -> None:
+        results[index] = res
+        if on_done is not None:
+            on_done(res, len(results), len(names))
+
+    runner = executor if executor is not None else LocalExecutor(jobs)
+    runner.map_unordered(
+        _score_path,
+        names,
+        done,
+        setup=(_init_worker, args),
+        label=lambda n: f"score {Path(n).name}",
+    )
+    return [results[i] for i in range(len(names))]
 
 
 # --- putting it together --------------------------------------------------------------------
@@ -528,8 +528,12 @@ def evaluate_bundle(
     grace_s: float = GRACE_S,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
     cache_dir: Path | None = None,
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
-    """The evaluate JSON: {bundle, detectors: {NAME: REPORT}, thresholds, episodes, ...}."""
+    """The evaluate JSON: {bundle, detectors: {NAME: REPORT}, thresholds, episodes, ...}.
+
+    Episodes are scored in `jobs` local processes, or on `executor` when given.
+    """
     calibration = load_calibration(bundle_dir)
     cal_paths = list(calibration_paths or calibration_files(calibration, bundle_dir))
     missing = [p for p in cal_paths if not p.is_file()]
@@ -539,7 +543,9 @@ def evaluate_bundle(
             "missing; pass --calibration-episodes)"
         )
     everything = list(dict.fromkeys([*paths, *cal_paths]))
-    scores = score_files(bundle_dir, everything, recipe, rate_hz, jobs, on_done, cache_dir)
+    scores = score_files(
+        bundle_dir, everything, recipe, rate_hz, jobs, on_done, cache_dir, executor=executor
+    )
     by_path = {Path(s.path): s for s in scores}
     evaluated = [by_path[p] for p in paths]
     cal_normal = [by_path[p] for p in cal_paths if not by_path[p].events]

@@ -1,12 +1,12 @@
 """Build a window dataset from a recipe: ingest files in parallel, reuse the cache, split, write.
 
-Each source file is ingested (in a worker process when jobs > 1) into canonical episode Parquet
-files under the cache folder, keyed by sha256(ingest version, recipe.ingest_hash, source sha256):
-a re-run with unchanged inputs only re-hashes the sources. Ingest streams (`ingest_to_canonical`:
-spilled 100 Hz streams, segments written in blocks), so its memory is flat in the file's size.
-A cache entry is written into a temporary folder and renamed, and the dataset itself is written
-by `write_window_dataset` (temporary folder + rename), so a killed run leaves neither a
-complete-looking cache entry nor a complete-looking dataset.
+Each source file is ingested (one task of a pipeline.executor: a local worker process when jobs > 1,
+or a Ray task) into canonical episode Parquet files under the cache folder, keyed by sha256(ingest
+version, recipe.ingest_hash, source sha256): a re-run with unchanged inputs only re-hashes the
+sources. Ingest streams (`ingest_to_canonical`: spilled 100 Hz streams, segments written in blocks),
+so its memory is flat in the file's size. A cache entry is written into a temporary folder and
+renamed, and the dataset itself is written by `write_window_dataset` (temporary folder + rename), so
+a killed run leaves neither a complete-looking cache entry nor a complete-looking dataset.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import platform
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import numpy as np
 
 from pipeline.canonical import read_canonical
 from pipeline.episode import EpisodeLog
+from pipeline.executor import Executor, LocalExecutor
 from pipeline.ingest import (
     INGEST_VERSION,
     episode_sha256,
@@ -139,35 +139,34 @@ def remove_stale_temps(cache_dir: Path) -> int:
     return removed
 
 
+def _ingest_task(args: tuple[str, Recipe, str]) -> SourceResult:
+    """ingest_cached of one (source, recipe, cache folder): the body of a worker's task."""
+    return ingest_cached(*args)
+
+
 def _ingest_all(
-    sources: Sequence[Path], recipe: Recipe, cache_dir: Path, jobs: int, progress: Progress | None
+    sources: Sequence[Path],
+    recipe: Recipe,
+    cache_dir: Path,
+    executor: Executor,
+    progress: Progress | None,
 ) -> list[SourceResult]:
     if cache_dir.is_dir():
         remove_stale_temps(cache_dir)
     results: dict[str, SourceResult] = {}
     total = len(sources)
 
-    def done(r: SourceResult) -> None:
+    def done(_: int, r: SourceResult) -> None:
         results[r.path] = r
         if progress is not None:
             progress(len(results), total, Path(r.path).name, r.cached)
 
-    if jobs <= 1 or total <= 1:
-        for s in sources:
-            done(ingest_cached(str(s), recipe, str(cache_dir)))
-    else:
-        with ProcessPoolExecutor(max_workers=min(jobs, total)) as pool:
-            pending: set[Future[SourceResult]] = {
-                pool.submit(ingest_cached, str(s), recipe, str(cache_dir)) for s in sources
-            }
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                for f in finished:
-                    if f.exception() is not None:
-                        for p in pending:
-                            p.cancel()
-                        raise f.exception()  # type: ignore[misc]
-                    done(f.result())
+    executor.map_unordered(
+        _ingest_task,
+        [(str(s), recipe, str(cache_dir)) for s in sources],
+        done,
+        label=lambda args: f"ingest {Path(args[0]).name}",
+    )
     return [results[str(s)] for s in sources]
 
 
@@ -278,8 +277,13 @@ def build_dataset(
     cache_dir: str | Path | None = None,
     progress: Progress | None = None,
     repo_root: Path | None = None,
+    executor: Executor | None = None,
 ) -> BuildSummary:
     """Build the window dataset of `recipe` at `out_dir` (replaced atomically).
+
+    Sources are ingested by `executor` (default: a local pool of `jobs` processes), one task
+    per file; the tasks write cache entries and return their small SourceResult, and this
+    process alone reads the cache and writes the dataset.
 
     cache_dir defaults to `<out_dir's parent>/.cache/canonical`, outside the dataset folder
     so that replacing the dataset keeps it.
@@ -289,7 +293,8 @@ def build_dataset(
     root = repo_root if repo_root is not None else find_repo_root(rec.path)
     sources = rec.resolve_sources(root)
     cache = Path(cache_dir) if cache_dir is not None else out.parent / ".cache" / "canonical"
-    results = _ingest_all(sources, rec, cache, jobs, progress)
+    runner = executor if executor is not None else LocalExecutor(jobs)
+    results = _ingest_all(sources, rec, cache, runner, progress)
 
     min_len = min_segment_samples(rec)
     units: list[list[EpisodeLog]] = []

@@ -21,3 +21,7 @@ class RecipeError(PipelineError):
 
 class DatasetError(PipelineError):
     """A window dataset on disk is missing, incomplete, or of an unknown format version."""
+
+
+class ExecutorError(PipelineError):
+    """Tasks cannot run: an unknown executor, Ray missing or unreachable, a worker that died."""

@@ -1,17 +1,16 @@
 """Collect episodes in parallel processes into a folder of MCAP files with a manifest.
 
-Each episode is simulated and written by a worker process to `<name>.mcap` (the MCAP writer
-writes a temporary file and renames it). `manifest.json` lists every file with its scenario, seed,
-surface, events and sha256. The whole folder is built beside the target and renamed into place,
-so a folder with a manifest is complete. Episode names are `<scenario>_s<seed>`. Ctrl-C keeps
-the episodes finished so far in `<name>.interrupted`, whose manifest says `"interrupted": true`.
+Each episode is simulated and written by a worker (a local process or a Ray task) to
+`<name>.mcap` (the MCAP writer writes a temporary file and renames it). `manifest.json` lists
+every file with its scenario, seed, surface, events and sha256. The whole folder is built beside
+the target and renamed into place, so a folder with a manifest is complete. Episode names are
+`<scenario>_s<seed>`. Ctrl-C keeps the episodes finished so far in `<name>.interrupted`, whose
+manifest says `"interrupted": true`.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import shutil
-import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -20,12 +19,15 @@ from typing import Any
 
 import forcewatch
 from forcewatch.files import atomic_write_json, replace_dir, sha256_file
+from pipeline.executor import Executor, LocalExecutor
 from sim_collect.detection import Detector
 from sim_collect.errors import SimError
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = 1
 DETECTORS: tuple[str, ...] = ("none", "limit")
+WORKER_PRELOAD = ("sim_collect.runner", "sim_collect.mcap_writer")
+"""Modules the local forkserver imports once, so each worker starts with MuJoCo loaded."""
 
 
 @dataclass(frozen=True)
@@ -118,15 +120,18 @@ def collect(
     workers: int = 1,
     info: dict[str, Any] | None = None,
     on_done: Callable[[dict[str, Any]], None] | None = None,
+    executor: Executor | None = None,
 ) -> Path:
-    """Collect `jobs` into out_dir with `workers` processes; return the manifest's path.
+    """Collect `jobs` into out_dir with `workers` processes (or `executor`, e.g. a
+    RayExecutor, which must see out_dir's parent); return the manifest's path.
 
     Episodes go to a sibling folder `.<name>.partial` that replaces out_dir only when every
     episode and the manifest are written, so out_dir never mixes old and new episodes and a killed
     run leaves the previous collection intact. A non-empty out_dir without a manifest is not
     replaced (SimError). A failed episode aborts the collection with a SimError naming it.
-    Ctrl-C stops the workers at once; the finished episodes and a manifest listing them
-    (`"interrupted": true`) go to `<name>.interrupted` and CollectInterrupted says how many.
+    Ctrl-C stops the workers (local processes or Ray tasks) at once; the finished episodes and
+    a manifest listing them (`"interrupted": true`) go to `<name>.interrupted` and
+    CollectInterrupted says how many.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_NAME).is_file():
@@ -145,12 +150,22 @@ def collect(
         if on_done is not None:
             on_done(entry)
 
+    def done(_: int, tagged: tuple[str, dict[str, Any] | None, str | None]) -> None:
+        name, entry, error = tagged
+        if error is not None:
+            raise SimError(f"episode {name}: {error}")
+        assert entry is not None
+        finished(entry)
+
+    runner = executor if executor is not None else LocalExecutor(workers)
     try:
-        if workers <= 1:
-            for job in jobs:
-                finished(_run_job(job, partial))
-        else:
-            _run_pool(jobs, partial, workers, finished)
+        runner.map_unordered(
+            _collect_tagged,
+            [(job, str(partial)) for job in jobs],
+            done,
+            label=lambda args: f"collect {args[0].name}",
+            preload=WORKER_PRELOAD,
+        )
         write_manifest(partial, entries, info or {})
     except KeyboardInterrupt:
         kept = _keep_finished(partial, entries, {**(info or {}), "requested": len(jobs)})
@@ -160,42 +175,6 @@ def collect(
         raise
     replace_dir(partial, out_dir)
     return out_dir / MANIFEST_NAME
-
-
-def _run_pool(
-    jobs: Sequence[EpisodeJob],
-    partial: Path,
-    workers: int,
-    finished: Callable[[dict[str, Any]], None],
-) -> None:
-    """Run the jobs in a process pool, calling `finished` in the parent as each one ends.
-
-    The pool is terminated on any exception (Ctrl-C included), so no worker outlives it.
-    """
-    # forkserver: workers fork from a clean server process, never from a parent that may
-    # hold threads (torch, BLAS) whose locks a plain fork would copy.
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["sim_collect.runner", "sim_collect.mcap_writer"])
-    pool = ctx.Pool(workers, initializer=_ignore_sigint)
-    try:
-        for name, entry, error in pool.imap_unordered(
-            _collect_tagged, [(job, str(partial)) for job in jobs]
-        ):
-            if error is not None:
-                raise SimError(f"episode {name}: {error}")
-            assert entry is not None
-            finished(entry)
-        pool.close()
-    except BaseException:
-        pool.terminate()  # stops running episodes now; their temporary files are removed later
-        raise
-    finally:
-        pool.join()
-
-
-def _ignore_sigint() -> None:
-    """Workers leave Ctrl-C to the parent, which stops them (no traceback from each worker)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _collect_tagged(
@@ -222,10 +201,3 @@ def _keep_finished(partial: Path, entries: list[dict[str, Any]], info: dict[str,
     kept = interrupted_dir(partial.parent / partial.name.removeprefix(".").removesuffix(".partial"))
     replace_dir(partial, kept)
     return kept
-
-
-def _run_job(job: EpisodeJob, out_dir: Path) -> dict[str, Any]:
-    try:
-        return collect_one(job, str(out_dir))
-    except SimError as exc:
-        raise SimError(f"episode {job.name}: {exc}") from exc

@@ -35,6 +35,15 @@ CacheOption = Annotated[
     typer.Option(help="Folder to keep decoded episodes in, for later runs on the same files."),
 ]
 JobsOption = Annotated[int, typer.Option(help="Worker processes (0: one per CPU).")]
+# Where the per-file tasks of collect, dataset and evaluate run (pipeline.executor).
+ExecutorOption = Annotated[
+    str,
+    typer.Option(
+        help="local: this machine's process pool; ray: one Ray task per file on the cluster at "
+        "RAY_ADDRESS, else on a local Ray instance with --jobs CPUs (pip install '.\\[ray]'; "
+        "files and --out on storage every machine sees)."
+    ),
+]
 
 
 INTERRUPTED_EXIT = 130

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import INTERRUPTED_EXIT, user_errors
+from forcewatch.commands._common import INTERRUPTED_EXIT, ExecutorOption, user_errors
 
 
 def collect(
@@ -35,6 +35,7 @@ def collect(
             "model-free force-limit detector (shows the mode machine)."
         ),
     ] = "none",
+    executor: ExecutorOption = "local",
     list_scenarios: Annotated[
         bool, typer.Option("--list", help="List scenarios and suites, then exit.")
     ] = False,
@@ -43,6 +44,7 @@ def collect(
     with user_errors():
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
+        from pipeline.executor import ExecutorScope
         from sim_collect.collect import CollectInterrupted, EpisodeJob
         from sim_collect.collect import collect as run_collect
         from sim_collect.errors import ScenarioError
@@ -81,12 +83,16 @@ def collect(
             "duration_s": duration,
             "detector": detector,
         }
-        with Progress(
-            TextColumn("collect"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.description}"),
-        ) as bar:
+        workers = min(workers, len(job_list))
+        with (
+            ExecutorScope(executor, workers) as pool,
+            Progress(
+                TextColumn("collect"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.description}"),
+            ) as bar,
+        ):
             task = bar.add_task("", total=len(job_list))
 
             def done(entry: dict[str, object]) -> None:
@@ -94,7 +100,7 @@ def collect(
 
             try:
                 manifest = run_collect(
-                    job_list, out, workers=min(workers, len(job_list)), info=info, on_done=done
+                    job_list, out, workers=workers, info=info, on_done=done, executor=pool
                 )
             except CollectInterrupted as stop:
                 bar.stop()

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from forcewatch.commands._common import user_errors
+from forcewatch.commands._common import ExecutorOption, user_errors
 
 
 def dataset(
@@ -23,20 +23,26 @@ def dataset(
             "(default: <out>/../.cache/canonical)."
         ),
     ] = None,
+    executor: ExecutorOption = "local",
 ) -> None:
     """Ingest the recipe's sources and write a window dataset with info.json at --out."""
     with user_errors():
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         from pipeline.build import build_dataset, default_jobs
+        from pipeline.executor import ExecutorScope
 
-        with Progress(
-            TextColumn("ingest"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.description}"),
-            transient=True,
-        ) as bar:
+        workers = jobs or default_jobs()
+        with (
+            ExecutorScope(executor, workers) as pool,
+            Progress(
+                TextColumn("ingest"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.description}"),
+                transient=True,
+            ) as bar,
+        ):
             task = bar.add_task("", total=None)
 
             def progress(done: int, total: int, name: str, reused: bool) -> None:
@@ -48,7 +54,7 @@ def dataset(
                 )
 
             summary = build_dataset(
-                recipe, out, jobs=jobs or default_jobs(), cache_dir=cache, progress=progress
+                recipe, out, jobs=workers, cache_dir=cache, progress=progress, executor=pool
             )
         q = summary.quality
         for split, n in summary.episodes.items():

@@ -10,6 +10,7 @@ import typer
 
 from forcewatch.commands._common import (
     CacheOption,
+    ExecutorOption,
     FeedRateOption,
     JobsOption,
     RecipeOption,
@@ -39,6 +40,7 @@ def evaluate(
     rate_hz: FeedRateOption = None,
     cache: CacheOption = None,
     jobs: JobsOption = 0,
+    executor: ExecutorOption = "local",
 ) -> None:
     """Score episodes with the deployed runtime and baselines; print tables per event kind."""
     with user_errors():
@@ -49,6 +51,7 @@ def evaluate(
             load_calibration,
         )
         from forcewatch.files import atomic_write_json
+        from pipeline.executor import ExecutorScope
 
         load_calibration(bundle)  # fail before any work on an uncalibrated bundle
         files = list(dict.fromkeys(p for spec in paths for p in resolve_episodes(spec)))
@@ -59,7 +62,7 @@ def evaluate(
             else list(dict.fromkeys(p for s in calibration_episodes for p in resolve_episodes(s)))
         )
         workers = jobs or os.cpu_count() or 1
-        with episode_progress("evaluate") as done:
+        with ExecutorScope(executor, workers) as pool, episode_progress("evaluate") as done:
             result = evaluate_bundle(
                 bundle,
                 files,
@@ -69,6 +72,7 @@ def evaluate(
                 jobs=workers,
                 on_done=done,
                 cache_dir=cache,
+                executor=pool,
             )
         for line in format_tables(result):
             typer.echo(line)

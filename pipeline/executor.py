@@ -1,0 +1,276 @@
+"""Where a verb's tasks run: this machine's process pool or a Ray cluster, behind one seam.
+
+`collect`, `dataset` and `evaluate` hand one task per episode or source file to an Executor and
+get each result in the driver as its task finishes (`map_unordered`'s on_done). Tasks write
+their large outputs themselves (episodes, cache entries) on storage every machine sees and
+return small objects, so the driver keeps the steps that must stay in one place: progress,
+the manifest and the atomic folder swap. `LocalExecutor` is a forkserver process pool (the
+default); `RayExecutor` runs one Ray task per item on the cluster at RAY_ADDRESS, or on a local
+Ray instance, and lets Ray retry a task whose worker died (`max_retries`). Ray is imported only
+when a RayExecutor is made.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from types import TracebackType
+from typing import Any, Protocol, TypeVar
+
+from pipeline.errors import ExecutorError
+
+EXECUTORS: tuple[str, ...] = ("local", "ray")
+RAY_EXTRA_HINT = "pip install '.[ray]'"
+MAX_RETRIES = 3
+"""Times Ray reruns a task whose worker process died (an exception a task raises is final)."""
+RAY_OBJECT_STORE_BYTES = 256 * 2**20
+"""Object store of a local Ray instance: results are small objects, so a small store will do."""
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+Setup = tuple[Callable[..., None], tuple[Any, ...]]
+"""(function, args) that prepares a worker process once, before its first task (e.g. a runtime)."""
+
+
+class Executor(Protocol):
+    """Runs fn(item) for every item in worker processes; the driver gets each result as it ends."""
+
+    name: str
+
+    def map_unordered(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        on_done: Callable[[int, R], None],
+        *,
+        setup: Setup | None = None,
+        label: Callable[[T], str] = str,
+        preload: Sequence[str] = (),
+    ) -> None:
+        """Run fn on every item; call on_done(index of the item, fn(item)) in the driver as
+        each task finishes.
+
+        The first failed task (or an exception of on_done, or Ctrl-C) stops the others; the
+        task's own exception is raised here. fn and setup
+        must be module-level functions (they travel by name); label names an item in Ray's
+        task list and in errors; preload names modules the local forkserver imports once.
+        """
+        ...
+
+    def close(self) -> None:
+        """Release the workers (a Ray instance this executor started is shut down)."""
+        ...
+
+
+def _prepare_worker(setup: Setup | None) -> None:
+    """Local worker start: leave Ctrl-C to the driver, which stops the pool, then run setup."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if setup is not None:
+        setup[0](*setup[1])
+
+
+class LocalExecutor:
+    """This machine's processes: a forkserver pool of `workers`, or inline when workers <= 1."""
+
+    name = "local"
+
+    def __init__(self, workers: int) -> None:
+        self.workers = max(1, workers)
+
+    def map_unordered(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        on_done: Callable[[int, R], None],
+        *,
+        setup: Setup | None = None,
+        label: Callable[[T], str] = str,
+        preload: Sequence[str] = (),
+    ) -> None:
+        """See Executor.map_unordered; one item or one worker runs in this process, in order."""
+        if self.workers <= 1 or len(items) <= 1:
+            if setup is not None:
+                setup[0](*setup[1])
+            for i, item in enumerate(items):
+                on_done(i, fn(item))
+            return
+        # forkserver: workers fork from a clean server process, never from a parent that may
+        # hold threads (torch, BLAS) whose locks a plain fork would copy.
+        ctx = multiprocessing.get_context("forkserver")
+        if preload:
+            ctx.set_forkserver_preload(list(preload))
+        pool = ProcessPoolExecutor(
+            max_workers=min(self.workers, len(items)),
+            mp_context=ctx,
+            initializer=_prepare_worker,
+            initargs=(setup,),
+        )
+        pending: dict[Future[R], int] = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    index = pending.pop(future)
+                    on_done(index, future.result())  # a task's exception is raised here
+        finally:
+            if pending:  # stopped early (an error, Ctrl-C): stop running tasks now
+                for process in list(pool._processes.values()):
+                    process.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def close(self) -> None:
+        """Nothing to release: each map has its own pool."""
+
+
+# --- Ray --------------------------------------------------------------------------------------
+
+_SETUP_DONE: list[Setup | None] = [None]
+"""The setup this Ray worker process last ran (workers are reused across tasks and verbs)."""
+
+
+def _run_ray_task(fn: Callable[[Any], Any], setup: Setup | None, item: Any) -> Any:
+    """Body of every Ray task: run setup once per worker process (and again if it changed)."""
+    if setup is not None and _SETUP_DONE[0] != setup:
+        setup[0](*setup[1])
+        _SETUP_DONE[0] = setup
+    return fn(item)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ExecutorError(
+            f"--executor ray needs Ray, which is not installed: {RAY_EXTRA_HINT}"
+        ) from None
+    return ray
+
+
+class RayExecutor:
+    """One Ray task per item, on the cluster at RAY_ADDRESS or on a local Ray instance.
+
+    A local instance gets `cpus` CPUs, no dashboard and workers' output in Ray's log files, not
+    on the console. If Ray is already initialised in this process, that instance is used (and
+    left running by close).
+    """
+
+    name = "ray"
+
+    def __init__(self, cpus: int, *, max_retries: int = MAX_RETRIES) -> None:
+        self._ray = ray = _import_ray()
+        self.max_retries = max_retries
+        self._started = False
+        if not ray.is_initialized():
+            address = os.environ.get("RAY_ADDRESS") or None
+            local: dict[str, Any] = (
+                {}
+                if address is not None
+                else {"num_cpus": max(1, cpus), "object_store_memory": RAY_OBJECT_STORE_BYTES}
+            )
+            try:
+                ray.init(
+                    address=address,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    configure_logging=False,
+                    **local,
+                )
+            except ConnectionError as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise ExecutorError(f"cannot connect to Ray at {address}: {first}") from None
+            self._started = True
+        self._task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(
+            _run_ray_task
+        )
+
+    def map_unordered(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        on_done: Callable[[int, R], None],
+        *,
+        setup: Setup | None = None,
+        label: Callable[[T], str] = str,
+        preload: Sequence[str] = (),
+    ) -> None:
+        """See Executor.map_unordered; every item is one Ray task, finished ones come first."""
+        ray = self._ray
+        pending: dict[Any, int] = {
+            self._task.options(name=label(item)).remote(fn, setup, item): i
+            for i, item in enumerate(items)
+        }
+        try:
+            while pending:
+                finished, _ = ray.wait(list(pending), num_returns=1)
+                for ref in finished:
+                    index = pending.pop(ref)
+                    on_done(index, self._get(ref, label(items[index])))
+        finally:
+            if pending:  # stopped early (an error, Ctrl-C): stop the other tasks and wait
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                ray.wait(list(pending), num_returns=len(pending), timeout=10.0)
+
+    def _get(self, ref: Any, name: str) -> Any:
+        """A task's result; its own exception re-raised, a dead worker as one ExecutorError."""
+        exceptions = self._ray.exceptions
+        try:
+            return self._ray.get(ref)
+        except exceptions.RayTaskError as exc:
+            if isinstance(exc.cause, Exception):
+                raise exc.cause from None
+            raise ExecutorError(f"ray task {name}: {type(exc.cause).__name__}") from None
+        except (exceptions.WorkerCrashedError, exceptions.NodeDiedError) as exc:
+            raise ExecutorError(
+                f"ray task {name}: its worker died {self.max_retries + 1} times "
+                f"({type(exc).__name__}); out of retries (max_retries={self.max_retries})"
+            ) from None
+
+    def close(self) -> None:
+        """Shut down the Ray instance if this executor started it."""
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
+
+
+class ExecutorScope:
+    """`with ExecutorScope(name, workers) as ex:` an Executor that is closed on leaving."""
+
+    def __init__(self, name: str, workers: int) -> None:
+        self.executor = make_executor(name, workers)
+
+    def __enter__(self) -> Executor:
+        return self.executor
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.executor.close()
+
+
+def make_executor(name: str, workers: int) -> Executor:
+    """The executor called `name` (EXECUTORS); workers: local processes or local Ray CPUs."""
+    if name == "local":
+        return LocalExecutor(workers)
+    if name == "ray":
+        return RayExecutor(workers)
+    raise ExecutorError(f"executor {name!r} is unknown (have: {', '.join(EXECUTORS)})")
+
+
+__all__ = [
+    "EXECUTORS",
+    "MAX_RETRIES",
+    "Executor",
+    "ExecutorScope",
+    "LocalExecutor",
+    "RayExecutor",
+    "Setup",
+    "make_executor",
+]
