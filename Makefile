@@ -30,14 +30,14 @@ PIP_INSTALL := $(BIN)/python -m pip install --quiet --disable-pip-version-check 
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(PIP_INSTALL) -e '.[dev]' || { echo "make setup: pip failed; if torch==2.13.0+cpu was not found, \
+	$(PIP_INSTALL) -e '.[dev,ray]' || { echo "make setup: pip failed; if torch==2.13.0+cpu was not found, \
 	give the PyTorch CPU index: make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu" >&2; exit 1; }
 	$(BIN)/python -c "import sys, torch; sys.exit(torch.version.cuda and \
 	f'make setup: torch {torch.__version__} is a CUDA build; constraints.txt pins the CPU build')"
 	touch $@
 
 test: $(STAMP) ## Run the test suite
-	$(BIN)/python -m pytest -q -n $(JOBS) --timeout 600 tests
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadgroup --timeout 600 tests
 
 lint: $(STAMP) ## Run ruff (lint and format check) and mypy
 	$(BIN)/ruff check .

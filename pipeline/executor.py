@@ -216,7 +216,7 @@ class RayExecutor:
                 ray.wait(list(pending), num_returns=len(pending), timeout=10.0)
 
     def _get(self, ref: Any, name: str) -> Any:
-        """A task's result; its own exception re-raised, a dead worker as one ExecutorError."""
+        """A task's result; its own exception re-raised, Ray's failures as one ExecutorError."""
         exceptions = self._ray.exceptions
         try:
             return self._ray.get(ref)
@@ -224,10 +224,12 @@ class RayExecutor:
             if isinstance(exc.cause, Exception):
                 raise exc.cause from None
             raise ExecutorError(f"ray task {name}: {type(exc.cause).__name__}") from None
-        except (exceptions.WorkerCrashedError, exceptions.NodeDiedError) as exc:
+        except exceptions.RayError as exc:  # a worker or node died and retries ran out, ...
+            text = str(exc).strip()
+            first = text.splitlines()[0] if text else ""
             raise ExecutorError(
-                f"ray task {name}: its worker died {self.max_retries + 1} times "
-                f"({type(exc).__name__}); out of retries (max_retries={self.max_retries})"
+                f"ray task {name} failed after max_retries={self.max_retries}: "
+                f"{type(exc).__name__}: {first}"
             ) from None
 
     def close(self) -> None:

@@ -1,0 +1,262 @@
+"""`--executor ray` against the local pool: same bytes, one-line errors, a killed worker retried.
+
+Everything runs on one local Ray instance with 2 CPUs (the session fixture `ray_instance`);
+the module is skipped without the ray extra, except the checks that need no Ray.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from forcewatch.cli import build_app
+from pipeline.build import build_dataset
+from pipeline.errors import ExecutorError
+from pipeline.executor import LocalExecutor, RayExecutor
+from sim_collect.collect import EpisodeJob, collect
+from tests.synthetic.generator import Anomaly, make_episode
+from tests.synthetic.writers import write_mcap_ros2
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.xdist_group("ray")  # one worker, so one Ray instance per session
+
+
+def make_sources(folder: Path, stem: str, n: int, seconds: float) -> Path:
+    """n synthetic MCAP episodes folder/ep/<stem>NN.mcap and a copy of sim.yaml reading them."""
+    (folder / "ep").mkdir(parents=True)
+    for seed in range(n):
+        anomalies = [Anomaly("spike", 0.8, 0.05)] if seed % 2 else []
+        episode = make_episode(seed, seconds, anomalies=anomalies)
+        write_mcap_ros2(folder / "ep" / f"{stem}{seed:02d}.mcap", episode)
+    data = yaml.safe_load((REPO / "datasets" / "sim.yaml").read_text())
+    data["sources"] = ["ep/*.mcap"]
+    recipe = folder / "sim.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    return recipe
+
+
+def folder_bytes(folder: Path) -> dict[str, bytes]:
+    """Every file of a folder (relative name -> bytes), info.json left out."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != "info.json"
+    }
+
+
+def assert_same_dataset(a: Path, b: Path) -> None:
+    """Equal info.json (it holds no timing fields) and byte-identical arrays and indexes."""
+    assert json.loads((a / "info.json").read_text()) == json.loads((b / "info.json").read_text())
+    assert folder_bytes(a) == folder_bytes(b) and folder_bytes(a)
+
+
+class TaskKiller(threading.Thread):
+    """Kills (SIGKILL) the first process whose title starts with `title`: a Ray worker
+    running that task; records the pid and the title."""
+
+    def __init__(self, title: str) -> None:
+        super().__init__(daemon=True)
+        self.title = title.encode()
+        self.killed: list[tuple[int, str]] = []
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            for proc in Path("/proc").iterdir():
+                if not proc.name.isdigit():
+                    continue
+                try:
+                    cmdline = (proc / "cmdline").read_bytes()
+                except OSError:
+                    continue
+                title = cmdline.split(b"\0")[0]  # a process title is padded with NULs
+                if title.startswith(self.title):
+                    os.kill(int(proc.name), signal.SIGKILL)
+                    self.killed.append((int(proc.name), title.decode(errors="replace")))
+                    return
+            time.sleep(0.002)
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_sources(tmp_path_factory.mktemp("sources"), "ep", 4, 2.0)
+
+
+@pytest.fixture(scope="module")
+def local_dataset(sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "ds"
+    build_dataset(sources, out, jobs=2)
+    return out
+
+
+def test_ray_dataset_matches_local_and_shares_the_cache(
+    ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
+) -> None:
+    seen: list[tuple[int, int, str, bool]] = []
+    out = tmp_path / "ray" / "ds"
+    build_dataset(
+        sources,
+        out,
+        executor=RayExecutor(2),
+        cache_dir=tmp_path / "cache",
+        progress=lambda *a: seen.append(a),
+    )
+    assert [s[0] for s in seen] == [1, 2, 3, 4] and {s[1] for s in seen} == {4}
+    assert_same_dataset(local_dataset, out)
+    # The CLI on the local build's cache: every source reused, the same arrays.
+    again = tmp_path / "again"
+    cache = local_dataset.parent / ".cache" / "canonical"
+    res = CliRunner().invoke(
+        build_app(),
+        ["dataset", str(sources), "--out", str(again), "--executor", "ray", "--cache", str(cache)],
+    )
+    assert res.exit_code == 0, res.output
+    assert "sources: 4 (4 reused from cache)" in res.output
+    assert folder_bytes(again) == folder_bytes(local_dataset)
+
+
+def test_ray_worker_killed_mid_ingest_is_retried(
+    ray_instance: Any, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    recipe = make_sources(tmp_path / "src", "kill", 3, 6.0)  # ingest of ~1 s each
+    local = tmp_path_factory.mktemp("kill-local") / "ds"
+    build_dataset(recipe, local, jobs=1)
+    killer = TaskKiller("ray::ingest kill")
+    killer.start()
+    out = tmp_path / "ray" / "ds"
+    try:
+        build_dataset(recipe, out, executor=RayExecutor(2), cache_dir=tmp_path / "cache")
+    finally:
+        killer.stop.set()
+        killer.join()
+    assert len(killer.killed) == 1, "no ingest task was running to be killed"
+    victim = killer.killed[0][1].split()[1]  # the source the killed worker was ingesting
+    assert any(p.name == victim for p in (tmp_path / "src" / "ep").iterdir())
+    assert_same_dataset(local, out)  # the killed task was rerun: nothing missing, same bytes
+
+
+def test_ray_worker_killed_without_retries_fails_in_one_line_and_keeps_old(
+    ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
+) -> None:
+    recipe = make_sources(tmp_path / "src", "noretry", 2, 6.0)
+    out = tmp_path / "ds"
+    build_dataset(sources, out, jobs=1)  # an older dataset at out
+    before = folder_bytes(out)
+    killer = TaskKiller("ray::ingest noretry")
+    killer.start()
+    try:
+        with pytest.raises(ExecutorError) as err:
+            build_dataset(recipe, out, executor=RayExecutor(2, max_retries=0))
+    finally:
+        killer.stop.set()
+        killer.join()
+    assert len(killer.killed) == 1
+    victim = killer.killed[0][1].split()[1]
+    message = str(err.value)
+    assert message.startswith(f"ray task ingest {victim} failed after max_retries=0: ")
+    assert "\n" not in message
+    assert folder_bytes(out) == before  # the partial build never became visible
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".ds.")]
+
+
+def test_ray_failed_task_is_the_same_one_line_error_as_local(
+    ray_instance: Any, tmp_path: Path
+) -> None:
+    recipe = make_sources(tmp_path, "bad", 2, 2.0)
+    (tmp_path / "ep" / "bad01.mcap").write_bytes(b"\x89MCAP0\r\nnot really")
+    results = {
+        executor: CliRunner().invoke(
+            build_app(),
+            [
+                *("dataset", str(recipe), "--out", str(tmp_path / executor)),
+                *("--jobs", "2", "--executor", executor),
+            ],
+        )
+        for executor in ("local", "ray")
+    }
+    for res in results.values():
+        assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+        message = res.output.strip()  # the progress bar leaves a blank line before it
+        assert message.startswith("error: ") and "\n" not in message, res.output
+        assert "bad01.mcap" in res.output
+    assert results["local"].output == results["ray"].output
+    assert not (tmp_path / "ray").exists()
+
+
+def _manifest_without_timing(folder: Path) -> dict[str, Any]:
+    data = json.loads((folder / "manifest.json").read_text())
+    for entry in data["episodes"]:
+        entry.pop("real_time_factor")
+    return dict(data)
+
+
+def test_ray_collect_is_byte_identical_to_local(ray_instance: Any, tmp_path: Path) -> None:
+    jobs = [EpisodeJob("flat", seed, 2.0) for seed in (3, 4)]
+    collect(jobs, tmp_path / "local", workers=2, info={"seed": 3})
+    res = CliRunner().invoke(
+        build_app(),
+        [
+            *("collect", "--scenario", "flat", "--seed", "3", "--episodes", "2", "--duration", "2"),
+            *("--out", str(tmp_path / "ray"), "--executor", "ray", "--jobs", "2"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    local = sorted((tmp_path / "local").glob("*.mcap"))
+    assert [p.name for p in local] == ["flat_s3.mcap", "flat_s4.mcap"]
+    for path in local:
+        assert path.read_bytes() == (tmp_path / "ray" / path.name).read_bytes()
+    ray_manifest = _manifest_without_timing(tmp_path / "ray")
+    local_manifest = _manifest_without_timing(tmp_path / "local")
+    assert ray_manifest["episodes"] == local_manifest["episodes"]
+
+
+def test_local_executor_runs_inline_and_in_a_pool_with_setup() -> None:
+    got: dict[int, str] = {}
+    LocalExecutor(2).map_unordered(
+        os.path.basename, ["/a/x", "/b/y", "/c/z"], lambda i, r: got.update({i: r})
+    )
+    assert got == {0: "x", 1: "y", 2: "z"}
+
+
+def test_unknown_executor_is_a_one_line_error(tmp_path: Path) -> None:
+    res = CliRunner().invoke(
+        build_app(),
+        ["collect", "--scenario", "flat", "--out", str(tmp_path / "e"), "--executor", "spark"],
+    )
+    assert res.exit_code == 1
+    assert res.output == "error: executor 'spark' is unknown (have: local, ray)\n"
+
+
+def test_default_path_does_not_import_ray_and_missing_ray_is_one_line() -> None:
+    code = (
+        "import sys\n"
+        "import forcewatch.cli, sim_collect.collect, pipeline.build, export.evaluate\n"
+        "assert 'ray' not in sys.modules, 'ray imported on the default path'\n"
+        "sys.modules['ray'] = None  # as if the extra were not installed\n"
+        "from pipeline.executor import make_executor\n"
+        "try:\n"
+        "    make_executor('ray', 2)\n"
+        "except Exception as exc:\n"
+        "    print(type(exc).__name__, exc)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    assert out.stdout == (
+        "ExecutorError --executor ray needs Ray, which is not installed: pip install '.[ray]'\n"
+    )
