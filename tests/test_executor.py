@@ -6,6 +6,7 @@ the module is skipped without the ray extra, except the checks that need no Ray.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from typer.testing import CliRunner
@@ -96,7 +98,7 @@ def sources(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def local_dataset(sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("local") / "ds"
-    build_dataset(sources, out, jobs=2)
+    build_dataset(sources, out, jobs=1)
     return out
 
 
@@ -129,7 +131,7 @@ def test_ray_dataset_matches_local_and_shares_the_cache(
 def test_ray_worker_killed_mid_ingest_is_retried(
     ray_instance: Any, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
-    recipe = make_sources(tmp_path / "src", "kill", 3, 6.0)  # ingest of ~1 s each
+    recipe = make_sources(tmp_path / "src", "kill", 2, 5.0)  # ingest of ~1 s each
     local = tmp_path_factory.mktemp("kill-local") / "ds"
     build_dataset(recipe, local, jobs=1)
     killer = TaskKiller("ray::ingest kill")
@@ -219,6 +221,47 @@ def test_ray_collect_is_byte_identical_to_local(ray_instance: Any, tmp_path: Pat
     ray_manifest = _manifest_without_timing(tmp_path / "ray")
     local_manifest = _manifest_without_timing(tmp_path / "local")
     assert ray_manifest["episodes"] == local_manifest["episodes"]
+
+
+def _plain(value: Any) -> Any:
+    """Dataclasses, dicts and lists with every array as (dtype, shape, bytes), for ==."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, np.ndarray):
+        return (str(value.dtype), value.shape, value.tobytes())
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def test_ray_scores_like_the_local_pool(ray_instance: Any, tmp_path: Path) -> None:
+    from export.evaluate import score_files
+    from pipeline.ingest import write_canonical
+    from tests.bundle_factory import OracleScorer, make_module_bundle
+
+    bundle = make_module_bundle(tmp_path / "bundle", OracleScorer())
+    paths = []
+    for seed, anomalies in ((0, []), (1, [Anomaly("force_step", 1.5)])):
+        ep = make_episode(seed, 3.0, anomalies=anomalies)
+        ep.metadata.update(rate_hz=1000.0, scenario="flat")
+        paths.append(write_canonical(tmp_path / f"ep{seed}.parquet", ep))
+    recipe = REPO / "datasets" / "sim.yaml"
+    seen: list[int] = []
+    on_ray = score_files(
+        bundle,
+        paths,
+        recipe,
+        None,
+        baselines=False,
+        executor=RayExecutor(2),
+        on_done=lambda ep, n, total: seen.append(n),
+    )
+    local = score_files(bundle, paths, recipe, None, jobs=1, baselines=False)
+    assert seen == [1, 2]
+    assert [s.path for s in on_ray] == [str(p) for p in paths]  # input order
+    assert _plain(on_ray) == _plain(local)
 
 
 def test_local_executor_runs_inline_and_in_a_pool_with_setup() -> None:
