@@ -15,8 +15,10 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from types import TracebackType
 from typing import Any, Protocol, TypeVar
 
@@ -140,6 +142,21 @@ def _run_ray_task(fn: Callable[[Any], Any], setup: Setup | None, item: Any) -> A
     return fn(item)
 
 
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore Ctrl-C while Ray starts its processes, which inherit that: Ctrl-C in a terminal
+    reaches the whole process group, and a local instance's services would die under the
+    driver; the driver alone handles it (it cancels the tasks, then shuts the instance down)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _import_ray() -> Any:
     try:
         import ray
@@ -172,13 +189,14 @@ class RayExecutor:
                 else {"num_cpus": max(1, cpus), "object_store_memory": RAY_OBJECT_STORE_BYTES}
             )
             try:
-                ray.init(
-                    address=address,
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    configure_logging=False,
-                    **local,
-                )
+                with _sigint_ignored():
+                    ray.init(
+                        address=address,
+                        include_dashboard=False,
+                        log_to_driver=False,
+                        configure_logging=False,
+                        **local,
+                    )
             except ConnectionError as exc:
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 raise ExecutorError(f"cannot connect to Ray at {address}: {first}") from None

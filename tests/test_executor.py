@@ -223,6 +223,31 @@ def test_ray_collect_is_byte_identical_to_local(ray_instance: Any, tmp_path: Pat
     assert ray_manifest["episodes"] == local_manifest["episodes"]
 
 
+def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
+    from tests.test_interrupt import _ctrl_c, _group_gone, _start, _wait_for
+
+    out, partial = tmp_path / "episodes", tmp_path / ".episodes.partial"
+    args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1", "--jobs", "2"]
+    proc = _start([*args, "--out", str(out), "--executor", "ray"], tmp_path)
+    _wait_for(proc, lambda: len(list(partial.glob("*.mcap"))) >= 4)
+    _ctrl_c(proc)  # to the whole process group: the local Ray instance's processes too
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    kept_dir = tmp_path / "episodes.interrupted"
+    files = sorted(p.name for p in kept_dir.iterdir())
+    episodes = [f for f in files if f.endswith(".mcap")]
+    assert files == [*episodes, "manifest.json"] and 1 <= len(episodes) < 40
+    assert err.strip().splitlines()[-1] == (
+        f"interrupted: kept {len(episodes)} of 40 episodes (finished ones, listed in "
+        f"manifest.json) in {kept_dir}"
+    )
+    manifest = json.loads((kept_dir / "manifest.json").read_text())
+    assert sorted(e["file"] for e in manifest["episodes"]) == episodes
+    assert not out.exists() and not partial.exists()
+    assert _group_gone(proc.pid, 15.0), "a Ray process outlived the interrupted collect"
+
+
 def _plain(value: Any) -> Any:
     """Dataclasses, dicts and lists with every array as (dtype, shape, bytes), for ==."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
