@@ -32,6 +32,7 @@ from pipeline.recipe import Recipe
 
 if TYPE_CHECKING:
     from export.evaluate import EpisodeScores
+    from pipeline.executor import Executor
 
 EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3", ".csv")
 TABLE_SUFFIXES = (".csv", ".parquet")
@@ -282,6 +283,7 @@ def calibrate_bundle(
     jobs: int = 1,
     on_done: Callable[[EpisodeScores, int, int], None] | None = None,
     allow_few_normal: bool = False,
+    executor: Executor | None = None,
 ) -> tuple[Calibration, list[Path], list[str]]:
     """Calibrate a bundle on episode files; return the calibration, the plots and warnings.
 
@@ -290,7 +292,8 @@ def calibrate_bundle(
     events only false alarms are measured). Each file is fed at `feed_rate_for`'s rate (rate_hz
     when given). Fewer than MIN_NORMAL_EPISODES normal episodes is an error unless
     allow_few_normal; a false-alarm bound short of the target, and calibration files that were
-    training sources (`export.provenance`), are warnings.
+    training sources (`export.provenance`), are warnings. Files are scored in `jobs` local
+    processes, or on `executor` when given.
     """
     from export.calibrate import MIN_NORMAL_EPISODES, choose_calibration, normal_shortfall
     from export.evaluate import score_files
@@ -310,7 +313,15 @@ def calibrate_bundle(
     results = {
         Path(r.path): r
         for r in score_files(
-            root, unique, Path(recipe), rate_hz, jobs, on_done, cache_dir, baselines=False
+            root,
+            unique,
+            Path(recipe),
+            rate_hz,
+            jobs,
+            on_done,
+            cache_dir,
+            baselines=False,
+            executor=executor,
         )
     }
     scored: dict[Path, ScoredEpisode] = {p: r.bundle for p, r in results.items()}

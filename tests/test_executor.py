@@ -297,6 +297,13 @@ def test_local_executor_runs_inline_and_in_a_pool_with_setup() -> None:
     assert got == {0: "x", 1: "y", 2: "z"}
 
 
+@pytest.mark.parametrize("verb", ["collect", "dataset", "calibrate", "evaluate"])
+def test_verbs_offer_the_executor_option(verb: str) -> None:
+    res = CliRunner().invoke(build_app(), [verb, "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0 and "--executor" in res.output
+    assert "'.[ray]'" in res.output  # the brackets survive rich's markup
+
+
 def test_unknown_executor_is_a_one_line_error(tmp_path: Path) -> None:
     res = CliRunner().invoke(
         build_app(),

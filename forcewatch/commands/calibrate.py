@@ -11,6 +11,7 @@ import typer
 
 from forcewatch.commands._common import (
     CacheOption,
+    ExecutorOption,
     FeedRateOption,
     JobsOption,
     RecipeOption,
@@ -57,6 +58,7 @@ def calibrate(
         ),
     ] = None,
     jobs: JobsOption = 0,
+    executor: ExecutorOption = "local",
     reflex: Annotated[
         bool,
         typer.Option(
@@ -164,7 +166,10 @@ def calibrate(
             contact_loss_drop=contact_loss_drop,
             contact_loss_drop_margin=contact_loss_drop_margin,
         )
-        with episode_progress("calibrate") as done:
+        from pipeline.executor import ExecutorScope
+
+        workers = jobs or os.cpu_count() or 1
+        with ExecutorScope(executor, workers) as pool, episode_progress("calibrate") as done:
             cal, plots, warnings = calibrate_bundle(
                 bundle,
                 normal,
@@ -174,9 +179,10 @@ def calibrate(
                 reports_dir=reports,
                 rate_hz=rate_hz,
                 cache_dir=cache,
-                jobs=jobs or os.cpu_count() or 1,
+                jobs=workers,
                 on_done=done,
                 allow_few_normal=allow_few_normal,
+                executor=pool,
             )
         for line in warnings:
             typer.echo(f"warning: {line}", err=True)
