@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import socket
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -120,6 +121,8 @@ class LocalExecutor:
                     on_done(index, future.result())  # a task's exception is raised here
         finally:
             if pending:  # stopped early (an error, Ctrl-C): stop running tasks now
+                # ProcessPoolExecutor has no terminate() before Python 3.14; its worker
+                # processes are the private _processes map.
                 for process in list(pool._processes.values()):
                     process.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
@@ -157,6 +160,22 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+def _check_reachable(address: str) -> None:
+    """ExecutorError (one line) when RAY_ADDRESS is host:port and nothing listens there; Ray
+    itself would retry for minutes and log each try."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "/" in host:
+        return  # "auto", "ray://...": left to Ray
+    try:
+        socket.create_connection((host, int(port)), timeout=5.0).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ExecutorError(
+            f"cannot reach the Ray cluster at RAY_ADDRESS={address}: {reason} "
+            "(ray start --head there, or unset RAY_ADDRESS for a local instance)"
+        ) from None
+
+
 def _import_ray() -> Any:
     try:
         import ray
@@ -183,6 +202,8 @@ class RayExecutor:
         self._started = False
         if not ray.is_initialized():
             address = os.environ.get("RAY_ADDRESS") or None
+            if address is not None:
+                _check_reachable(address)
             local: dict[str, Any] = (
                 {}
                 if address is not None
@@ -198,7 +219,7 @@ class RayExecutor:
                         **local,
                     )
             except ConnectionError as exc:
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                 raise ExecutorError(f"cannot connect to Ray at {address}: {first}") from None
             self._started = True
         self._task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(

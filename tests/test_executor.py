@@ -335,3 +335,23 @@ def test_default_path_does_not_import_ray_and_missing_ray_is_one_line() -> None:
     assert out.stdout == (
         "ExecutorError --executor ray needs Ray, which is not installed: pip install '.[ray]'\n"
     )
+
+
+def test_unreachable_ray_address_is_one_line(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
+    out = subprocess.run(
+        [
+            *(sys.executable, "-m", "forcewatch", "dataset", str(REPO / "datasets" / "sim.yaml")),
+            *("--out", str(tmp_path / "ds"), "--executor", "ray"),
+        ],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO), "RAY_ADDRESS": "127.0.0.1:1"},
+        timeout=60,
+    )
+    assert out.returncode == 1
+    assert out.stderr == (
+        "error: cannot reach the Ray cluster at RAY_ADDRESS=127.0.0.1:1: Connection refused "
+        "(ray start --head there, or unset RAY_ADDRESS for a local instance)\n"
+    )
+    assert not (tmp_path / "ds").exists()
