@@ -204,15 +204,20 @@ class RayExecutor:
             address = os.environ.get("RAY_ADDRESS") or None
             if address is not None:
                 _check_reachable(address)
+            # "local": a new instance, never a `ray start` cluster that ray.init would find
+            # on this machine by itself (its address file outlives a killed head)
             local: dict[str, Any] = (
                 {}
                 if address is not None
-                else {"num_cpus": max(1, cpus), "object_store_memory": RAY_OBJECT_STORE_BYTES}
+                else {
+                    "num_cpus": max(1, cpus),
+                    "object_store_memory": RAY_OBJECT_STORE_BYTES,
+                }
             )
             try:
                 with _sigint_ignored():
                     ray.init(
-                        address=address,
+                        address=address or "local",
                         include_dashboard=False,
                         log_to_driver=False,
                         configure_logging=False,

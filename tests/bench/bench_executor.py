@@ -93,7 +93,7 @@ def main() -> None:
     parser.add_argument("--cpus", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--episodes", type=int, default=0, help="default: 4 per CPU")
     parser.add_argument("--duration", type=float, default=4.0, help="episode length [s]")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     args.episodes = args.episodes or 4 * args.cpus
     if os.environ.get("RAY_ADDRESS"):
