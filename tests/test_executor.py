@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,7 +93,7 @@ class TaskKiller(threading.Thread):
 
 @pytest.fixture(scope="module")
 def sources(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_sources(tmp_path_factory.mktemp("sources"), "ep", 4, 2.0)
+    return make_sources(tmp_path_factory.mktemp("sources"), "ep", 4, 4.0)  # ingest ~0.5 s each
 
 
 @pytest.fixture(scope="module")
@@ -129,41 +130,38 @@ def test_ray_dataset_matches_local_and_shares_the_cache(
 
 
 def test_ray_worker_killed_mid_ingest_is_retried(
-    ray_instance: Any, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+    ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
 ) -> None:
-    recipe = make_sources(tmp_path / "src", "kill", 2, 5.0)  # ingest of ~1 s each
-    local = tmp_path_factory.mktemp("kill-local") / "ds"
-    build_dataset(recipe, local, jobs=1)
-    killer = TaskKiller("ray::ingest kill")
+    killer = TaskKiller("ray::ingest ep")
     killer.start()
     out = tmp_path / "ray" / "ds"
     try:
-        build_dataset(recipe, out, executor=RayExecutor(2), cache_dir=tmp_path / "cache")
+        build_dataset(sources, out, executor=RayExecutor(2), cache_dir=tmp_path / "cache")
     finally:
         killer.stop.set()
         killer.join()
     assert len(killer.killed) == 1, "no ingest task was running to be killed"
     victim = killer.killed[0][1].split()[1]  # the source the killed worker was ingesting
-    assert any(p.name == victim for p in (tmp_path / "src" / "ep").iterdir())
-    assert_same_dataset(local, out)  # the killed task was rerun: nothing missing, same bytes
+    assert (sources.parent / "ep" / victim).is_file()
+    assert_same_dataset(local_dataset, out)  # the killed task was rerun: same bytes
 
 
 def test_ray_worker_killed_without_retries_fails_in_one_line_and_keeps_old(
     ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
 ) -> None:
-    recipe = make_sources(tmp_path / "src", "noretry", 2, 6.0)
     out = tmp_path / "ds"
-    build_dataset(sources, out, jobs=1)  # an older dataset at out
+    shutil.copytree(local_dataset, out)  # an older dataset at out, marked
+    (out / "older").write_text("a successful build would have replaced this folder")
     before = folder_bytes(out)
-    killer = TaskKiller("ray::ingest noretry")
+    killer = TaskKiller("ray::ingest ep")
     killer.start()
     try:
         with pytest.raises(ExecutorError) as err:
-            build_dataset(recipe, out, executor=RayExecutor(2, max_retries=0))
+            build_dataset(sources, out, executor=RayExecutor(2, max_retries=0))
     finally:
         killer.stop.set()
         killer.join()
-    assert len(killer.killed) == 1
+    assert len(killer.killed) == 1, "no ingest task was running to be killed"
     victim = killer.killed[0][1].split()[1]
     message = str(err.value)
     assert message.startswith(f"ray task ingest {victim} failed after max_retries=0: ")
@@ -289,7 +287,7 @@ def test_ray_scores_like_the_local_pool(ray_instance: Any, tmp_path: Path) -> No
     assert _plain(on_ray) == _plain(local)
 
 
-def test_local_executor_runs_inline_and_in_a_pool_with_setup() -> None:
+def test_local_executor_pool_returns_every_result_by_index() -> None:
     got: dict[int, str] = {}
     LocalExecutor(2).map_unordered(
         os.path.basename, ["/a/x", "/b/y", "/c/z"], lambda i, r: got.update({i: r})
