@@ -14,6 +14,12 @@ force. `events()` turns that record into `pipeline.episode.Event`s, in time orde
   takes the tray / forearm away (None when it stays to the end);
 - dragging: while the pull is on; released_ns: the end of the ramp-down;
 - contact_loss: from the drop until the force is back; released_ns: when it is back;
+- table_edge (event kind contact_loss): from the first step with the tool point past the
+  table's edge and the normal force below half the target (the sponge has left the top) until
+  the first step, once the tool point is back over the top, with the force above half the target
+  (and at least 100 ms after the loss, as for the drop); released_ns: the step the tool point
+  comes back over the top. Losses past the edge before that count as the same event (the
+  pattern may carry the tool out and in again during one excursion);
 - friction_change: from the change to the end of the episode (never released).
 """
 
@@ -28,7 +34,7 @@ from numpy.typing import NDArray
 
 from pipeline.episode import Event
 from sim_collect.reference import ReferenceTracks
-from sim_collect.scenarios import Disturbance, ScenarioSpec
+from sim_collect.scenarios import TABLE_EDGE, Disturbance, ScenarioSpec
 from sim_collect.scene import (
     HAND_HOME,
     HAND_SPEED,
@@ -38,7 +44,8 @@ from sim_collect.scene import (
     TIMESTEP,
     TRAY_HALF,
 )
-from sim_collect.surfaces import CENTER_X, step_half_width
+from sim_collect.surfaces import CENTER_X, EDGE_KEY, step_half_width
+from sim_collect.table_edge import past_edge
 
 FloatArray = NDArray[np.float64]
 RATE_HZ = 1000.0
@@ -84,7 +91,8 @@ class _Action:
         self.hand_base = self.hand_way = [0.0, 0.0, 0.0]
         self.drag_goal = self.tool_prev = [0.0, 0.0, 0.0]
         self.touching: list[int] = []
-        self.lost_at = self.regained_at = -1
+        self.lost_at = self.regained_at = self.back_at = -1
+        self.past = False  # table_edge: the tool point was past the edge at the last step
 
     def events(self) -> list[Event]:
         """This action's ground-truth events (none if it left no trace)."""
@@ -99,6 +107,10 @@ class _Action:
             back = self.regained_at >= 0
             end = self.regained_at if back else n
             return [Event("contact_loss", self.lost_at * ms, end * ms, end * ms if back else None)]
+        if kind == TABLE_EDGE and self.lost_at >= 0:
+            end = self.regained_at if self.regained_at >= 0 else n
+            released = self.back_at * ms if self.back_at >= 0 else None
+            return [Event("contact_loss", self.lost_at * ms, end * ms, released)]
         if kind == "friction_change" and self.start < n:
             return [Event("friction_change", self.start * ms, n * ms)]
         return []
@@ -163,7 +175,10 @@ class DisturbanceDriver:
         self.idle = (
             self.table_ctrl < 0 and len(self.actions) <= 1 and kinds <= {"", "friction_change"}
         )
-        self.records = any(a.obstacle >= 0 or a.kind == "contact_loss" for a in self.actions)
+        self.records = any(
+            a.obstacle >= 0 or a.kind in ("contact_loss", TABLE_EDGE) for a in self.actions
+        )
+        self.edge_y = float(surface.extra.get(EDGE_KEY, math.nan))
         assert N_JOINTS == 7
 
     # ------------------------------------------------------------------ per step
@@ -207,6 +222,22 @@ class DisturbanceDriver:
                     a.lost_at = i
                 elif i - a.lost_at > 100 and normal_force > 0.5 * target_force:
                     a.regained_at = i
+            elif a.kind == TABLE_EDGE:
+                self._edge_step(a, i, 0.5 * target_force, normal_force)
+
+    def _edge_step(self, a: _Action, i: int, half_target: float, normal_force: float) -> None:
+        """table_edge's ground truth at step i (module docstring)."""
+        past = past_edge(float(self.tool[1]), self.edge_y, a.dist.direction[1])
+        if past and normal_force < half_target and (a.lost_at < 0 or a.regained_at >= 0):
+            if a.lost_at < 0:
+                a.lost_at = i
+            a.regained_at = a.back_at = -1  # lost again: the same event goes on
+        if a.lost_at >= 0 and a.regained_at < 0:
+            if a.past and not past:
+                a.back_at = i
+            if a.back_at >= 0 and not past and i - a.lost_at > 100 and normal_force > half_target:
+                a.regained_at = i
+        a.past = past
 
     def events(self) -> list[Event]:
         """The ground-truth events of the episode so far, in time order."""

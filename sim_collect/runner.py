@@ -38,7 +38,7 @@ from sim_collect.errors import SimulationError
 from sim_collect.gains import GainSchedule
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.reference import ReferenceTracks, build_tracks, default_pattern
-from sim_collect.scenarios import ScenarioSpec, make_scenario
+from sim_collect.scenarios import TABLE_EDGE, ScenarioSpec, make_scenario
 from sim_collect.scene import (
     JOINT_LOWER,
     JOINT_UPPER,
@@ -47,6 +47,7 @@ from sim_collect.scene import (
     SceneOptions,
     build_model,
 )
+from sim_collect.table_edge import add_excursion
 
 FloatArray = NDArray[np.float64]
 RATE_HZ = 1000.0
@@ -78,6 +79,17 @@ class EpisodeSim:
         self.data = mujoco.MjData(self.model)
         self.n_steps = round(spec.duration_s * RATE_HZ)
         self.pattern = default_pattern(spec.pattern)
+        for dist in spec.disturbances:
+            if dist.kind == TABLE_EDGE:  # the path's run past the table edge
+                add_excursion(
+                    self.pattern,
+                    dist.direction[1],
+                    dist.magnitude,
+                    dist.start_s,
+                    spec.settle_s,
+                    dist.duration_s,
+                    dist.ramp_s,
+                )
         self.tracks: ReferenceTracks = build_tracks(
             spec.surface, self.pattern, spec.target, spec.anchor, self.n_steps + 1, spec.settle_s
         )

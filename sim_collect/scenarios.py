@@ -14,6 +14,11 @@ paper's Fig. 7), on a surface drawn uniformly from SURFACE_KINDS unless `surface
 - `dragging`: a person pulls the wrist (ramped external force on link 7); event = force on;
   released at the end of the ramp-down.
 - `contact_loss`: the table drops by a few cm; event = from the drop until contact is back.
+- `table_edge` (always on the flat table, cut short at a chamfered side edge beside the pattern,
+  `sim_collect.table_edge`): the path runs past the edge and back; event (kind contact_loss) =
+  from the sponge's loss of contact past the edge until contact is back on the top.
+  It came after the suites were fixed: `calibration`, `test`, `eval` and `sequence` keep the
+  four older event scenarios (SUITE_EVENT_SCENARIOS), so their episodes are unchanged.
 `sequence` (not in the single-event suites): one long episode (at least SEQUENCE_MIN_S, 60 s or
 more is the intended use) with 4-6 of those disturbances in a row on one random surface, each
 ending physically, at least SEQUENCE_GAP_S apart (release to next start), so that a closed-loop
@@ -39,14 +44,20 @@ from sim_collect.controller import ControllerConfig
 from sim_collect.errors import ScenarioError
 from sim_collect.reference import TargetForce
 from sim_collect.scene import HAND_ARRIVAL_S
-from sim_collect.surfaces import SURFACE_KINDS, Surface
+from sim_collect.surfaces import EDGE_KEY, SURFACE_KINDS, Surface
+from sim_collect.table_edge import BACK_MAX_S, BACK_RANGE_S, OUT_S, OVERSHOOT_RANGE, plan_edge
 from sim_collect.wiping_pattern import WipingConfig
 
-EVENT_SCENARIOS: tuple[str, ...] = ("collision", "blocking", "dragging", "contact_loss")
+# The event scenarios the fixed suites (and `sequence`'s draws) cycle over, as before table_edge.
+SUITE_EVENT_SCENARIOS: tuple[str, ...] = ("collision", "blocking", "dragging", "contact_loss")
+TABLE_EDGE = "table_edge"
+EVENT_SCENARIOS: tuple[str, ...] = (*SUITE_EVENT_SCENARIOS, TABLE_EDGE)
 NORMAL_SCENARIOS: tuple[str, ...] = (*SURFACE_KINDS, "friction_change")
 SEQUENCE = "sequence"
-# One scenario, at most one disturbance: what the single-event suites cycle over.
+# One scenario, at most one disturbance.
 SINGLE_SCENARIOS: tuple[str, ...] = NORMAL_SCENARIOS + EVENT_SCENARIOS
+# What the calibration and test suites cycle over (fixed: their episodes must not change).
+SUITE_SINGLE_SCENARIOS: tuple[str, ...] = NORMAL_SCENARIOS + SUITE_EVENT_SCENARIOS
 SCENARIOS: tuple[str, ...] = (*SINGLE_SCENARIOS, SEQUENCE)
 
 # Suites: scenarios cycled over the episodes; eval seeds are offset so they are held out.
@@ -64,9 +75,9 @@ SUITES: dict[str, tuple[str, ...]] = {
     ),
     "events": EVENT_SCENARIOS,
     # Threshold calibration: every normal scenario, then every event kind (7 of 11 normal).
-    "calibration": SINGLE_SCENARIOS,
+    "calibration": SUITE_SINGLE_SCENARIOS,
     # Held-out judging (`forcewatch evaluate`, bench_detection): the same cycle, other seeds.
-    "test": SINGLE_SCENARIOS,
+    "test": SUITE_SINGLE_SCENARIOS,
     # Long closed-loop episodes with several disturbances (needs --duration >= SEQUENCE_MIN_S).
     "sequence": (SEQUENCE,),
 }
@@ -114,9 +125,10 @@ class Disturbance:
     kind: "" (none) or a scenario name of EVENT_SCENARIOS or "friction_change".
     start_s: when it begins. lead_s: how far ahead on the path an object is put (collision,
     blocking). stay_s: how long the tray / forearm stays after start_s before the person takes
-    it away (None: for good). duration_s: dragging hold time. ramp_s: dragging ramp time.
-    magnitude: drag force [N], table drop [m] or new friction coefficient. direction: unit drag
-    direction (world).
+    it away (None: for good). duration_s: dragging hold time; table_edge: the anchor's move
+    out [s]. ramp_s: dragging ramp time; table_edge: the anchor's move back [s]. magnitude:
+    drag force [N], table drop [m], new friction coefficient or table_edge's anchor shift [m].
+    direction: unit drag direction (world); table_edge: (0, +-1, 0), the side of the edge.
     """
 
     kind: str = ""
@@ -137,6 +149,8 @@ class Disturbance:
             return 2.0 * self.ramp_s + self.duration_s
         if self.kind == "contact_loss":
             return CONTACT_BACK_S
+        if self.kind == TABLE_EDGE:
+            return self.duration_s + self.ramp_s
         return math.inf if self.kind == "friction_change" else 0.0
 
 
@@ -237,7 +251,28 @@ def _event(
             magnitude=u(25.0, 45.0),
             direction=(float(d[0]), float(d[1]), float(d[2])),
         )
+    if kind == TABLE_EDGE:
+        # The side, the anchor shift (magnitude) and the move out (duration_s) are solved by
+        # make_scenario once the pattern is known; lead_s carries the drawn overshoot past the
+        # edge [m] and ramp_s the drawn move back [s] until then.
+        return Disturbance(TABLE_EDGE, start, lead_s=u(*OVERSHOOT_RANGE), ramp_s=u(*BACK_RANGE_S))
     return Disturbance("contact_loss", start, magnitude=u(0.025, 0.04))
+
+
+def _edge_plan(
+    dist: Disturbance, pattern: WipingConfig, anchor: tuple[float, float], settle_s: float
+) -> tuple[Disturbance, float]:
+    """table_edge's disturbance with its solved anchor shift, and the edge's world y [m]."""
+    edge = plan_edge(pattern, anchor, dist.start_s, settle_s, dist.ramp_s, dist.lead_s)
+    planned = dataclasses.replace(
+        dist,
+        lead_s=0.0,
+        duration_s=edge.out_s,
+        ramp_s=edge.back_s,
+        magnitude=edge.shift,
+        direction=(0.0, edge.side, 0.0),
+    )
+    return planned, edge.edge_y
 
 
 def _event_surface(name: str, seed: int, overrides: dict[str, Any], can_drop: bool) -> str:
@@ -262,7 +297,7 @@ def _sequence_plan(
     room left, the first at `first_s` plus its share, SEQUENCE_TAIL_S after the last release."""
     rng = scenario_rng(SEQUENCE + "/events", seed)
     stay = _stay_override(SEQUENCE, overrides)
-    pool = [k for k in EVENT_SCENARIOS if not (surface == "moving" and k == "contact_loss")]
+    pool = [k for k in SUITE_EVENT_SCENARIOS if not (surface == "moving" and k == "contact_loss")]
     given = overrides.get("event_kinds")
     if given is not None:
         kinds = [str(k) for k in given]
@@ -323,7 +358,11 @@ def make_scenario(name: str, seed: int, duration_s: float, **overrides: Any) -> 
     has_events = name in EVENT_SCENARIOS or name == SEQUENCE
     rng = scenario_rng(name, seed)
     u = rng.uniform
-    if has_events:
+    if name == TABLE_EDGE:
+        kind = str(overrides.get("surface", "flat"))
+        if kind != "flat":
+            raise ScenarioError(f"scenario {name}: surface {kind} has no table edge (only flat)")
+    elif has_events:
         kind = _event_surface(name, seed, overrides, name == "contact_loss")
     else:
         kind = str(overrides.get("surface", name if name in SURFACE_KINDS else "flat"))
@@ -361,7 +400,9 @@ def make_scenario(name: str, seed: int, duration_s: float, **overrides: Any) -> 
     anchor = (u(-0.03, 0.03), u(-0.03, 0.03))
     settle = float(overrides.get("settle_s", 1.0))
     t_lo = settle + 1.5
-    t_hi = max(t_lo, duration_s - 2.5)
+    # table_edge: the excursion (out and back) ends inside the episode.
+    tail = max(OUT_S) + BACK_MAX_S + 1.5 if name == TABLE_EDGE else 2.5
+    t_hi = max(t_lo, duration_s - tail)
     start = float(overrides.get("event_start_s", u(t_lo, t_hi)))
     if name not in SURFACE_KINDS and not 0.0 < start < duration_s:
         raise ScenarioError(
@@ -373,6 +414,10 @@ def make_scenario(name: str, seed: int, duration_s: float, **overrides: Any) -> 
         new = friction + (1.0 if u() < 0.5 else -1.0) * u(0.15, 0.3)
         new = min(max(new, 0.1), 0.9)
         plan = (Disturbance("friction_change", start, magnitude=new),)
+    elif name == TABLE_EDGE:
+        edge, edge_y = _edge_plan(_event(name, start, rng, stay), pattern, anchor, settle)
+        plan = (edge,)
+        surface = dataclasses.replace(surface, extra={EDGE_KEY: edge_y})
     elif name in EVENT_SCENARIOS:
         plan = (_event(name, start, rng, stay),)
     elif name == SEQUENCE:

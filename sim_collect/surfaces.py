@@ -23,6 +23,15 @@ TABLE_HALF_X = 0.25
 TABLE_HALF_Y = 0.35
 TABLE_HALF_Z = 0.02
 
+# The table cut short at a chamfered side edge (`sim_collect.table_edge`, flat only):
+EDGE_KEY = "edge_y"  # Surface.extra key: world y [m] of the cut edge
+EDGE_ANGLE_DEG = 60.0  # the chamfer face below the horizontal
+# Sliding friction of the chamfer (a smooth, lacquered edge): a sponge pushed sideways slides up
+# a face steeper than 45 degrees only below friction 1 / tan(angle) (0.58 at 60 degrees).
+EDGE_FRICTION = 0.2
+EDGE_DEPTH = 0.09  # m: the chamfer falls this far below the table top
+EDGE_PLATE_HALF = 0.005  # m: half thickness of the chamfer plate
+
 SURFACE_KINDS: tuple[str, ...] = ("flat", "slope", "step", "concave", "convex", "moving")
 
 # Collision bits: robot geoms collide with the environment, the environment not with itself,
@@ -42,6 +51,8 @@ class Surface:
     radius: radius of the concave or convex cylinder in metres (axis along world y).
     drive_amplitude, drive_period: the moving table's sinusoidal slide along y [m, s].
     drop: whether the table hangs on a vertical slide that a scenario can drop.
+    extra: EDGE_KEY -> world y [m] of a chamfered side edge the flat table is cut short at
+    (`table_edge`); empty otherwise.
     """
 
     kind: str = "flat"
@@ -67,6 +78,18 @@ class Surface:
             )
         if self.kind in ("concave", "convex") and not 0.3 <= self.radius <= 3.0:
             raise SceneError(f"surface {self.kind}: radius {self.radius} m is not in [0.3, 3]")
+        unknown = sorted(set(self.extra) - {EDGE_KEY})
+        if unknown:
+            raise SceneError(f"surface {self.kind}: unknown extra {', '.join(unknown)}")
+        if EDGE_KEY in self.extra:
+            edge = self.extra[EDGE_KEY] - CENTER_Y
+            if self.kind != "flat" or self.drive_axis is not None:
+                raise SceneError(f"surface {self.kind}: a table edge needs the fixed flat table")
+            if not 0.05 <= abs(edge) < TABLE_HALF_Y:
+                raise SceneError(
+                    f"surface flat: edge_y {self.extra[EDGE_KEY]} m is not 0.05-{TABLE_HALF_Y} m "
+                    "from the centre"
+                )
 
     @property
     def drive_axis(self) -> str | None:
@@ -128,7 +151,9 @@ class Surface:
         col = f'contype="{ENV_CONTYPE}" conaffinity="{ENV_CONAFFINITY}"'
         rgba = 'rgba="0.55 0.45 0.35 1"'
         geoms: list[str] = []
-        if self.kind in ("flat", "moving"):
+        if EDGE_KEY in self.extra:
+            geoms.extend(_edge_table(self.extra[EDGE_KEY] - CENTER_Y))
+        elif self.kind in ("flat", "moving"):
             geoms.append(
                 _box("surface", 0.0, 0.0, -TABLE_HALF_Z, TABLE_HALF_X, TABLE_HALF_Y, TABLE_HALF_Z)
             )
@@ -188,6 +213,33 @@ def _box(
         f'<geom name="{name}" type="box" pos="{x:.6f} {y:.6f} {z:.6f}" '
         f'size="{hx:.6f} {hy:.6f} {hz:.6f}" quat="{q}" {{fr}} {{col}} {{rgba}}/>'
     )
+
+
+def _edge_table(edge: float) -> list[str]:
+    """The flat table cut at y = edge (body frame, m) and a chamfer plate whose top face falls
+    from the top's edge outward at EDGE_ANGLE_DEG to EDGE_DEPTH (its inner part lies inside the
+    slab, so the top and the chamfer meet without a step)."""
+    side = 1.0 if edge > 0.0 else -1.0
+    far = -side * TABLE_HALF_Y
+    top = _box(
+        "surface",
+        0.0,
+        0.5 * (edge + far),
+        -TABLE_HALF_Z,
+        TABLE_HALF_X,
+        0.5 * abs(edge - far),
+        TABLE_HALF_Z,
+    )
+    a = math.radians(EDGE_ANGLE_DEG)
+    half_len = 0.5 * EDGE_DEPTH / math.sin(a)
+    # Midpoint of the top face's line, less the half thickness along its normal (s sin a, cos a).
+    cy = edge + side * half_len * math.cos(a) - EDGE_PLATE_HALF * side * math.sin(a)
+    cz = -half_len * math.sin(a) - EDGE_PLATE_HALF * math.cos(a)
+    phi = -side * a  # about x: the plate's y axis along the fall (side cos a, -sin a)
+    q = (math.cos(phi / 2), math.sin(phi / 2), 0.0, 0.0)
+    plate = _box("surface_edge", 0.0, cy, cz, TABLE_HALF_X, half_len, EDGE_PLATE_HALF, q)
+    plate = plate.replace("{fr}", f'friction="{EDGE_FRICTION:.4f} 0.005 0.0001"')
+    return [top, plate]
 
 
 STEP_PLATEAU_HALF = 0.02  # m: half width (along x) of the step's plateau

@@ -17,6 +17,8 @@ from sim_collect.scenarios import (
     SCENARIOS,
     SEQUENCE,
     SINGLE_SCENARIOS,
+    SUITE_EVENT_SCENARIOS,
+    SUITE_SINGLE_SCENARIOS,
     SUITES,
     make_scenario,
     suite_episodes,
@@ -101,7 +103,7 @@ def test_events_end_physically_on_every_surface(scenario: str, surface: str, see
 
 
 def test_event_scenarios_draw_every_surface_and_normal_ones_keep_their_draws() -> None:
-    for name in EVENT_SCENARIOS:
+    for name in SUITE_EVENT_SCENARIOS:  # table_edge: the flat table only (test_sim_table_edge)
         kinds = {make_scenario(name, seed, 8.0).surface.kind for seed in range(60)}
         expected = set(SURFACE_KINDS) - ({"moving"} if name == "contact_loss" else set())
         assert kinds == expected, name
@@ -162,7 +164,7 @@ def test_suites_keep_events_out_of_training_and_hold_out_eval_seeds() -> None:
     train = suite_episodes("train", 16, 0)
     evals = suite_episodes("eval", 16, 0)
     assert not {s for s, _ in train} & set(EVENT_SCENARIOS)
-    assert set(EVENT_SCENARIOS) <= {s for s, _ in evals}
+    assert set(SUITE_EVENT_SCENARIOS) <= {s for s, _ in evals}
     assert set(SURFACE_KINDS) <= {s for s, _ in train}
     assert not {seed for _, seed in train} & {seed for _, seed in evals}
     assert set(SUITES) >= {"train", "eval"}
@@ -173,7 +175,15 @@ def test_calibration_and_test_suites_cover_every_scenario_on_disjoint_seeds() ->
     names = ("train", "eval", "calibration", "test", "sequence")
     suites = {name: suite_episodes(name, n, 0) for name in names}
     for name in ("calibration", "test"):
-        assert {s for s, _ in suites[name]} == set(SINGLE_SCENARIOS)  # no sequence in them
+        # Fixed before table_edge came: the older scenarios only, no sequence in them.
+        assert {s for s, _ in suites[name]} == set(SUITE_SINGLE_SCENARIOS)
+        assert SUITES[name] == (
+            *NORMAL_SCENARIOS,
+            "collision",
+            "blocking",
+            "dragging",
+            "contact_loss",
+        )
     assert (*SINGLE_SCENARIOS, SEQUENCE) == SCENARIOS and SEQUENCE not in EVENT_SCENARIOS
     assert {s for s, _ in suites["sequence"]} == {SEQUENCE}
     seeds = [{seed for _, seed in eps} for eps in suites.values()]
