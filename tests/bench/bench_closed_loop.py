@@ -1,12 +1,13 @@
 """Closed-loop stability and recovery on many random seeds: the bundle drives the controller.
 
 Runs `export.demo.run_demo` (the runtime inside the 1 kHz loop, as `forcewatch demo` does) on
-`--seeds` seeds of every event scenario (collision, blocking, dragging, contact_loss; each
-disturbance ends: the tray is taken away, the forearm withdrawn, the pull released, contact
-found again), on every surface, and prints: failed (unstable) episodes, the least joint-limit
-margin, the largest tool speed, how often the ADAPTIVE speed brake acted, detected events,
-events back in NORMAL within 1/beta + 1 s of the disturbance's physical end, ADAPTIVE entries
-per event and chatter, per scenario. Seeds start at 9 000 000 (`make` never uses them).
+`--seeds` seeds of every event scenario (collision, blocking, dragging, contact_loss,
+table_edge; each disturbance ends: the tray is taken away, the forearm withdrawn, the pull
+released, contact found again on the dropped table or back over the table's edge), and
+prints: failed (unstable) episodes, the least joint-limit margin, the largest tool speed, how
+often the ADAPTIVE speed brake acted, detected events, events back in NORMAL within 1/beta + 1 s
+of the disturbance's physical end, ADAPTIVE entries per event and chatter, per scenario. Seeds
+start at 9 000 000 (`make` never uses them).
 
 Needs a calibrated bundle (default build/bundles/sim; `make calibrate`). Default: 200 seeds per
 scenario of 10 s, about 25 min on 2 cores.
@@ -28,7 +29,8 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 FRESH_SEED = 9_000_000
-SCENARIOS = ("collision", "blocking", "dragging", "contact_loss")
+# Every event scenario (collision, blocking, dragging, contact_loss, table_edge).
+SCENARIOS = ("collision", "blocking", "dragging", "contact_loss", "table_edge")
 
 
 def _line(label: str, rows: list[dict[str, Any]]) -> str:

@@ -60,12 +60,14 @@ def _line(name: str, rows: list[dict[str, Any]]) -> str:
         if e["kind"] == "contact_loss"
     ]
     loss_txt = f"  loss {min(loss):.2f}-{max(loss):.2f} s" if loss else ""
+    nan = float("nan")
+    force = max((s["max_abs_force_n"] for s in stab), default=nan)
+    speed = max((s["max_tool_speed_mps"] for s in stab), default=nan)
+    margin = min((s["min_joint_limit_margin_rad"] for s in stab), default=nan)
     return (
         f"{name:<13} {len(rows):>4} ep  failed {len(rows) - len(ok):>3}  no event {no_event:>3}  "
-        f"max |F| {max((s['max_abs_force_n'] for s in stab), default=float('nan')):6.1f} N  "
-        f"max speed {max((s['max_tool_speed_mps'] for s in stab), default=float('nan')):.2f} m/s  "
-        f"min margin {min((s['min_joint_limit_margin_rad'] for s in stab), default=float('nan')):.3f}"
-        f" rad  guard in {sum(1 for s in stab if s['limit_guard_steps'] > 0)} ep  "
+        f"max |F| {force:6.1f} N  max speed {speed:.2f} m/s  min margin {margin:.3f} rad  "
+        f"guard in {sum(1 for s in stab if s['limit_guard_steps'] > 0)} ep  "
         f"brake in {sum(1 for s in stab if s['braked_steps'] > 0)} ep{loss_txt}"
     )
 
