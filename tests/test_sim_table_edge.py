@@ -22,7 +22,7 @@ def _surface_z(model: mujoco.MjModel, data: mujoco.MjData, x: float, y: float) -
     dist = mujoco.mj_ray(
         model, data, np.array([x, y, 0.5]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geom
     )
-    return 0.5 - dist
+    return 0.5 - float(dist)
 
 
 @pytest.mark.parametrize("edge_y", [0.2, -0.15])
