@@ -30,9 +30,10 @@ OVERSHOOT_RANGE = (0.09, 0.12)  # m: how far the path's farthest point runs past
 BACK_RANGE_S = (1.6, 2.4)  # s: the anchor's move back onto the table, drawn
 BACK_MAX_S = 3.0  # s: the longest move back once slowed to BACK_SPEED
 BACK_SPEED = 0.1  # m/s: the move back's peak anchor speed, at most (when BACK_MAX_S allows)
-OUT_S = (1.2, 1.0, 0.8, 0.6)  # s: the candidate moves out
+OUT_S = (1.6, 1.2, 0.9, 0.6)  # s: the candidate moves out
 OUT_SPEED = 0.3  # m/s: the move out's peak anchor speed, at most (when a plan allows)
 CROSS_SPEED = 0.2  # m/s: the path's outward speed at the edge it is planned to reach
+_DT = 0.005  # s: the planning grid
 QUINTIC_PEAK = 1.875  # peak speed of a rest-to-rest quintic, in units of distance / duration
 
 
@@ -73,18 +74,21 @@ def plan_edge(
     descends at most 0.15 m/s, so past the steep chamfer the sponge leaves the surface) with
     the anchor no faster than OUT_SPEED, and the smallest shift."""
     wiping = WipingPattern(pattern)
-    loop = np.arange(0.0, pattern.period_s, 0.005) + pattern.ramp_in_s
+    loop = np.arange(0.0, pattern.period_s, _DT) + pattern.ramp_in_s
     y_loop = wiping.sample(loop)[0][:, 1]
     y0 = CENTER_Y + anchor[1]
-    t0 = start_s - settle_s
+    # The path without the excursion over the longest window a plan may take (world y, m).
+    t = np.arange(0.0, max(OUT_S) + BACK_MAX_S, _DT)
+    y_path = y0 + wiping.sample(t + start_s - settle_s)[0][:, 1]
     plans: list[EdgePlan] = []
     for side in (1.0, -1.0):
         edge_y = y0 + side * (float(np.max(side * y_loop)) + EDGE_MARGIN)
+        beyond = side * (y_path - edge_y)  # m past the edge, without the excursion
         for out_s in OUT_S:
-            plan = _solve(wiping, y0, edge_y, side, t0, out_s, back_s, overshoot)
+            plan = _solve(beyond, side, edge_y, out_s, back_s, overshoot)
             slow = min(max(back_s, QUINTIC_PEAK * plan.shift / BACK_SPEED), BACK_MAX_S)
             if slow > back_s:
-                plan = _solve(wiping, y0, edge_y, side, t0, out_s, slow, overshoot)
+                plan = _solve(beyond, side, edge_y, out_s, slow, overshoot)
             plans.append(plan)
 
     def rank(p: EdgePlan) -> tuple[bool, bool, float]:
@@ -96,32 +100,25 @@ def plan_edge(
 
 
 def _solve(
-    wiping: WipingPattern,
-    y0: float,
-    edge_y: float,
-    side: float,
-    t0: float,
-    out_s: float,
-    back_s: float,
-    overshoot: float,
+    beyond: FloatArray, side: float, edge_y: float, out_s: float, back_s: float, overshoot: float
 ) -> EdgePlan:
-    """The plan whose shift takes the path's farthest point `overshoot` [m] past edge_y, for an
-    excursion from pattern time t0 [s] (bisection: the peak grows with the shift)."""
-    dt = 0.005
-    t = np.arange(0.0, out_s + back_s, dt)
-    path = side * (y0 + wiping.sample(t + t0)[0][:, 1] - edge_y)
-    shape = bump(t, out_s, back_s)
+    """The plan whose shift takes the path's farthest point `overshoot` [m] past the edge;
+    beyond (M,) [m]: how far the path without the excursion lies past the edge, every _DT from
+    the excursion's start (bisection: the peak grows with the shift)."""
+    n = round((out_s + back_s) / _DT)
+    path = beyond[:n]
+    shape = bump(np.arange(n) * _DT, out_s, back_s)
     lo, hi = 0.0, 1.0
-    for _ in range(40):
+    for _ in range(30):
         mid = 0.5 * (lo + hi)
         if float(np.max(path + mid * shape)) < overshoot:
             lo = mid
         else:
             hi = mid
     shift = 0.5 * (lo + hi)
-    beyond = path + shift * shape
-    k = int(np.argmax(beyond > 0.0))
-    speed = float(np.gradient(beyond, dt)[k])
+    reach = path + shift * shape
+    k = int(np.argmax(reach > 0.0))
+    speed = float(np.gradient(reach, _DT)[k])
     return EdgePlan(side, edge_y, shift, out_s, back_s, speed)
 
 
