@@ -45,7 +45,11 @@ soft mode never slams the tool back onto its path:
   4 100 166 of the test suite: blocking on a 17-degree slope drove a joint into its limit in
   NORMAL before the guard acted there). Normal wiping never comes within normal_limit_zone
   (checked on the 160 training and 242 calibration episodes: the guard adds nothing outside
-  its zone), so normal episodes and the training data are unchanged.
+  its zone), so normal episodes and the training data are unchanged. Within
+  `hard_limit_zone` of a limit, in any mode, the spring stiffens by `hard_limit_kp`: in open
+  loop a person pulling the stiff arm toward the robot base drove the elbow 0.5 mrad past its
+  limit against the normal zone's 10 N*m (dragging on a slope, seed 9 500 061 of the 200-seed
+  sweep `tests/bench/bench_stability.py`); no episode of the make suites comes that close.
 - Always: the spring terms are bounded, |K_c (x_sp - x)| <= `max_spring_force` and
   |K_rot e_rot| <= `max_spring_torque` (error clipped), so a blocked or displaced tool is pushed
   with a bounded force at any stiffness; in normal wiping the bound is never reached.
@@ -123,6 +127,12 @@ class ControllerConfig:
     normal_limit_zone: float = 0.05
     limit_kp: float = 200.0  # N*m/rad
     limit_kd: float = 10.0  # N*m*s/rad (toward the limit only)
+    # rad: in any mode, within this of a limit the guard's spring stiffens by hard_limit_kp
+    # (a person pulling the stiff arm, open-loop dragging seed 9 500 061, beat the 10 N*m the
+    # normal zone gives at the limit). No make-suite episode comes this close (the closest:
+    # 0.041 rad, blocking seed 4 000 144 of the test suite), so they are unchanged.
+    hard_limit_zone: float = 0.02
+    hard_limit_kp: float = 2000.0  # N*m/rad
     max_adaptive_speed: float = 0.25  # m/s: ADAPTIVE brakes the tool above this speed
     speed_brake: float = 400.0  # N*s/m: brake gain on the speed above max_adaptive_speed
     gain_law: GainLaw = field(default_factory=GainLaw)
@@ -619,6 +629,9 @@ class ReferenceController:
             return
         qd = self._qvel
         push = cfg.limit_kp * (np.maximum(zone - low, 0.0) - np.maximum(zone - high, 0.0))
+        hard = cfg.hard_limit_zone
+        if low.min() < hard or high.min() < hard:
+            push += cfg.hard_limit_kp * (np.maximum(hard - low, 0.0) - np.maximum(hard - high, 0.0))
         near_low, near_high = low < zone, high < zone
         damp = np.where((near_low & (qd < 0.0)) | (near_high & (qd > 0.0)), -cfg.limit_kd * qd, 0.0)
         self._ctrl[:] += push + damp

@@ -138,3 +138,25 @@ def test_a_blocked_stiff_arm_is_kept_off_its_joint_limits() -> None:
     assert sim.controller.guarded_steps > 0
     assert [e.kind for e in ep.events] == ["blocking"]
     assert set(np.unique(ep.columns["mode"])) == {float(Mode.NORMAL)}
+
+
+def test_a_pull_on_the_stiff_arm_does_not_drive_the_elbow_past_its_limit() -> None:
+    """Open loop: a person pulls the stiff arm toward the base on a slope (dragging seed
+    9 500 061 of the stability sweep); the normal zone's 10 N*m at the limit lost (the elbow went
+    0.5 mrad past it at 4.5 s), the hard stage within 0.02 rad holds it off."""
+    from sim_collect.controller import ControllerConfig
+    from sim_collect.errors import SimulationError
+
+    with pytest.raises(SimulationError, match=r"joint-limit margin -0\.000"):
+        run_episode(
+            "dragging",
+            9_500_061,
+            4.6,
+            event_start_s=2.5,
+            controller=ControllerConfig(hard_limit_kp=0.0),
+        )
+    ep = run_episode("dragging", 9_500_061, 6.0, event_start_s=2.5)
+    stability = ep.metadata["stability"]
+    assert 0.005 < stability["min_joint_limit_margin_rad"] < 0.02
+    assert stability["limit_guard_steps"] > 0
+    assert [e.kind for e in ep.events] == ["dragging"]
