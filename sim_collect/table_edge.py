@@ -107,7 +107,7 @@ def _solve(
     the excursion's start (bisection: the peak grows with the shift)."""
     n = round((out_s + back_s) / _DT)
     path = beyond[:n]
-    shape = bump(np.arange(n) * _DT, out_s, back_s)
+    shape = bump(np.arange(n, dtype=np.float64) * _DT, out_s, back_s)
     lo, hi = 0.0, 1.0
     for _ in range(30):
         mid = 0.5 * (lo + hi)
