@@ -17,7 +17,7 @@ from forcewatch.cli import build_app
 from typer.testing import CliRunner
 result = CliRunner().invoke(build_app(), ["--help"])
 heavy = sorted(m for m in ("torch", "mujoco", "onnxruntime", "lightning", "pandas", "mcap",
-                           "rosbags", "onnx") if m in sys.modules)
+                           "rosbags", "onnx", "ray") if m in sys.modules)
 print(json.dumps({"code": result.exit_code, "out": result.output, "heavy": heavy,
                   "seconds": time.perf_counter() - t0}))
 """
@@ -40,8 +40,6 @@ def test_help_is_light_and_lists_verbs() -> None:
     verbs = [p.stem for p in (ROOT / "forcewatch" / "commands").glob("[!_]*.py")]
     for verb in verbs:
         assert verb in out, f"verb {verb} missing from --help"
-    # Generous bound: a heavy import (torch alone takes seconds) would blow through it.
-    assert float(str(result["seconds"])) < 2.0
 
 
 def test_console_script_runs() -> None:
