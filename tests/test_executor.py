@@ -103,6 +103,21 @@ def local_dataset(sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return out
 
 
+@pytest.fixture(scope="module")
+def slow_sources(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two long episodes for the kill tests: an ingest task runs for seconds, so the killer
+    finds it running however fast the machine (4 s episodes were done before it looked, in
+    CI's unloaded run)."""
+    return make_sources(tmp_path_factory.mktemp("slow"), "ep", 2, 40.0)
+
+
+@pytest.fixture(scope="module")
+def slow_local_dataset(slow_sources: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("slow-local") / "ds"
+    build_dataset(slow_sources, out, jobs=1)
+    return out
+
+
 def test_ray_dataset_matches_local_and_shares_the_cache(
     ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
 ) -> None:
@@ -130,8 +145,9 @@ def test_ray_dataset_matches_local_and_shares_the_cache(
 
 
 def test_ray_worker_killed_mid_ingest_is_retried(
-    ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
+    ray_instance: Any, slow_sources: Path, slow_local_dataset: Path, tmp_path: Path
 ) -> None:
+    sources, local_dataset = slow_sources, slow_local_dataset
     killer = TaskKiller("ray::ingest ep")
     killer.start()
     out = tmp_path / "ray" / "ds"
@@ -147,8 +163,9 @@ def test_ray_worker_killed_mid_ingest_is_retried(
 
 
 def test_ray_worker_killed_without_retries_fails_in_one_line_and_keeps_old(
-    ray_instance: Any, sources: Path, local_dataset: Path, tmp_path: Path
+    ray_instance: Any, slow_sources: Path, slow_local_dataset: Path, tmp_path: Path
 ) -> None:
+    sources, local_dataset = slow_sources, slow_local_dataset
     out = tmp_path / "ds"
     shutil.copytree(local_dataset, out)  # an older dataset at out, marked
     (out / "older").write_text("a successful build would have replaced this folder")
