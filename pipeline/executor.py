@@ -19,8 +19,7 @@ import socket
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
-from types import TracebackType
+from contextlib import closing, contextmanager
 from typing import Any, Protocol, TypeVar
 
 from pipeline.errors import ExecutorError
@@ -283,22 +282,9 @@ class RayExecutor:
             self._started = False
 
 
-class ExecutorScope:
-    """`with ExecutorScope(name, workers) as ex:` an Executor that is closed on leaving."""
-
-    def __init__(self, name: str, workers: int) -> None:
-        self.executor = make_executor(name, workers)
-
-    def __enter__(self) -> Executor:
-        return self.executor
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.executor.close()
+def executor_scope(name: str, workers: int) -> closing[Executor]:
+    """`with executor_scope(name, workers) as ex:` an Executor that is closed on leaving."""
+    return closing(make_executor(name, workers))
 
 
 def make_executor(name: str, workers: int) -> Executor:
@@ -314,9 +300,9 @@ __all__ = [
     "EXECUTORS",
     "MAX_RETRIES",
     "Executor",
-    "ExecutorScope",
     "LocalExecutor",
     "RayExecutor",
     "Setup",
+    "executor_scope",
     "make_executor",
 ]

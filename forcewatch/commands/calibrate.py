@@ -166,10 +166,10 @@ def calibrate(
             contact_loss_drop=contact_loss_drop,
             contact_loss_drop_margin=contact_loss_drop_margin,
         )
-        from pipeline.executor import ExecutorScope
+        from pipeline.executor import executor_scope
 
         workers = jobs or os.cpu_count() or 1
-        with ExecutorScope(executor, workers) as pool, episode_progress("calibrate") as done:
+        with executor_scope(executor, workers) as pool, episode_progress("calibrate") as done:
             cal, plots, warnings = calibrate_bundle(
                 bundle,
                 normal,

@@ -44,7 +44,7 @@ def collect(
     with user_errors():
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from pipeline.executor import ExecutorScope
+        from pipeline.executor import executor_scope
         from sim_collect.collect import CollectInterrupted, EpisodeJob
         from sim_collect.collect import collect as run_collect
         from sim_collect.errors import ScenarioError
@@ -85,7 +85,7 @@ def collect(
         }
         workers = min(workers, len(job_list))
         with (
-            ExecutorScope(executor, workers) as pool,
+            executor_scope(executor, workers) as pool,
             Progress(
                 TextColumn("collect"),
                 BarColumn(),

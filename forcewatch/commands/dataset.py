@@ -30,11 +30,11 @@ def dataset(
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         from pipeline.build import build_dataset, default_jobs
-        from pipeline.executor import ExecutorScope
+        from pipeline.executor import executor_scope
 
         workers = jobs or default_jobs()
         with (
-            ExecutorScope(executor, workers) as pool,
+            executor_scope(executor, workers) as pool,
             Progress(
                 TextColumn("ingest"),
                 BarColumn(),

@@ -51,7 +51,7 @@ def evaluate(
             load_calibration,
         )
         from forcewatch.files import atomic_write_json
-        from pipeline.executor import ExecutorScope
+        from pipeline.executor import executor_scope
 
         load_calibration(bundle)  # fail before any work on an uncalibrated bundle
         files = list(dict.fromkeys(p for spec in paths for p in resolve_episodes(spec)))
@@ -62,7 +62,7 @@ def evaluate(
             else list(dict.fromkeys(p for s in calibration_episodes for p in resolve_episodes(s)))
         )
         workers = jobs or os.cpu_count() or 1
-        with ExecutorScope(executor, workers) as pool, episode_progress("evaluate") as done:
+        with executor_scope(executor, workers) as pool, episode_progress("evaluate") as done:
             result = evaluate_bundle(
                 bundle,
                 files,
