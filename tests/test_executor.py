@@ -163,14 +163,16 @@ def test_ray_worker_killed_mid_ingest_is_retried(
 
 
 def test_ray_worker_killed_without_retries_fails_in_one_line_and_keeps_old(
-    ray_instance: Any, slow_sources: Path, slow_local_dataset: Path, tmp_path: Path
+    ray_instance: Any, slow_local_dataset: Path, tmp_path: Path
 ) -> None:
-    sources, local_dataset = slow_sources, slow_local_dataset
+    # Sources of their own name, so the killer cannot take a worker of an earlier test's
+    # ingest for one of this build's (that build then succeeded: DID NOT RAISE).
+    sources = make_sources(tmp_path / "src", "nr", 2, 40.0)
     out = tmp_path / "ds"
-    shutil.copytree(local_dataset, out)  # an older dataset at out, marked
+    shutil.copytree(slow_local_dataset, out)  # an older dataset at out, marked
     (out / "older").write_text("a successful build would have replaced this folder")
     before = folder_bytes(out)
-    killer = TaskKiller("ray::ingest ep")
+    killer = TaskKiller("ray::ingest nr")
     killer.start()
     try:
         with pytest.raises(ExecutorError) as err:
