@@ -126,7 +126,7 @@ SCORE_STEPS ?= 1
 # margin 0.6 on the learned threshold: with 0.25, step episodes of other seeds still alarmed.
 # cap 1.25 x threshold (was 2): A drains below the threshold about 1 s sooner after a disturbance
 # ends, which the closed loop needs to be back in NORMAL within 1/beta + 1 s (issue-10 note).
-# --contact-loss: the model-free contact-loss rule (export/contact_loss.py), OR'ed like the reflex;
+# --contact-loss: the model-free contact-loss rule (export/runtime/contact_loss.py), OR'ed like the reflex;
 # margin 0.1 chosen on the tuning seeds 4 050 037- (0.25 caught 4 of 6 contact losses there).
 # --contact-loss-drop gated on height_over_path: the fast trigger on a table that falls away, not
 # on coming off the step's threshold (gate measured on 4 100 037-, figures in the issue-9 note).
@@ -157,7 +157,7 @@ evaluate: $(EVALUATE_SIM) ## Judge the bundle on the unseen build/episodes/test 
 demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in build/reports/demo)
 
 all: $(EVALUATE_SIM) $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> evaluate -> demo -> adapt, then print a summary
-	@$(BIN)/python -m export.report build/bundles/sim build/reports/demo
+	@$(BIN)/python -m sim_collect.closed_loop.report build/bundles/sim build/reports/demo
 
 
 # --- train (training/): Bi-GRU mixture density model on the simulated dataset -----------------
@@ -171,7 +171,7 @@ build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CON
 train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
 
 
-# --- incremental mixture (export/adapt.py, export/demo.py --record): adapt ------------------
+# --- incremental mixture (sim_collect/closed_loop/adapt.py, sim_collect/closed_loop/demo.py --record): adapt ------------------
 # Bundle 1 in closed loop -> stuck episodes -> dataset sim_stuck -> member 2 added to a copy of
 # the mixture (member 1 byte-identical, checked) -> bundle 2 calibrated on the same eval episodes
 # -> both bundles in closed loop on the same fresh seeds -> side-by-side summary.
@@ -209,7 +209,7 @@ $(MIXTURE_SIM2): $(MIXTURE_SIM) $(DATASET_STUCK) $(TRAIN_CONFIG)
 	rm -rf build/models/.sim2.partial
 	cp -r build/models/sim build/models/.sim2.partial
 	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim_stuck --add-to build/models/.sim2.partial/mixture.json
-	$(BIN)/python -m export.adapt check $(MIXTURE_SIM) build/models/.sim2.partial/mixture.json
+	$(BIN)/python -m sim_collect.closed_loop.adapt check $(MIXTURE_SIM) build/models/.sim2.partial/mixture.json
 	rm -rf build/models/sim2 && mv build/models/.sim2.partial build/models/sim2
 
 $(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
@@ -228,11 +228,11 @@ $(ADAPT_EVAL2): $(CALIBRATION_SIM2)
 	$(FW) demo build/bundles/sim2 --out build/reports/adapt/eval_sim2 $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
 
 $(ADAPT_REPORT): $(CLOSED_LOOP) $(ADAPT_EVAL2) $(ADAPT_EVAL1)
-	$(BIN)/python -m export.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
+	$(BIN)/python -m sim_collect.closed_loop.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
 
 # Likelihood share of each member on member 2's own windows and on member 1's validation data.
 $(ADAPT_SHARE): $(CALIBRATION_SIM2) $(DATASET_STUCK)
-	$(BIN)/python -m export.adapt share $@ build/bundles/sim2 build/datasets/sim_stuck:train build/datasets/sim_stuck:val build/datasets/sim:val
+	$(BIN)/python -m sim_collect.closed_loop.adapt share $@ build/bundles/sim2 build/datasets/sim_stuck:train build/datasets/sim_stuck:val build/datasets/sim:val
 
 $(SEQUENCE_SIM): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/sequence/sim $(SEQUENCE_FLAGS)
@@ -241,7 +241,7 @@ $(SEQUENCE_SIM2): $(CALIBRATION_SIM2)
 	$(FW) demo build/bundles/sim2 --out build/reports/sequence/sim2 $(SEQUENCE_FLAGS)
 
 adapt: $(ADAPT_REPORT) $(ADAPT_SHARE) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
-	@$(BIN)/python -m export.adapt show $(ADAPT_REPORT) $(ADAPT_SHARE)
+	@$(BIN)/python -m sim_collect.closed_loop.adapt show $(ADAPT_REPORT) $(ADAPT_SHARE)
 
 # Measured: `make adapt` after `make demo` took 149 s on 2 cores (268 s with other jobs running);
 # `make all` (about 200 s before) stays far below 20 min, so it includes the loop.

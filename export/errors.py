@@ -1,6 +1,6 @@
 """Errors of the export stage; messages name the bundle file and the reason."""
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 
 
 class ExportError(ForcewatchError):
@@ -17,3 +17,7 @@ class TamperedBundleError(BundleError):
 
 class CalibrationError(ForcewatchError):
     """Calibration inputs are missing or unusable (no episodes, no events, bad calibration.json)."""
+
+
+class GainLawError(ForcewatchError):
+    """A gain law's rates or release settings are out of range (DESIGN.md eqs. 7/8)."""

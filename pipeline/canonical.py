@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from forcewatch.files import atomic_write_bytes
+from forcewatch.base.files import atomic_write_bytes
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import ReaderError, SchemaError
 from pipeline.schema import CHANNELS_BY_NAME, EVENT_COLUMN, TIME_COLUMN

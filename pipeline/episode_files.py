@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from forcewatch.files import sha256_file
+from forcewatch.base.files import sha256_file
 from pipeline.errors import ReaderError
 from pipeline.readers import LogReader, open_log
 from pipeline.recipe import Recipe

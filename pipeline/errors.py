@@ -1,6 +1,6 @@
 """Errors raised by the pipeline; messages name the file, topic or field and the reason."""
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 
 
 class PipelineError(ForcewatchError):

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from forcewatch.files import sha256_file
+from forcewatch.base.files import sha256_file
 from pipeline.align import (
     GridStore,
     StreamResampler,

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
-from forcewatch.files import replace_dir, staging_dir
+from forcewatch.base.files import replace_dir, staging_dir
 from pipeline.episode import EpisodeLog
 from pipeline.errors import DatasetError
 from pipeline.schema import CHANNELS_BY_NAME, FORCE_NAMES, VELOCITY_NAMES

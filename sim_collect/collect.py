@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import forcewatch
-from forcewatch.files import atomic_write_json, replace_dir, sha256_file
+from export.runtime.detection import Detector
+from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.executor import Executor, LocalExecutor
-from sim_collect.detection import Detector
 from sim_collect.errors import SimError
 
 MANIFEST_NAME = "manifest.json"

@@ -1,6 +1,6 @@
 """The reference adaptive force-impedance controller (DESIGN.md "Control"), run at 1 kHz.
 
-Each step, with sigma the gain scale of `sim_collect.gains`:
+Each step, with sigma the gain scale of `export.runtime.gain_law`:
 - F/T: sensor wrench minus the tool's weight (gravity compensation), first-order low-pass.
   `force_tool` is the force the tool exerts on the surface in the tool frame, so pressing along
   the tool axis gives force_tool[2] > 0 (the sign of `target_force.z`).
@@ -67,7 +67,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from sim_collect.gains import GainLaw
+from export.runtime.gain_law import GainLaw
 from sim_collect.nullspace import PostureProjector
 from sim_collect.scene import JOINT_LOWER, JOINT_UPPER, N_JOINTS, SPONGE_STIFFNESS, TIMESTEP
 

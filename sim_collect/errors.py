@@ -1,6 +1,6 @@
 """Errors of the simulator; messages name the scenario, surface or parameter and the reason."""
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 
 
 class SimError(ForcewatchError):

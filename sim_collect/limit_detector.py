@@ -1,6 +1,6 @@
 """A model-free baseline detector: abnormal while the contact force leaves fixed limits.
 
-It implements `sim_collect.detection.Detector` without a learned model: the force is abnormal
+It implements `export.runtime.detection.Detector` without a learned model: the force is abnormal
 when its tangential part exceeds `lateral_limit` or its normal part leaves
 [normal_low, normal_high] for longer than `hold_s`. Its abnormal score integrates the excess
 [N*s]. It is what the learned detector is compared with, and it drives the controller's mode
@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from sim_collect.detection import Detection
+from export.runtime.detection import Detection
 
 
 class ForceLimitDetector:

@@ -13,7 +13,7 @@ needs them (a `sequence` may need all three).
 With a detector, `detector.update` gets every sample's tool velocity (6,), filtered force (3,)
 and, as `command`, the tick's commanded target force.z [N] as a (1,) array (and, as `aux`, the
 AUX_SIGNALS its `aux_names` asks for, when it has that attribute); its `abnormal` flag
-drives the mode machine of `sim_collect.gains` (ADAPTIVE while abnormal, RECOVERY until the
+drives the mode machine of `export.runtime.gain_law` (ADAPTIVE while abnormal, RECOVERY until the
 gains are back, then NORMAL); without one the controller stays stiff.
 """
 
@@ -29,13 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 import forcewatch
+from export.runtime.detection import Detector
+from export.runtime.gain_law import GainSchedule
 from pipeline.episode import EpisodeLog, Event
 from pipeline.schema import FORCE_NAMES, TORQUE_NAMES, VELOCITY_NAMES, Mode
 from sim_collect.controller import ReferenceController
-from sim_collect.detection import Detector
 from sim_collect.disturbances import DisturbanceDriver
 from sim_collect.errors import SimulationError
-from sim_collect.gains import GainSchedule
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.reference import ReferenceTracks, build_tracks, default_pattern
 from sim_collect.scenarios import TABLE_EDGE, ScenarioSpec, make_scenario

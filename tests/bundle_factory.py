@@ -16,7 +16,7 @@ from training.mixture import entry_for, write_mixture
 from training.model import ForceMDN
 
 if TYPE_CHECKING:
-    from export.contact_loss import ContactLossRule
+    from export.runtime.contact_loss import ContactLossRule
 
 NORMALIZATION = {
     "input_mean": [0.05, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -122,7 +122,13 @@ def toy_score(velocity: Any, force: Any, gain: float = 10.0) -> float:
 
 def write_bundle_dir(root: Path, onnx_bytes: bytes, *, L: int, rate_hz: float) -> Path:
     """A bundle folder around an ONNX file's bytes with a bundle.json listing its sha256."""
-    from export.bundle import BUNDLE_FILE, FORMAT_VERSION, ONNX_FILE, atomic_write_json, sha256_file
+    from export.runtime.bundle import (
+        BUNDLE_FILE,
+        FORMAT_VERSION,
+        ONNX_FILE,
+        atomic_write_json,
+        sha256_file,
+    )
 
     root.mkdir(parents=True, exist_ok=True)
     (root / ONNX_FILE).write_bytes(onnx_bytes)
@@ -144,7 +150,7 @@ def write_bundle_dir(root: Path, onnx_bytes: bytes, *, L: int, rate_hz: float) -
 
 def make_toy_bundle(root: Path, *, L: int = 4, rate_hz: float = 100.0, gain: float = 10.0) -> Path:
     """Export ToyScorer with the real exporter into a bundle folder (no calibration yet)."""
-    from export.onnx_export import export_onnx
+    from export.builder.onnx_export import export_onnx
 
     tmp = root.parent / f".{root.name}.onnx"
     export_onnx(ToyScorer(gain), tmp, L=L, n_inputs=6, n_targets=3, metadata={"toy": "1"})
@@ -195,9 +201,9 @@ def calibrate_by_hand(
     contact-loss rule)."""
     import json
 
-    from export.bundle import CALIBRATION_FILE, register_file
-    from export.reflex import ReflexRule
-    from export.threshold import Calibration, IntegrationRule
+    from export.runtime.bundle import CALIBRATION_FILE, register_file
+    from export.runtime.reflex import ReflexRule
+    from export.runtime.threshold import Calibration, IntegrationRule
 
     rate = float(json.loads((bundle / "bundle.json").read_text())["rate_hz"])
     cal = Calibration(
@@ -242,7 +248,7 @@ class BandScorer(torch.nn.Module):
 
 def make_band_bundle(root: Path, *, L: int = 20, rate_hz: float = 100.0) -> Path:
     """Export BandScorer with the real exporter into a bundle folder (no calibration yet)."""
-    from export.onnx_export import export_onnx
+    from export.builder.onnx_export import export_onnx
 
     tmp = root.parent / f".{root.name}.onnx"
     export_onnx(BandScorer(), tmp, L=L, n_inputs=6, n_targets=3, metadata={"band": "1"})
@@ -277,7 +283,7 @@ def make_module_bundle(
     root: Path, module: torch.nn.Module, *, L: int = 20, rate_hz: float = 100.0
 ) -> Path:
     """Export any scorer module with the contract's interface into a bundle folder."""
-    from export.onnx_export import export_onnx
+    from export.builder.onnx_export import export_onnx
 
     tmp = root.parent / f".{root.name}.onnx"
     export_onnx(module.eval(), tmp, L=L, n_inputs=6, n_targets=3, metadata={"test": "1"})

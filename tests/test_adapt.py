@@ -21,14 +21,14 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from export.adapt import check_members_unchanged
 from export.errors import ExportError
-from export.recording import EpisodeRecording
-from export.stuck import judge_stuck
 from forcewatch.cli import build_app
 from pipeline.episode import EpisodeLog, Event
 from pipeline.ingest import read_episode
 from pipeline.schema import Mode
+from sim_collect.closed_loop.adapt import check_members_unchanged
+from sim_collect.closed_loop.recording import EpisodeRecording
+from sim_collect.closed_loop.stuck import judge_stuck
 from tests.bundle_factory import BandScorer, calibrate_by_hand, make_mixture, make_module_bundle
 
 REPO = Path(__file__).resolve().parents[1]

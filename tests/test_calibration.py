@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.bundle import CALIBRATION_FILE, load_bundle
-from export.calibrate import (
+from export.calibration.calibrate import (
     CalibrationSettings,
     ScoredEpisode,
     calibrate_scored,
@@ -20,8 +19,9 @@ from export.calibrate import (
     evaluate,
     rising_edges,
 )
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration
+from export.runtime.bundle import CALIBRATION_FILE, load_bundle
+from export.runtime.detector import DetectorRuntime
+from export.runtime.threshold import Calibration
 from forcewatch.cli import build_app
 from pipeline.ingest import write_canonical
 from tests.bundle_factory import OracleScorer, make_module_bundle
@@ -199,7 +199,7 @@ def test_cli_calibrate_without_normal_episodes_fails_in_one_line(
 
 
 def test_cap_factor_must_exceed_one() -> None:
-    from export.calibrate import CalibrationSettings
+    from export.calibration.calibrate import CalibrationSettings
     from export.errors import CalibrationError
 
     assert CalibrationSettings(cap_factor=1.25).cap_factor == 1.25

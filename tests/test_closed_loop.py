@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.demo import RecordingDetector, summarize
-from export.runtime import DetectorRuntime
+from export.runtime.detector import DetectorRuntime
 from forcewatch.cli import build_app
 from pipeline.schema import Mode
+from sim_collect.closed_loop.demo import RecordingDetector, summarize
 from sim_collect.runner import run_episode
 from tests.bundle_factory import BandScorer, calibrate_by_hand, make_module_bundle
 

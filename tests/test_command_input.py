@@ -21,15 +21,15 @@ import pytest
 import torch
 import yaml
 
-from export.build import export_bundle
-from export.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
-from export.calibrate import score_episode
-from export.calibration_run import episode_windows
+from export.builder.build import export_bundle
+from export.builder.onnx_export import check_gru_nodes
+from export.builder.scorer import load_scorer
+from export.builder.torchscript_export import load_torchscript
+from export.calibration.calibrate import score_episode
+from export.calibration.calibration_run import episode_windows
 from export.errors import BundleError, CalibrationError
-from export.onnx_export import check_gru_nodes
-from export.runtime import DetectorRuntime, decimate
-from export.scorer import load_scorer
-from export.torchscript_export import load_torchscript
+from export.runtime.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
+from export.runtime.detector import DetectorRuntime, decimate
 from pipeline.episode import EpisodeLog
 from pipeline.errors import DatasetError, RecipeError
 from pipeline.recipe import load_recipe

@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.baselines import Stream
-from export.calibrate import CalibrationSettings, ScoredEpisode, calibrate_scored
-from export.contact_loss import (
+from export.calibration.baselines import Stream
+from export.calibration.calibrate import CalibrationSettings, ScoredEpisode, calibrate_scored
+from export.calibration.evaluate import ContactTrace, EpisodeScores, judge
+from export.errors import BundleError, CalibrationError
+from export.runtime.contact_loss import (
     ContactLoss,
     ContactLossRule,
     contact_loss_statistics,
@@ -22,10 +24,8 @@ from export.contact_loss import (
     gate_offset,
     unloaded_loaded,
 )
-from export.errors import BundleError, CalibrationError
-from export.evaluate import ContactTrace, EpisodeScores, judge
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration, IntegrationRule
+from export.runtime.detector import DetectorRuntime
+from export.runtime.threshold import Calibration, IntegrationRule
 from forcewatch.cli import build_app
 from pipeline.ingest import write_canonical
 from tests.bundle_factory import calibrate_by_hand, make_toy_bundle

@@ -10,14 +10,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner, Result
 
-from export.baselines import (
+from export.calibration.baselines import (
     calibrate_threshold,
     causal_mean,
     force_rate_stream,
     held_min,
     residual_stream,
 )
-from export.evaluate import FlaggedEpisode, detector_report, match_events, poisson_upper95
+from export.calibration.evaluate import (
+    FlaggedEpisode,
+    detector_report,
+    match_events,
+    poisson_upper95,
+)
 from forcewatch.cli import build_app
 from pipeline.episode import EpisodeLog
 from pipeline.ingest import write_canonical

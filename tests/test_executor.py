@@ -284,7 +284,7 @@ def _plain(value: Any) -> Any:
 
 
 def test_ray_scores_like_the_local_pool(ray_instance: Any, tmp_path: Path) -> None:
-    from export.evaluate import score_files
+    from export.calibration.evaluate import score_files
     from pipeline.ingest import write_canonical
     from tests.bundle_factory import OracleScorer, make_module_bundle
 
@@ -338,7 +338,7 @@ def test_unknown_executor_is_a_one_line_error(tmp_path: Path) -> None:
 def test_default_path_does_not_import_ray_and_missing_ray_is_one_line() -> None:
     code = (
         "import sys\n"
-        "import forcewatch.cli, sim_collect.collect, pipeline.build, export.evaluate\n"
+        "import forcewatch.cli, sim_collect.collect, pipeline.build, export.calibration.evaluate\n"
         "assert 'ray' not in sys.modules, 'ray imported on the default path'\n"
         "sys.modules['ray'] = None  # as if the extra were not installed\n"
         "from pipeline.executor import make_executor\n"

@@ -13,13 +13,13 @@ import torch
 from onnx import TensorProto, helper
 from typer.testing import CliRunner
 
-from export.build import EXPORT_STEPS, export_bundle
-from export.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
+from export.builder.build import EXPORT_STEPS, export_bundle
+from export.builder.onnx_export import check_gru_nodes
+from export.builder.parity import check_parity
+from export.builder.scorer import load_scorer
+from export.builder.torchscript_export import load_torchscript
 from export.errors import ExportError
-from export.onnx_export import check_gru_nodes
-from export.parity import check_parity
-from export.scorer import load_scorer
-from export.torchscript_export import load_torchscript
+from export.runtime.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
 from forcewatch.cli import build_app
 from pipeline.window_dataset import WindowDataset, write_window_dataset
 from tests.bundle_factory import make_mixture

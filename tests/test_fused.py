@@ -15,15 +15,15 @@ import torch
 from numpy.typing import NDArray
 from onnx import TensorProto, helper, numpy_helper
 
-from export.build import export_bundle
-from export.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
+from export.builder.build import export_bundle
+from export.builder.fused import PAD_LOGIT, FusedMixtureScorer, FusedScoreOnly, gru_groups
+from export.builder.graph_passes import simplify
+from export.builder.onnx_export import check_gru_nodes, export_onnx
+from export.builder.parity import ATOL, RTOL
+from export.builder.scorer import load_scorer
 from export.errors import ExportError
-from export.fused import PAD_LOGIT, FusedMixtureScorer, FusedScoreOnly, gru_groups
-from export.graph_passes import simplify
-from export.onnx_export import check_gru_nodes, export_onnx
-from export.parity import ATOL, RTOL
-from export.runtime import open_session
-from export.scorer import load_scorer
+from export.runtime.bundle import ONNX_FILE, SCORE_ONNX_FILE, TORCHSCRIPT_FILE, load_bundle
+from export.runtime.detector import open_session
 from tests.bundle_factory import make_mixture
 from training.config import ModelConfig
 from training.model import ForceMDN
@@ -319,7 +319,7 @@ def open_session_of(model: onnx.ModelProto) -> Any:
     """An ONNX Runtime session on a model in memory (the runtime's options)."""
     import onnxruntime as ort
 
-    from export.runtime import session_options
+    from export.runtime.detector import session_options
 
     return ort.InferenceSession(
         model.SerializeToString(),

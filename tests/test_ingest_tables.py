@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from export.calibration_run import read_for_runtime
+from export.calibration.calibration_run import read_for_runtime
 from pipeline.align import design_anti_alias
 from pipeline.errors import ReaderError, SchemaError
 from pipeline.ingest import ingest_file

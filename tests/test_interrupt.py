@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from forcewatch.files import sha256_file
+from forcewatch.base.files import sha256_file
 from pipeline.readers import open_log
 from sim_collect.mcap_writer import WRENCH_TOPIC
 from training.synthetic import write_synthetic_dataset

@@ -14,9 +14,9 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from export.calibrate import score_episode
-from export.calibration_run import feed_rate_for, read_for_runtime
-from export.runtime import DetectorRuntime, decimate
+from export.calibration.calibrate import score_episode
+from export.calibration.calibration_run import feed_rate_for, read_for_runtime
+from export.runtime.detector import DetectorRuntime, decimate
 from forcewatch.cli import build_app
 from pipeline.build import build_dataset
 from pipeline.ingest import read_episode, write_canonical

@@ -1,14 +1,15 @@
-"""Per-event closed-loop verdicts (export.recovery) on synthetic mode records with known answers."""
+"""Per-event closed-loop verdicts (sim_collect.closed_loop.recovery) on synthetic mode records with
+known answers."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from export.demo import counts_of, plot_title, summarize
-from export.recovery import judge_events
 from pipeline.episode import EpisodeLog, Event
 from pipeline.schema import Mode
+from sim_collect.closed_loop.demo import counts_of, plot_title, summarize
+from sim_collect.closed_loop.recovery import judge_events
 
 S = 1_000_000_000  # ns per s
 

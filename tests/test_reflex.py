@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.baselines import force_rate_stream
+from export.calibration.baselines import force_rate_stream
 from export.errors import CalibrationError
-from export.reflex import ForceRateReflex, ReflexRule
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration
+from export.runtime.detector import DetectorRuntime
+from export.runtime.reflex import ForceRateReflex, ReflexRule
+from export.runtime.threshold import Calibration
 from pipeline.episode import EpisodeLog
 from tests.bundle_factory import calibrate_by_hand, make_toy_bundle
 

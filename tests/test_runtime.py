@@ -11,11 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.bundle import BUNDLE_FILE, CALIBRATION_FILE, ONNX_FILE, load_bundle, register_file
 from export.errors import BundleError, TamperedBundleError
-from export.runtime import DetectorRuntime, decimate
-from export.threshold import AbnormalIntegrator, IntegrationRule, integrate
-from sim_collect.detection import Detector
+from export.runtime.bundle import (
+    BUNDLE_FILE,
+    CALIBRATION_FILE,
+    ONNX_FILE,
+    load_bundle,
+    register_file,
+)
+from export.runtime.detection import Detector
+from export.runtime.detector import DetectorRuntime, decimate
+from export.runtime.threshold import AbnormalIntegrator, IntegrationRule, integrate
 from tests.bundle_factory import (
     calibrate_by_hand,
     failing_onnx_bytes,
@@ -225,7 +231,7 @@ def test_runtime_never_imports_torch(bundle: Path) -> None:
     register_file(bundle, ONNX_FILE)
     code = (
         "import sys, numpy as np\n"
-        "from export.runtime import DetectorRuntime\n"
+        "from export.runtime.detector import DetectorRuntime\n"
         f"rt = DetectorRuntime({str(bundle)!r}, require_calibration=False)\n"
         "for i in range(100):\n"
         "    d = rt.update(i * 1_000_000, np.zeros(6), np.array([0.0, 0.0, 10.0]))\n"

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from export.runtime.detection import Detection
 from pipeline.schema import Mode
 from sim_collect.controller import ReferenceController
-from sim_collect.detection import Detection
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import run_episode

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from export.errors import GainLawError
+from export.runtime.gain_law import GainLaw, GainSchedule
 from pipeline.schema import Mode
-from sim_collect.errors import SimError
-from sim_collect.gains import GainLaw, GainSchedule
 
 DT = 0.001
 
@@ -68,7 +68,7 @@ def test_without_detector_the_gains_stay_high() -> None:
 
 
 def test_rates_must_be_positive() -> None:
-    with pytest.raises(SimError, match="alpha"):
+    with pytest.raises(GainLawError, match="alpha"):
         GainLaw(alpha=0.0)
 
 
@@ -89,7 +89,7 @@ def test_a_flickering_flag_does_not_chatter() -> None:
 
 
 def test_release_must_not_be_negative() -> None:
-    with pytest.raises(SimError, match="release_s"):
+    with pytest.raises(GainLawError, match="release_s"):
         GainLaw(release_s=-0.1)
 
 

@@ -16,9 +16,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from export.recovery import judge_events
 from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode
+from sim_collect.closed_loop.recovery import judge_events
 from sim_collect.controller import ReferenceController
 from sim_collect.errors import ScenarioError
 from sim_collect.ik import solve_ik, tool_rotation

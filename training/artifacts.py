@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from forcewatch.files import atomic_write_json, sha256_file, staging_dir
+from forcewatch.base.files import atomic_write_json, sha256_file, staging_dir
 from training.config import ModelConfig
 from training.errors import ArtifactError
 from training.model import ForceMDN

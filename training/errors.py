@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 
 
 class TrainingError(ForcewatchError):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from forcewatch.files import atomic_write_json, sha256_file
+from forcewatch.base.files import atomic_write_json, sha256_file
 from training.artifacts import (
     CARD_FILE,
     WEIGHTS_FILE,

@@ -25,7 +25,7 @@ from lightning.pytorch.callbacks import (
 )
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-from forcewatch.files import atomic_write_json, replace_dir, sha256_file
+from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.window_dataset import INFO_FILE, WindowDataset
 from training.artifacts import command_names_of, read_card, save_member, versions
 from training.config import TrainConfig

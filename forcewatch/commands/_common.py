@@ -9,7 +9,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 
 T = TypeVar("T")
 
@@ -55,9 +55,9 @@ def recipe_for(bundle: Path, recipe: Path | None) -> Path:
     dataset was built from; ForcewatchError (one line) when none is found."""
     if recipe is not None:
         return recipe
-    from export.bundle import load_bundle
     from export.errors import BundleError
-    from export.provenance import bundle_recipe
+    from export.runtime.bundle import load_bundle
+    from export.runtime.provenance import bundle_recipe
 
     found = bundle_recipe(load_bundle(bundle))
     if found is None:

@@ -14,8 +14,8 @@ from typing import Annotated
 
 import typer
 
+from forcewatch.base.errors import ForcewatchError
 from forcewatch.commands._common import user_errors
-from forcewatch.errors import ForcewatchError
 
 
 def bench_dir() -> Path:

@@ -132,10 +132,10 @@ def calibrate(
 ) -> None:
     """Write calibration.json into the bundle and plots; print latency, misses, false alarms."""
     with user_errors():
-        from export.calibrate import CalibrationSettings
-        from export.calibration_run import calibrate_bundle, resolve_episodes
-        from export.contact_loss import ContactLossRule
+        from export.calibration.calibrate import CalibrationSettings
+        from export.calibration.calibration_run import calibrate_bundle, resolve_episodes
         from export.errors import CalibrationError
+        from export.runtime.contact_loss import ContactLossRule
 
         if contact_loss_drop and not contact_loss:
             raise CalibrationError("--contact-loss-drop needs --contact-loss")

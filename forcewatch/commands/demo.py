@@ -50,7 +50,7 @@ def demo(
 ) -> None:
     """Run the reference controller with DetectorRuntime; plot force, score, mode, stiffness."""
     with user_errors():
-        from export.demo import run_demo
+        from sim_collect.closed_loop.demo import run_demo
 
         names = [s.strip() for s in scenarios.split(",") if s.strip()]
         summary = run_demo(

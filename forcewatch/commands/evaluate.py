@@ -44,13 +44,13 @@ def evaluate(
 ) -> None:
     """Score episodes with the deployed runtime and baselines; print tables per event kind."""
     with user_errors():
-        from export.calibration_run import resolve_episodes
-        from export.evaluate import (
+        from export.calibration.calibration_run import resolve_episodes
+        from export.calibration.evaluate import (
             evaluate_bundle,
             format_tables,
             load_calibration,
         )
-        from forcewatch.files import atomic_write_json
+        from forcewatch.base.files import atomic_write_json
         from pipeline.executor import executor_scope
 
         load_calibration(bundle)  # fail before any work on an uncalibrated bundle

@@ -36,7 +36,7 @@ def export(
         import torch
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from export.build import EXPORT_STEPS, export_bundle
+        from export.builder.build import EXPORT_STEPS, export_bundle
 
         torch.set_num_threads(1)
         with Progress(

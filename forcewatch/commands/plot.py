@@ -39,7 +39,7 @@ def plot(
     with user_errors():
         if bundle is None:
             if recipe is not None or rate_hz is not None:
-                from forcewatch.errors import ForcewatchError
+                from forcewatch.base.errors import ForcewatchError
 
                 raise ForcewatchError(
                     "--recipe and --rate-hz need --bundle (its model draws the band)"
@@ -50,7 +50,7 @@ def plot(
             path = plot_episodes(series, out)
             typer.echo(f"wrote {path}")
             return
-        from export.calibration_run import plot_episode_file, resolve_episodes
+        from export.calibration.calibration_run import plot_episode_file, resolve_episodes
         from pipeline.recipe import load_recipe
 
         rec = load_recipe(recipe_for(bundle, recipe))

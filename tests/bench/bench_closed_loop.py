@@ -1,6 +1,7 @@
 """Closed-loop stability and recovery on many random seeds: the bundle drives the controller.
 
-Runs `export.demo.run_demo` (the runtime inside the 1 kHz loop, as `forcewatch demo` does) on
+Runs `sim_collect.closed_loop.demo.run_demo` (the runtime inside the 1 kHz loop, as `forcewatch
+demo` does) on
 `--seeds` seeds of every event scenario (collision, blocking, dragging, contact_loss,
 table_edge; each disturbance ends: the tray is taken away, the forearm withdrawn, the pull
 released, contact found again on the dropped table or back over the table's edge), and
@@ -62,7 +63,7 @@ def main() -> int:
     parser.add_argument("--scenarios", default=",".join(SCENARIOS))
     args = parser.parse_args()
 
-    from export.demo import run_demo
+    from sim_collect.closed_loop.demo import run_demo
 
     if not (args.bundle / "calibration.json").is_file():
         print(f"skipped: no calibrated bundle at {args.bundle} (run `make calibrate`)")

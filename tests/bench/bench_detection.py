@@ -1,7 +1,7 @@
 """Benchmark of detection quality on fresh seeds: the calibrated bundle(s) beside every baseline.
 
 Collects the `test` suite (every event kind and every normal scenario, 12 s episodes) with seeds
-that `make collect` never uses, then runs `export.evaluate.evaluate_bundle` exactly as
+that `make collect` never uses, then runs `export.calibration.evaluate.evaluate_bundle` exactly as
 `forcewatch evaluate` does: the deployed runtime fed at 1 kHz under the bundle's calibration,
 and the baselines with thresholds set on the bundle's own calibration episodes. Prints the
 summary table (detected, median latency, within 70 ms, false alarms per hour with the 95 %
@@ -36,7 +36,7 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=12.0)
     args = parser.parse_args()
 
-    from export.evaluate import evaluate_bundle, format_tables
+    from export.calibration.evaluate import evaluate_bundle, format_tables
     from sim_collect.collect import EpisodeJob, collect
     from sim_collect.scenarios import suite_episodes
 

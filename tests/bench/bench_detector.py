@@ -1,6 +1,7 @@
 """Benchmark of the detector: score-graph latency per call, and detection on simulated events.
 
-1. Latency (one thread, intra-op 1, no spinning: export.runtime.open_session), batch 1, window
+1. Latency (one thread, intra-op 1, no spinning: export.runtime.detector.open_session), batch 1,
+window
    (1, 20, 6)/(1, 20, 3), all measured side by side in one run, interleaved in rounds so that a
    busy machine slows every graph alike:
    - bare: one Bi-GRU H48 + a linear head of the same size (4 components, 28 outputs), velocity
@@ -11,7 +12,7 @@
      ("per_member", head and density still fused: the export default, faster by this
      benchmark) and the members' GRUs shared ("shared", one block-diagonal GRU per layer);
    - with --pre-fusion, the graph in its layout before the fusion (each member's own subgraph,
-     exported today, so with the graph clean-ups of export.graph_passes);
+     exported today, so with the graph clean-ups of export.builder.graph_passes);
    - `DetectorRuntime.update` per 1 kHz sample for a 2-member bundle (shared), newest step.
    p50 and p99 of the wall time, the ratios to bare, and the CPU time of the calling thread
    (what a busy machine does not inflate). Targets: 2 members p50 <= 1.5 x bare and p99 <= 150
@@ -56,7 +57,7 @@ def export_bare(path: Path) -> Path:
     """The bare Bi-GRU H48 + linear head (velocity (B, L, 6) -> head (B, L, 28)) as ONNX."""
     import torch
 
-    from export.onnx_export import _quiet
+    from export.builder.onnx_export import _quiet
 
     class Bare(torch.nn.Module):
         def __init__(self) -> None:
@@ -87,9 +88,9 @@ def export_bare(path: Path) -> Path:
 
 def export_graphs(root: Path, pre_fusion: bool) -> dict[str, Path]:
     """label -> ONNX file: bare, then the score graphs (exported once; reused when present)."""
-    from export.build import export_bundle
-    from export.onnx_export import export_onnx, extract_score_graph
-    from export.scorer import load_scorer
+    from export.builder.build import export_bundle
+    from export.builder.onnx_export import export_onnx, extract_score_graph
+    from export.builder.scorer import load_scorer
     from tests.bundle_factory import make_mixture
 
     root.mkdir(parents=True, exist_ok=True)
@@ -121,7 +122,7 @@ def export_graphs(root: Path, pre_fusion: bool) -> dict[str, Path]:
 
 def time_graphs(graphs: dict[str, Path], calls: int) -> dict[str, dict[str, float]]:
     """p50/p99 wall and p50 thread-CPU time [us] of one call per graph, in interleaved rounds."""
-    from export.runtime import open_session
+    from export.runtime.detector import open_session
 
     rng = np.random.default_rng(0)
     v = (0.05 * rng.standard_normal((1, L, 6))).astype(np.float32)
@@ -155,7 +156,7 @@ def time_graphs(graphs: dict[str, Path], calls: int) -> dict[str, dict[str, floa
 def runtime_update(bundle: Path, calls: int) -> dict[str, tuple[float, float]]:
     """(median, p99) [us] of DetectorRuntime.update per 1 kHz sample: scoring ticks (1 in 10)
     and the ones that only accumulate."""
-    from export.runtime import DetectorRuntime
+    from export.runtime.detector import DetectorRuntime
 
     rt = DetectorRuntime(bundle, require_calibration=False)
     rng = np.random.default_rng(1)
@@ -216,8 +217,8 @@ def print_latency(calls: int, graphs_dir: Path | None, pre_fusion: bool) -> None
 
 def detection(bundle: Path, episodes: int) -> None:
     """Score fresh simulated episodes with the calibrated bundle (open loop, stiff controller)."""
-    from export.calibrate import ScoredEpisode, evaluate, score_episode
-    from export.runtime import DetectorRuntime
+    from export.calibration.calibrate import ScoredEpisode, evaluate, score_episode
+    from export.runtime.detector import DetectorRuntime
     from sim_collect.errors import SimulationError
     from sim_collect.runner import run_episode
     from sim_collect.scenarios import EVENT_SCENARIOS, NORMAL_SCENARIOS

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from forcewatch.errors import ForcewatchError
+from forcewatch.base.errors import ForcewatchError
 from pipeline.episode import EpisodeLog, Event
 from pipeline.schema import FORCE_NAMES, TORQUE_NAMES, VELOCITY_NAMES
 

@@ -3,7 +3,8 @@
 Each baseline turns an episode into a statistic stream s (K,) >= 0 at its own tick times; the
 flag is s >= threshold. Persistence is built into the statistic (a causal running minimum over
 the persistence window), so "s >= threshold" means "above threshold for the whole window".
-Thresholds are set like the bundle's (`export.calibrate.conformal_quantile` of the per-episode
+Thresholds are set like the bundle's (`export.calibration.calibrate.conformal_quantile` of the
+per-episode
 maxima of s over normal calibration episodes at the same per-episode false-alarm probability,
 times 1 + margin), so every detector in a table is held to the same false-alarm target.
 
@@ -26,7 +27,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-from export.calibrate import conformal_quantile
+from export.calibration.calibrate import conformal_quantile
 from pipeline.episode import EpisodeLog
 
 FloatArray = NDArray[np.float64]
@@ -109,7 +110,7 @@ def window_features(log: EpisodeLog, rate_hz: float, L: int) -> tuple[FloatArray
 
     Features per channel of force (3) and velocity (6): window mean, std and last - first.
     """
-    from export.runtime import decimate
+    from export.runtime.detector import decimate
 
     period_ns = round(1e9 / rate_hz)
     t_ns = np.asarray(log.t_ns, dtype=np.int64)

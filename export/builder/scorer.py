@@ -1,7 +1,7 @@
 """The scorer to export: a mixture (or one model) with normalisation inside, raw units in/out.
 
 `training.scorer.MixtureScorer` is the per-member module (the parity reference; the graphs hold
-its fused twin, `export.fused`); this file loads it from mixture.json and gathers what the
+its fused twin, `export.builder.fused`); this file loads it from mixture.json and gathers what the
 bundle records about it (L, dataset rate, channels and units, members and hashes).
 """
 

@@ -4,7 +4,7 @@ Inputs `velocity` [B, L, 6], `force` [B, L, D] and, for a scorer conditioned on 
 channels, `command` [B, L, C], all in raw units; outputs `score` [B],
 `member_scores` [B, M], `mean` and `std` [B, L, D]. The dynamo exporter is tried first, the
 legacy TorchScript-based exporter only if it fails. The exported graph is then cleaned up
-(`export.graph_passes`: constants folded, exact removals of nodes ONNX Runtime would run for
+(`export.builder.graph_passes`: constants folded, exact removals of nodes ONNX Runtime would run for
 nothing). Whatever exported it, every GRU node must carry linear_before_reset=1 (what nn.GRU
 computes): onnxscript 0.5.7-0.7.0 dropped it silently.
 """
@@ -23,9 +23,9 @@ import onnx.utils
 import torch
 from torch import nn
 
-from export.bundle import INPUT_NAMES, OUTPUT_NAMES, atomic_write_bytes, input_names_for
+from export.builder.graph_passes import simplify
 from export.errors import ExportError
-from export.graph_passes import simplify
+from export.runtime.bundle import INPUT_NAMES, OUTPUT_NAMES, atomic_write_bytes, input_names_for
 
 OPSET = 18
 EXAMPLE_BATCH = 2  # a batch of 1 can freeze the batch axis

@@ -3,9 +3,10 @@
 At the controller rate, rate_k = |F_k - F_{k-lag}| / (lag dt) over force x, y, z [N/s]; the
 reflex is on while rate stayed >= threshold for the last `persist` samples. lag and persist are
 counted in samples of the nominal feed rate (dt = 1 / feed_rate_hz), so the streaming form here
-and the batch form `export.baselines.force_rate_stream` (same lag and persistence) agree sample
+and the batch form `export.calibration.baselines.force_rate_stream` (same lag and persistence) agree
+sample
 for sample on a uniform feed. The threshold is calibrated like the learned one, on the normal
-calibration episodes at the same per-episode false-alarm target (`export.calibrate`).
+calibration episodes at the same per-episode false-alarm target (`export.calibration.calibrate`).
 
 Why: a collision or a blocked path changes the force within a few milliseconds, well before a
 model at the dataset rate has a window that shows it; the learned score catches what the force
@@ -95,7 +96,7 @@ class ForceRateReflex:
 
         In Python floats, not numpy: a call per 1 kHz sample, where numpy's per-call overhead
         on 3-vectors cost about 25 us. The squares are summed in channel order, the same IEEE
-        sequence as the batch form's np.linalg.norm(axis=1) (`export.baselines`).
+        sequence as the batch form's np.linalg.norm(axis=1) (`export.calibration.baselines`).
         """
         past = self._past
         past.append(force.tolist() if isinstance(force, np.ndarray) else list(force))

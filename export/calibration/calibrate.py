@@ -3,7 +3,7 @@
 1. Every episode is fed sample by sample (at its recorded rate) to an uncalibrated
    `DetectorRuntime`, giving the score at each model tick (dataset rate).
 2. score_reference = the `reference_quantile` quantile of all normal-episode tick scores.
-3. A is integrated per episode (export.threshold); m_i = max A over normal episode i.
+3. A is integrated per episode (export.runtime.threshold); m_i = max A over normal episode i.
 4. Threshold (split-conformal over episodes): with n normal episodes and the per-episode
    false-alarm probability alpha = target_far_per_hour * mean episode length [h], take
    q = the ceil((n + 1)(1 - alpha))-th smallest m_i, so a new exchangeable normal episode
@@ -28,12 +28,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.bundle import CALIBRATION_FILE, load_bundle, register_file
-from export.contact_loss import MIN_DROP, MIN_THRESHOLD_S, ContactLossRule
 from export.errors import CalibrationError
-from export.reflex import ReflexRule
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration, IntegrationRule, integrate
+from export.runtime.bundle import CALIBRATION_FILE, load_bundle, register_file
+from export.runtime.contact_loss import MIN_DROP, MIN_THRESHOLD_S, ContactLossRule
+from export.runtime.detector import DetectorRuntime
+from export.runtime.reflex import ReflexRule
+from export.runtime.threshold import Calibration, IntegrationRule, integrate
 from pipeline.episode import EpisodeLog
 from pipeline.schema import is_abnormal_event
 
@@ -49,9 +49,12 @@ class CalibrationSettings:
     cap_factor: float = 2.0
     grace_s: float = 0.5
     stale_periods: int = 5
-    reflex: bool = False  # calibrate a force-rate reflex OR'ed with the score (export.reflex)
+    reflex: bool = (
+        False  # calibrate a force-rate reflex OR'ed with the score (export.runtime.reflex)
+    )
     reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
-    # A contact-loss rule OR'ed with the score (export.contact_loss): its knobs, threshold unset.
+    # A contact-loss rule OR'ed with the score (export.runtime.contact_loss): its knobs, threshold
+    # unset.
     contact_loss: ContactLossRule | None = None
     contact_loss_margin: float = 0.25  # relative margin on its conformal quantile
     # Calibrate the rule's drop trigger too (its drop_threshold), with this relative margin.
@@ -340,7 +343,7 @@ def normal_shortfall(method: dict[str, Any]) -> str | None:
 
 def gain_law_of(episodes: Sequence[ScoredEpisode]) -> tuple[float, float, float]:
     """(alpha, beta, k_max) of the controller: from the episodes' metadata, else GainLaw's."""
-    from sim_collect.gains import GainLaw
+    from export.runtime.gain_law import GainLaw
 
     law = GainLaw()
     for ep in episodes:
@@ -379,13 +382,15 @@ def calibrate_scored(
     provenance: extra `method` entries, e.g. the calibration files (`normal_files`) that
     `forcewatch evaluate` sets its baselines' thresholds on. reflex_normal: with
     settings.reflex, the force-rate statistic (K_i,) [N/s] of every normal episode (as
-    `export.baselines.force_rate_stream` gives it); the reflex threshold is their conformal
+    `export.calibration.baselines.force_rate_stream` gives it); the reflex threshold is their
+    conformal
     quantile at the same per-episode alpha, times 1 + reflex_margin. contact_normal: with
     settings.contact_loss, the never-firing contact-loss statistic (N_i,) [s] of every normal
-    episode (`export.contact_loss.contact_loss_stream` at threshold inf); its threshold is set
+    episode (`export.runtime.contact_loss.contact_loss_stream` at threshold inf); its threshold is
+    set
     the same way, times 1 + contact_loss_margin. contact_drop_normal: with
     settings.contact_loss_drop, the never-firing drop statistic (N_i,) of every normal episode
-    (`export.contact_loss.contact_loss_statistics`), for the drop threshold, times
+    (`export.runtime.contact_loss.contact_loss_statistics`), for the drop threshold, times
     1 + contact_loss_drop_margin. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """

@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from export.errors import BundleError, TamperedBundleError
-from forcewatch.files import atomic_write_bytes as atomic_write_bytes
-from forcewatch.files import atomic_write_json as atomic_write_json
-from forcewatch.files import sha256_file as sha256_file
+from forcewatch.base.files import atomic_write_bytes as atomic_write_bytes
+from forcewatch.base.files import atomic_write_json as atomic_write_json
+from forcewatch.base.files import sha256_file as sha256_file
 
 FORMAT_VERSION = 1
 BUNDLE_FILE = "bundle.json"

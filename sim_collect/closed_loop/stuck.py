@@ -21,7 +21,7 @@ from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode, is_abnormal_event
 
 GRACE_MARGIN_S = 1.0  # s added to the RECOVERY ramp time 1 / beta
-DEFAULT_BETA = 0.4  # 1/s, sim_collect.gains.GainLaw's default
+DEFAULT_BETA = 0.4  # 1/s, export.runtime.gain_law.GainLaw's default
 
 
 def beta_of(episode: EpisodeLog) -> float:

@@ -1,6 +1,7 @@
 """The short summary `make all` ends with: calibration figures, demo outcomes, plot paths.
 
-Run as `python -m export.report BUNDLE DEMO_DIR`; reads only calibration.json, bundle.json,
+Run as `python -m sim_collect.closed_loop.report BUNDLE DEMO_DIR`; reads only calibration.json,
+bundle.json,
 the demo's summary.json and, when present, `make evaluate`'s build/reports/evaluate/*.json and
 `make adapt`'s build/reports/adapt/comparison.json and share.json, and the `sequence` demos
 under build/reports/sequence (no torch, no simulation).
@@ -70,12 +71,12 @@ def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARI
     for name in ("sim", "sim2"):
         evaluated = EVALUATE_DIR / f"{name}.json"
         if evaluated.is_file():
-            from export.evaluate import format_tables
+            from export.calibration.evaluate import format_tables
 
             lines.append(f"evaluate build/bundles/{name} on unseen episodes ({evaluated}):")
             lines += format_tables(json.loads(evaluated.read_text()))
     if adapt_file.is_file():
-        from export.adapt import report_lines, share_lines
+        from sim_collect.closed_loop.adapt import report_lines, share_lines
 
         lines += report_lines(json.loads(adapt_file.read_text()))
         lines.append(f"adapt comparison {adapt_file}")
@@ -110,7 +111,7 @@ def sequence_lines(summary: dict[str, Any], path: Path) -> list[str]:
 def main(argv: list[str]) -> int:
     """Print the summary of bundle argv[0] and demo folder argv[1]."""
     if len(argv) != 2:
-        print("usage: python -m export.report BUNDLE DEMO_DIR", file=sys.stderr)
+        print("usage: python -m sim_collect.closed_loop.report BUNDLE DEMO_DIR", file=sys.stderr)
         return 2
     for line in summary_lines(Path(argv[0]), Path(argv[1])):
         print(line)

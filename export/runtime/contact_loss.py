@@ -34,9 +34,9 @@ while the tool is unloaded would keep it compliant for ever.
 Why the run length at all: when the surface drops away the force controller descends at most
 about 0.15 m/s, so the unloaded time grows with the drop depth, while a normal step down
 (1-2 cm) is found again within about 130 ms. Both thresholds are calibrated like the force-rate
-reflex (`export.reflex`): the split-conformal quantile of the normal calibration episodes'
+reflex (`export.runtime.reflex`): the split-conformal quantile of the normal calibration episodes'
 per-episode maxima of the statistic at the bundle's per-episode false-alarm target, times
-1 + margin (`export.calibrate`).
+1 + margin (`export.calibration.calibrate`).
 
 `ContactLoss` is the streaming form (one `update` per sample) and `contact_loss_stream` the
 batch form; they agree sample for sample on a uniform feed.

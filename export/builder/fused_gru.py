@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from export.fused_weights import GruMember, fuse_grus, split_directions
+from export.builder.fused_weights import GruMember, fuse_grus, split_directions
 
 
 class FusedGru(nn.Module):

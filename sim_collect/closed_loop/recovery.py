@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.stuck import default_grace_s
 from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode, is_abnormal_event
+from sim_collect.closed_loop.stuck import default_grace_s
 
 DETECT_GRACE_S = 0.5  # s after an event's end where an ADAPTIVE entry still counts for it
 

@@ -1,17 +1,20 @@
 """The detector runtime: ONNX Runtime and numpy only (never torch), fed 1 kHz controller samples.
 
-`DetectorRuntime(bundle_dir)` implements `sim_collect.detection.Detector`. It verifies every
+`DetectorRuntime(bundle_dir)` implements `export.runtime.detection.Detector`. It verifies every
 bundle file's sha256, opens the bundle's score graph (detector_score.onnx: `score` and
 `member_scores` only) with one intra-op and one inter-op thread, sequential execution and
 no spinning, and warms the session up. Samples are averaged over each dataset period centred on
 the grid k * P (a simple anti-alias filter before decimation, aligned with the pipeline's
 zero-phase resampling); when a period is complete (the first sample of the next one arrives) its
 average enters the last-L history, the window is scored once and the abnormal score advances by
-the integration rule of `export.threshold`. Between model ticks `update` returns the last result.
-With a `reflex` in calibration.json, a model-free force-rate reflex (`export.reflex`) runs on
+the integration rule of `export.runtime.threshold`. Between model ticks `update` returns the last
+result.
+With a `reflex` in calibration.json, a model-free force-rate reflex (`export.runtime.reflex`) runs
+on
 every sample and its flag is OR'ed with the learned one (`reflex_on` tells which fired), from
 the moment the first window is full, like the learned flag. With a `contact_loss` rule
-(`export.contact_loss`) the same holds for it: it reads F_z and, when the rule names one, the
+(`export.runtime.contact_loss`) the same holds for it: it reads F_z and, when the rule names one,
+the
 commanded target force on every sample, and `contact_loss_on` tells when it fired; a rule
 with a gate (e.g. `height_over_path`) reads that channel too, from the command when the graph
 takes it, else from `aux` (A,), the samples of `aux_names` that the rules alone read.
@@ -30,12 +33,12 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
-from export.bundle import BundleInfo, load_bundle
-from export.contact_loss import ContactLoss
 from export.errors import BundleError
-from export.reflex import ForceRateReflex
-from export.threshold import AbnormalIntegrator, Calibration
-from sim_collect.detection import Detection
+from export.runtime.bundle import BundleInfo, load_bundle
+from export.runtime.contact_loss import ContactLoss
+from export.runtime.detection import Detection
+from export.runtime.reflex import ForceRateReflex
+from export.runtime.threshold import AbnormalIntegrator, Calibration
 
 WARMUP_RUNS = 3
 
@@ -46,7 +49,7 @@ def session_options() -> ort.SessionOptions:
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    # Bundles come with constants folded (export.graph_passes), so every level runs the same
+    # Bundles come with constants folded (export.builder.graph_passes), so every level runs the same
     # nodes per call; an ORT-optimised copy saved at export shortened a session start by 0.8 of
     # 3.8 ms only, not worth an ORT-version-bound file in the bundle.
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL

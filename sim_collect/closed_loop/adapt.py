@@ -1,14 +1,16 @@
 """The incremental-mixture loop (`make adapt`): member check and 1-vs-2-member summary.
 
-`python -m export.adapt check OLD_MIXTURE NEW_MIXTURE` verifies that every member of the old
+`python -m sim_collect.closed_loop.adapt check OLD_MIXTURE NEW_MIXTURE` verifies that every member
+of the old
 mixture is in the new one with byte-identical files (sha256 of model.safetensors and model.json
 on disk in both folders and as listed in both mixture.json files).
 
-`python -m export.adapt report OUT_JSON RECORDING BUNDLE DEMO [BUNDLE DEMO ...]` writes
+`python -m sim_collect.closed_loop.adapt report OUT_JSON RECORDING BUNDLE DEMO [BUNDLE DEMO ...]`
+writes
 OUT_JSON, the comparison of bundles run on the same closed-loop episodes (demo summary.json of
 `forcewatch demo`): episodes back to NORMAL, stuck, detection latency and false alarms in closed
-loop, and each bundle's calibration figures. `python -m export.adapt show OUT_JSON
-[SHARE_JSON]` prints it side by side. `python -m export.adapt share OUT_JSON BUNDLE
+loop, and each bundle's calibration figures. `python -m sim_collect.closed_loop.adapt show OUT_JSON
+[SHARE_JSON]` prints it side by side. `python -m sim_collect.closed_loop.adapt share OUT_JSON BUNDLE
 DATASET[:SPLIT] ...` writes each member's likelihood share on dataset windows (the added
 member must carry real share on the windows it was trained for; ONNX Runtime, no torch).
 The rest reads only JSON.
@@ -22,9 +24,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from export.bundle import atomic_write_json, read_json, sha256_file
 from export.errors import ExportError
-from forcewatch.errors import ForcewatchError
+from export.runtime.bundle import atomic_write_json, read_json, sha256_file
+from forcewatch.base.errors import ForcewatchError
 
 MEMBER_FILES = ("model.safetensors", "model.json")
 
@@ -280,7 +282,7 @@ def member_share(bundle: Path, dataset: Path, split: str) -> dict[str, Any]:
     """
     import numpy as np
 
-    from export.runtime import DetectorRuntime
+    from export.runtime.detector import DetectorRuntime
     from pipeline.window_dataset import WindowDataset
 
     runtime = DetectorRuntime(bundle)
@@ -317,16 +319,16 @@ def share_lines(shares: Sequence[dict[str, Any]]) -> list[str]:
 
 
 USAGE = (
-    "usage: python -m export.adapt check OLD_MIXTURE NEW_MIXTURE\n"
-    "       python -m export.adapt report OUT_JSON RECORDING_MANIFEST BUNDLE DEMO "
+    "usage: python -m sim_collect.closed_loop.adapt check OLD_MIXTURE NEW_MIXTURE\n"
+    "       python -m sim_collect.closed_loop.adapt report OUT_JSON RECORDING_MANIFEST BUNDLE DEMO "
     "[BUNDLE DEMO ...]\n"
-    "       python -m export.adapt share OUT_JSON BUNDLE DATASET[:SPLIT] ...\n"
-    "       python -m export.adapt show OUT_JSON [SHARE_JSON]"
+    "       python -m sim_collect.closed_loop.adapt share OUT_JSON BUNDLE DATASET[:SPLIT] ...\n"
+    "       python -m sim_collect.closed_loop.adapt show OUT_JSON [SHARE_JSON]"
 )
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of `python -m export.adapt` (see the module docstring)."""
+    """Entry point of `python -m sim_collect.closed_loop.adapt` (see the module docstring)."""
     try:
         if len(argv) == 3 and argv[0] == "check":
             checked = check_members_unchanged(Path(argv[1]), Path(argv[2]))

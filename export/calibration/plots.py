@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.bundle import atomic_write_bytes
+from export.runtime.bundle import atomic_write_bytes
 from pipeline.schema import Mode
 
 Spans = Sequence[tuple[str, float, float]]

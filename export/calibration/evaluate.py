@@ -2,7 +2,8 @@
 
 `evaluate_bundle` feeds every episode sample by sample (at its recorded rate, as the controller
 does) to the bundle's `DetectorRuntime` under the bundle's own calibration.json, and computes the
-baselines of `export.baselines` on the same samples. Baseline thresholds are chosen on the
+baselines of `export.calibration.baselines` on the same samples. Baseline thresholds are chosen on
+the
 bundle's calibration episodes (the normal files calibration.json records, or ones given) at the
 bundle's per-episode false-alarm target. Nothing is written into the bundle. The `bundle` row
 is the flag as deployed: the learned flag OR the force-rate reflex OR the contact-loss rule
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.baselines import (
+from export.calibration.baselines import (
     IsolationForestBaseline,
     Stream,
     Threshold,
@@ -46,8 +47,9 @@ from export.baselines import (
     residual_stream,
     window_features,
 )
-from export.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
-from export.contact_loss import (
+from export.calibration.calibrate import ScoredEpisode, flags_of, rising_edges, score_episode
+from export.errors import CalibrationError
+from export.runtime.contact_loss import (
     COMMAND_Z,
     FORCE_Z,
     GATE_CHANNELS,
@@ -57,10 +59,9 @@ from export.contact_loss import (
     gate_offset,
     unloaded_loaded,
 )
-from export.errors import CalibrationError
-from export.reflex import ReflexRule
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration
+from export.runtime.detector import DetectorRuntime
+from export.runtime.reflex import ReflexRule
+from export.runtime.threshold import Calibration
 from pipeline.executor import Executor, LocalExecutor
 from pipeline.ingest import episode_sha256
 from pipeline.recipe import load_recipe
@@ -223,7 +224,7 @@ def latency_summary(events: Sequence[dict[str, Any]]) -> dict[str, Any]:
 class ContactTrace:
     """What the contact-loss rule reads of one episode: sample times tick_s (N,) [s from the
     first sample], force_z (N,) [N], command_z (N,) [N] (None: the bundle reads none) and
-    the gate channels (export.contact_loss.GATE_CHANNELS) the episode has, (N,) each."""
+    the gate channels (export.runtime.contact_loss.GATE_CHANNELS) the episode has, (N,) each."""
 
     tick_s: FloatArray
     force_z: FloatArray
@@ -271,7 +272,7 @@ def _init_worker(
     if baselines:  # judging: the bundle as deployed, under its calibration
         cal = Calibration.load(Path(bundle_dir) / "calibration.json")
     else:  # calibrating: scores only
-        from export.bundle import load_bundle
+        from export.runtime.bundle import load_bundle
 
         cal = Calibration.uncalibrated(load_bundle(bundle_dir).rate_hz)
     _WORKER["runtime"] = DetectorRuntime(bundle_dir, calibration=cal)
@@ -284,7 +285,7 @@ def _init_worker(
 
 
 def _score_path(path: str) -> EpisodeScores:
-    from export.calibration_run import feed_rate_for, read_for_runtime
+    from export.calibration.calibration_run import feed_rate_for, read_for_runtime
 
     runtime: DetectorRuntime = _WORKER["runtime"]
     p = Path(path)
@@ -406,7 +407,7 @@ def episode_contact_statistics(
 
 def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
     """The rule's gate_offset on normal episodes: the median of its gate channel over their
-    loaded samples from each bundle's first tick (`export.contact_loss.gate_offset`)."""
+    loaded samples from each bundle's first tick (`export.runtime.contact_loss.gate_offset`)."""
     gates, loaded = [], []
     for ep in episodes:
         tr = _contact_trace(ep)
@@ -537,7 +538,7 @@ def calibration_files(calibration: Calibration, bundle_dir: Path) -> list[Path]:
 
 def load_calibration(bundle_dir: Path) -> Calibration:
     """The bundle's calibration (verifying the bundle); CalibrationError when uncalibrated."""
-    from export.bundle import load_bundle
+    from export.runtime.bundle import load_bundle
 
     info = load_bundle(bundle_dir)
     if not info.is_calibrated:

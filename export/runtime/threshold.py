@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.bundle import atomic_write_json, read_json
-from export.contact_loss import ContactLossRule
 from export.errors import CalibrationError
-from export.reflex import ReflexRule
+from export.runtime.bundle import atomic_write_json, read_json
+from export.runtime.contact_loss import ContactLossRule
+from export.runtime.reflex import ReflexRule
 
 CALIBRATION_FORMAT_VERSION = 1
 RULE_TEXT = (
@@ -92,8 +92,8 @@ def integrate(scores: NDArray[np.float64], rule: IntegrationRule) -> NDArray[np.
 class Calibration:
     """calibration.json: the rule, the threshold, controller laws (alpha, beta, k_max), figures.
 
-    reflex: an optional force-rate reflex OR'ed with the learned flag (`export.reflex`).
-    contact_loss: an optional contact-loss rule OR'ed with it too (`export.contact_loss`); a
+    reflex: an optional force-rate reflex OR'ed with the learned flag (`export.runtime.reflex`).
+    contact_loss: an optional contact-loss rule OR'ed with it too (`export.runtime.contact_loss`); a
     calibration.json without the key has none.
     """
 

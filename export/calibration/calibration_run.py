@@ -2,7 +2,7 @@
 
 `calibrate_bundle` reads held-out episodes (any format a dataset recipe reads, or canonical
 Parquet) at the rate `feed_rate_for` gives, scores them with the bundle's runtime, chooses and
-evaluates the calibration with `export.calibrate`, writes it into the bundle and draws
+evaluates the calibration with `export.calibration.calibrate`, writes it into the bundle and draws
 Fig. 6/7-style plots.
 """
 
@@ -16,8 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.bundle import load_bundle
-from export.calibrate import (
+from export.calibration.calibrate import (
     CalibrationSettings,
     ScoredEpisode,
     calibrate_scored,
@@ -25,13 +24,14 @@ from export.calibrate import (
     flags_of,
 )
 from export.errors import CalibrationError
-from export.runtime import DetectorRuntime
-from export.threshold import Calibration
+from export.runtime.bundle import load_bundle
+from export.runtime.detector import DetectorRuntime
+from export.runtime.threshold import Calibration
 from pipeline.episode import EpisodeLog
 from pipeline.recipe import Recipe
 
 if TYPE_CHECKING:
-    from export.evaluate import EpisodeScores
+    from export.calibration.evaluate import EpisodeScores
     from pipeline.executor import Executor
 
 EPISODE_SUFFIXES = (".mcap", ".parquet", ".bag", ".db3", ".csv")
@@ -142,7 +142,7 @@ def episode_outputs(
     """
     from numpy.lib.stride_tricks import sliding_window_view
 
-    from export.runtime import decimate
+    from export.runtime.detector import decimate
 
     t0 = int(episode.t_ns[0])
     stamps, v = decimate(
@@ -170,7 +170,7 @@ def write_plots(
     reports_dir: Path,
 ) -> list[Path]:
     """Fig. 6 (force band) and Fig. 7 (score, A, threshold) for each episode given."""
-    from export.plots import plot_force_band, plot_scores
+    from export.calibration.plots import plot_force_band, plot_scores
 
     paths: list[Path] = []
     for log, scored in episodes:
@@ -212,10 +212,11 @@ def plot_episode_file(
     rate_hz: float | None,
     out: Path,
 ) -> Path:
-    """PNG of one episode file through the bundle (`export.plots.plot_detection`): force with
+    """PNG of one episode file through the bundle (`export.calibration.plots.plot_detection`): force
+    with
     the predicted band, the score and, for a calibrated bundle, A with the threshold."""
-    from export.plots import plot_detection
-    from export.threshold import integrate
+    from export.calibration.plots import plot_detection
+    from export.runtime.threshold import integrate
     from pipeline.schema import is_abnormal_event
 
     info = load_bundle(bundle_dir)
@@ -294,12 +295,16 @@ def calibrate_bundle(
     events only false alarms are measured). Each file is fed at `feed_rate_for`'s rate (rate_hz
     when given). Fewer than MIN_NORMAL_EPISODES normal episodes is an error unless
     allow_few_normal; a false-alarm bound short of the target, and calibration files that were
-    training sources (`export.provenance`), are warnings. Files are scored in `jobs` local
+    training sources (`export.runtime.provenance`), are warnings. Files are scored in `jobs` local
     processes, or on `executor` when given.
     """
-    from export.calibrate import MIN_NORMAL_EPISODES, choose_calibration, normal_shortfall
-    from export.evaluate import score_files
-    from export.provenance import training_overlap
+    from export.calibration.calibrate import (
+        MIN_NORMAL_EPISODES,
+        choose_calibration,
+        normal_shortfall,
+    )
+    from export.calibration.evaluate import score_files
+    from export.runtime.provenance import training_overlap
     from pipeline.recipe import load_recipe
 
     root = Path(bundle_dir)
@@ -367,8 +372,8 @@ def calibrate_bundle(
     reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
     contact_normal = contact_drop_normal = None
     if settings.contact_loss is not None:
-        from export.contact_loss import COMMAND_Z
-        from export.evaluate import episode_contact_statistics, episode_gate_offset
+        from export.calibration.evaluate import episode_contact_statistics, episode_gate_offset
+        from export.runtime.contact_loss import COMMAND_Z
 
         # The rule reads the commanded force exactly when the runtime is fed it.
         command = COMMAND_Z if COMMAND_Z in info.command_names else None

@@ -22,9 +22,9 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from export.builder.torchscript_export import load_torchscript
 from export.errors import ExportError
-from export.runtime import open_session
-from export.torchscript_export import load_torchscript
+from export.runtime.detector import open_session
 
 BATCHES = (1, 2, 8)
 ATOL = 1e-4  # nat

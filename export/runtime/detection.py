@@ -1,7 +1,8 @@
 """The detector interface the reference controller consumes (velocity, force and the commanded
 target force in, flag out).
 
-`export.runtime` implements it with an ONNX bundle; the controller with `detector=None` keeps
+`export.runtime.detector` implements it with an ONNX bundle; the controller with `detector=None`
+keeps
 high stiffness, which is how training data are collected.
 """
 
@@ -20,7 +21,8 @@ class Detection:
     """One detector output.
 
     score: log p(force window | velocity window) of the latest window (nan before the first).
-    abnormal_score: the integrated shortfall of the score (see export.runtime); 0 when normal.
+    abnormal_score: the integrated shortfall of the score (see export.runtime.detector); 0 when
+    normal.
     abnormal: True when the controller must go soft (also on NaN input, errors, stale data).
     """
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from export.bundle import BundleInfo
+from export.runtime.bundle import BundleInfo
 
 
 @dataclass(frozen=True)

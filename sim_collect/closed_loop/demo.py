@@ -5,8 +5,10 @@ dataset rate inside the 1 kHz loop and its flag switches NORMAL/ADAPTIVE/RECOVER
 the demo writes a plot (force, score, A, mode, stiffness) and a summary entry: when the
 controller first went ADAPTIVE relative to the event's onset, whether it was back in NORMAL at
 the end, the least stiffness, ADAPTIVE entries before any event (false alarms) and whether it
-got stuck (`export.stuck`). With a recording folder every episode is also written as MCAP with a
-manifest (`export.recording`): the stuck ones are the data for another mixture member.
+got stuck (`sim_collect.closed_loop.stuck`). With a recording folder every episode is also written
+as MCAP with a
+manifest (`sim_collect.closed_loop.recording`): the stuck ones are the data for another mixture
+member.
 """
 
 from __future__ import annotations
@@ -20,18 +22,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from export.bundle import BUNDLE_FILE, atomic_write_json, sha256_file
 from export.errors import ExportError
-from export.recording import EpisodeRecording
-from export.recovery import judge_events
-from export.runtime import DetectorRuntime
-from export.stuck import judge_stuck
+from export.runtime.bundle import BUNDLE_FILE, atomic_write_json, sha256_file
+from export.runtime.detection import Detection
+from export.runtime.detector import DetectorRuntime
 from pipeline.episode import EpisodeLog
 from pipeline.schema import FORCE_NAMES, Mode, is_abnormal_event
-from sim_collect.detection import Detection
+from sim_collect.closed_loop.recording import EpisodeRecording
+from sim_collect.closed_loop.recovery import judge_events
+from sim_collect.closed_loop.stuck import judge_stuck
 
 DEMO_SCENARIOS = ("collision", "blocking", "dragging", "contact_loss", "flat")
-FIG7_SCENARIO = "sequence"  # its episodes also get the paper's Fig. 7 (`export.plots.plot_fig7`)
+# Its episodes also get the paper's Fig. 7 (`export.calibration.plots.plot_fig7`).
+FIG7_SCENARIO = "sequence"
 
 
 class RecordingDetector:
@@ -73,7 +76,8 @@ class RecordingDetector:
 
 def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> dict[str, Any]:
     """Mode record of a closed-loop episode against its ground-truth events
-    (`export.recovery.judge_events`): per-event detection, recovery and ADAPTIVE entries.
+    (`sim_collect.closed_loop.recovery.judge_events`): per-event detection, recovery and ADAPTIVE
+    entries.
 
     Episode-level keys: `detected` (every event detected), `latency_ms` (the first event's),
     `back_to_normal` (every judgeable event back in NORMAL in time, the others NORMAL for good
@@ -190,7 +194,8 @@ def run_demo(
 
     episodes: how many (scenarios cycled; default one per scenario). event_start_s: fixed event
     onset [s] (default: the scenario's random one). record_dir: also write every episode as MCAP
-    with a manifest of stuck verdicts (`export.recording`). grace_s: see `export.stuck`.
+    with a manifest of stuck verdicts (`sim_collect.closed_loop.recording`). grace_s: see
+    `sim_collect.closed_loop.stuck`.
     jobs: episodes simulated in parallel processes (one runtime each); results keep plan order.
     on_done(entry, done, total) is called as each episode finishes.
     """
@@ -297,7 +302,7 @@ def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def _plot(
     out: Path, name: str, episode: EpisodeLog, entry: dict[str, Any], recorder: RecordingDetector
 ) -> Path:
-    from export.plots import plot_closed_loop
+    from export.calibration.plots import plot_closed_loop
 
     t0 = int(episode.t_ns[0])
     spans = _spans(episode, entry, to_release=False)
@@ -344,8 +349,8 @@ def _fig7(
 ) -> Path:
     """The paper's Fig. 7 for one episode: the logged windows scored again by the full graph
     (band and member scores), beside the logged A, mode and stiffness."""
-    from export.calibration_run import episode_outputs
-    from export.plots import plot_fig7
+    from export.calibration.calibration_run import episode_outputs
+    from export.calibration.plots import plot_fig7
 
     tick_s, force, outs = episode_outputs(runtime, episode, name)
     z = list(runtime.bundle.target_names).index("force.z")

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from export.errors import GainLawError
 from pipeline.schema import Mode
-from sim_collect.errors import SimError
 
 # The members as module constants: an Enum attribute read costs ~0.25 us, and update() runs at
 # 1 kHz.
@@ -46,14 +46,16 @@ class GainLaw:
 
     def __post_init__(self) -> None:
         if not (self.alpha > 0.0 and self.beta > 0.0):
-            raise SimError(f"GainLaw: alpha ({self.alpha}) and beta ({self.beta}) must be > 0 /s")
+            raise GainLawError(
+                f"GainLaw: alpha ({self.alpha}) and beta ({self.beta}) must be > 0 /s"
+            )
         if not (0.0 <= self.release_s <= self.release_max_s):
-            raise SimError(
+            raise GainLawError(
                 f"GainLaw: release_s ({self.release_s}) must be in [0, release_max_s "
                 f"({self.release_max_s})] s"
             )
         if not (self.rest_speed > 0.0 and self.release_backoff >= 1.0):
-            raise SimError(
+            raise GainLawError(
                 f"GainLaw: rest_speed ({self.rest_speed}) must be > 0 m/s and release_backoff "
                 f"({self.release_backoff}) >= 1"
             )

@@ -2,7 +2,8 @@
 
 `FusedMixtureScorer(mixture)` computes what `training.scorer.MixtureScorer` computes, with the
 members side by side instead of one after the other, so the exported graph has one GRU node per
-layer and one head and density whatever M is (see `export.fused_weights` for the GRU and head
+layer and one head and density whatever M is (see `export.builder.fused_weights` for the GRU and
+head
 layout). What is folded where:
 - each member's input normalisation (velocity and command) into its layer-0 GRU rows;
 - the force normalisation into the head: means come out centred in raw units, tsd_m * mean,
@@ -24,7 +25,7 @@ own GRUs cost, which the benchmark weighs against the fewer nodes of one GRU.
 
 `FusedScoreOnly` is the runtime's per-tick graph: score and member_scores only, and with
 score_steps S the head, the density and the last GRU layer's backward pass see the newest S
-steps only (`export.fused_gru`).
+steps only (`export.builder.fused_gru`).
 """
 
 from __future__ import annotations
@@ -36,9 +37,9 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+from export.builder.fused_gru import FusedGru
+from export.builder.fused_weights import GruMember, HeadMember, fuse_heads
 from export.errors import ExportError
-from export.fused_gru import FusedGru
-from export.fused_weights import GruMember, HeadMember, fuse_heads
 from training.density import MixtureParams, component_variances
 from training.scorer import MemberScorer, MixtureScorer
 

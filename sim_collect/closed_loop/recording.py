@@ -20,7 +20,7 @@ from typing import Any
 
 import forcewatch
 from export.errors import ExportError
-from forcewatch.files import atomic_write_json, replace_dir, sha256_file
+from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
 from pipeline.episode import EpisodeLog
 
 MANIFEST_NAME = "manifest.json"
@@ -76,7 +76,7 @@ class EpisodeRecording:
         manifest = {
             "format": MANIFEST_FORMAT,
             "format_version": 1,
-            "generator": f"forcewatch {forcewatch.__version__} export.recording",
+            "generator": f"forcewatch {forcewatch.__version__} sim_collect.closed_loop.recording",
             **info,
             "counts": {
                 "episodes": len(self.entries),

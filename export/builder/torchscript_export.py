@@ -9,8 +9,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from export.bundle import atomic_write_bytes
-from export.onnx_export import example_inputs
+from export.builder.onnx_export import example_inputs
+from export.runtime.bundle import atomic_write_bytes
 
 
 def export_torchscript(

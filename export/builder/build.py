@@ -1,6 +1,7 @@
 """Build a detector bundle from mixture.json: ONNX + TorchScript + parity + bundle.json.
 
-Every file holds the fused mixture (`export.fused`): one GRU per layer and one density for all
+Every file holds the fused mixture (`export.builder.fused`): one GRU per layer and one density for
+all
 members. Parity compares each file with the per-member PyTorch `MixtureScorer`, so it checks
 the fusion and the export together.
 
@@ -25,7 +26,13 @@ import torch
 from numpy.typing import NDArray
 
 import forcewatch
-from export.bundle import (
+from export.builder.fused import FusedMixtureScorer, FusedScoreOnly, GruLayout, describe, gru_groups
+from export.builder.onnx_export import export_onnx, extract_score_graph
+from export.builder.parity import check_parity
+from export.builder.scorer import ScorerSpec, load_scorer
+from export.builder.torchscript_export import export_torchscript
+from export.errors import ExportError
+from export.runtime.bundle import (
     BUNDLE_FILE,
     FORMAT_VERSION,
     ONNX_FILE,
@@ -35,13 +42,7 @@ from export.bundle import (
     atomic_write_json,
     sha256_file,
 )
-from export.errors import ExportError
-from export.fused import FusedMixtureScorer, FusedScoreOnly, GruLayout, describe, gru_groups
-from export.onnx_export import export_onnx, extract_score_graph
-from export.parity import check_parity
-from export.scorer import ScorerSpec, load_scorer
-from export.torchscript_export import export_torchscript
-from forcewatch.files import replace_dir, staging_dir
+from forcewatch.base.files import replace_dir, staging_dir
 from pipeline.errors import DatasetError
 from pipeline.window_dataset import WindowDataset
 

@@ -1,0 +1,1 @@
+"""Bundle building (torch): trained mixture -> fused ONNX and TorchScript graphs, parity, bundle."""
