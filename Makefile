@@ -50,26 +50,15 @@ bench: $(STAMP) ## Run the benchmarks in tests/bench/ and print their figures (f
 clean: ## Remove build outputs (keeps .venv)
 	rm -rf build .pytest_cache .mypy_cache .ruff_cache
 
-# --- dataset (pipeline): simulated episodes -> window dataset ---------------------------------
-.PHONY: dataset dataset-kuka
-DATASET_SIM := build/datasets/sim/info.json
-
-$(DATASET_SIM): $(STAMP) build/episodes/train/manifest.json datasets/sim.yaml
-	$(FW) dataset datasets/sim.yaml --out build/datasets/sim --jobs $(JOBS)
-
-dataset: $(DATASET_SIM) ## Build the simulated window dataset build/datasets/sim from build/episodes/train
-
-dataset-kuka: $(STAMP) ## Build build/datasets/kuka_iiwa from the real KUKA CSV in ../shared/realdata
-	$(FW) dataset datasets/kuka_iiwa.yaml --out build/datasets/kuka_iiwa --jobs $(JOBS)
-
-
-# --- simulator and reference controller (sim_collect): collect, plot-sim ---------------------
+# --- 1. collect (sim_collect/): simulated episodes, plot-sim ----------------------------------
 .PHONY: collect plot-sim
 EPISODES_TRAIN := build/episodes/train/manifest.json
 EPISODES_EVAL := build/episodes/eval/manifest.json
 EPISODES_CAL := build/episodes/calibration/manifest.json
 EPISODES_TEST := build/episodes/test/manifest.json
-SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py))
+# The simulator core and the runtime contract its controller follows (Detection, gain law).
+SIM_SOURCES := $(filter-out %/mcap_writer.py,$(wildcard sim_collect/*.py)) \
+	export/runtime/detection.py export/runtime/gain_law.py
 COLLECT_DURATION ?= 12
 # 160 train episodes of 12 s = 32 min of 100 Hz data, 20 of each train scenario: with 48
 # (9.6 min) single moving and step episodes of the calibration suite scored far outside the
@@ -108,8 +97,36 @@ build/reports/sim/closed_loop.png: $(STAMP) $(SIM_SOURCES)
 plot-sim: build/reports/sim/episodes.png build/reports/sim/closed_loop.png ## Plot normal and disturbed episodes, stiff and closed loop (force vs target, stiffness, mode)
 
 
-# --- export, calibration and closed loop (export/): export, calibrate, demo, all ------------
-.PHONY: export calibrate evaluate demo all
+# --- 2. dataset (pipeline/): episodes -> window dataset -----------------------------------------
+.PHONY: dataset dataset-kuka
+DATASET_SIM := build/datasets/sim/info.json
+DATASET_KUKA := build/datasets/kuka_iiwa/info.json
+PIPELINE_SOURCES := $(wildcard pipeline/*.py pipeline/readers/*.py)
+
+$(DATASET_SIM): $(STAMP) $(EPISODES_TRAIN) datasets/sim.yaml $(PIPELINE_SOURCES)
+	$(FW) dataset datasets/sim.yaml --out build/datasets/sim --jobs $(JOBS)
+
+dataset: $(DATASET_SIM) ## Build the simulated window dataset build/datasets/sim from build/episodes/train
+
+$(DATASET_KUKA): $(STAMP) datasets/kuka_iiwa.yaml $(PIPELINE_SOURCES)
+	$(FW) dataset datasets/kuka_iiwa.yaml --out build/datasets/kuka_iiwa --jobs $(JOBS)
+
+dataset-kuka: $(DATASET_KUKA) ## Build build/datasets/kuka_iiwa from the real KUKA CSV in ../shared/realdata
+
+
+# --- 3. train (training/): Bi-GRU mixture density model on the simulated dataset --------------
+.PHONY: train
+TRAIN_CONFIG := training/configs/default.yaml
+TRAIN_SOURCES := $(wildcard training/*.py) forcewatch/commands/train.py
+
+build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CONFIG) $(TRAIN_SOURCES)
+	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim --out build/models/sim
+
+train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
+
+
+# --- 4. export, calibrate, evaluate (export/): bundle, threshold, unseen-episode figures --------
+.PHONY: export calibrate evaluate
 MIXTURE_SIM := build/models/sim/mixture.json
 BUNDLE_SIM := build/bundles/sim/bundle.json
 CALIBRATION_SIM := build/bundles/sim/calibration.json
@@ -118,7 +135,8 @@ EVALUATE_SIM := build/reports/evaluate/sim.json
 # Decoded 1 kHz episodes kept between calibrate/evaluate runs on the same files.
 FEED_CACHE := build/.cache/feed
 EVALUATE_SIM2 := build/reports/evaluate/sim2.json
-EXPORT_SOURCES := $(wildcard export/*.py)
+EXPORT_SOURCES := $(wildcard export/*.py export/builder/*.py export/runtime/*.py)
+CALIBRATION_SOURCES := $(wildcard export/calibration/*.py export/runtime/*.py)
 
 # The bundle scores the newest SCORE_STEPS steps of each window and calibrates a force-rate
 # reflex beside the learned threshold (ablation in the issue-9 note).
@@ -136,16 +154,19 @@ CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --cont
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)
 
-$(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL)
+$(CALIBRATION_SIM): $(BUNDLE_SIM) $(EPISODES_CAL) $(CALIBRATION_SOURCES)
 	$(FW) calibrate build/bundles/sim --normal build/episodes/calibration --events build/episodes/calibration --reports build/reports/calibration --cache $(FEED_CACHE) $(CALIBRATE_FLAGS)
 
 $(EVALUATE_SIM): $(CALIBRATION_SIM) $(EPISODES_TEST)
 	$(FW) evaluate build/bundles/sim build/episodes/test --json $@ --jobs $(JOBS) --cache $(FEED_CACHE)
 
+# --- 5. demo (sim_collect/closed_loop/): the bundle in the closed loop -------------------------
+.PHONY: demo
+CLOSED_LOOP_SOURCES := $(wildcard sim_collect/closed_loop/*.py)
 # Two closed-loop episodes of each event kind and of flat wiping (plots in build/reports/demo).
 DEMO_FLAGS ?= --episodes 10 --duration 12 --jobs $(JOBS)
 
-$(DEMO_SIM): $(CALIBRATION_SIM)
+$(DEMO_SIM): $(CALIBRATION_SIM) $(SIM_SOURCES) $(CLOSED_LOOP_SOURCES)
 	$(FW) demo build/bundles/sim --out build/reports/demo $(DEMO_FLAGS)
 
 export: $(BUNDLE_SIM) ## Export build/models/sim/mixture.json as a detector bundle build/bundles/sim
@@ -156,22 +177,10 @@ evaluate: $(EVALUATE_SIM) ## Judge the bundle on the unseen build/episodes/test 
 
 demo: $(DEMO_SIM) ## Closed-loop episodes with events using the bundle (plots in build/reports/demo)
 
-all: $(EVALUATE_SIM) $(DEMO_SIM) ## collect -> dataset -> train -> export -> calibrate -> evaluate -> demo -> adapt, then print a summary
-	@$(BIN)/python -m sim_collect.closed_loop.report build/bundles/sim build/reports/demo
 
 
-# --- train (training/): Bi-GRU mixture density model on the simulated dataset -----------------
-.PHONY: train
-TRAIN_CONFIG := training/configs/default.yaml
-TRAIN_SOURCES := $(wildcard training/*.py) forcewatch/commands/train.py
 
-build/models/sim/mixture.json: $(STAMP) build/datasets/sim/info.json $(TRAIN_CONFIG) $(TRAIN_SOURCES)
-	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim --out build/models/sim
-
-train: build/models/sim/mixture.json ## Train the first Bi-GRU MDN member on build/datasets/sim -> build/models/sim
-
-
-# --- incremental mixture (sim_collect/closed_loop/adapt.py, sim_collect/closed_loop/demo.py --record): adapt ------------------
+# --- 6. adapt (sim_collect/closed_loop/, forcewatch adapt): the incremental mixture ---------------
 # Bundle 1 in closed loop -> stuck episodes -> dataset sim_stuck -> member 2 added to a copy of
 # the mixture (member 1 byte-identical, checked) -> bundle 2 calibrated on the same eval episodes
 # -> both bundles in closed loop on the same fresh seeds -> side-by-side summary.
@@ -209,7 +218,7 @@ $(MIXTURE_SIM2): $(MIXTURE_SIM) $(DATASET_STUCK) $(TRAIN_CONFIG)
 	rm -rf build/models/.sim2.partial
 	cp -r build/models/sim build/models/.sim2.partial
 	$(FW) train --config $(TRAIN_CONFIG) --data build/datasets/sim_stuck --add-to build/models/.sim2.partial/mixture.json
-	$(BIN)/python -m sim_collect.closed_loop.adapt check $(MIXTURE_SIM) build/models/.sim2.partial/mixture.json
+	$(FW) adapt check $(MIXTURE_SIM) build/models/.sim2.partial/mixture.json
 	rm -rf build/models/sim2 && mv build/models/.sim2.partial build/models/sim2
 
 $(BUNDLE_SIM2): $(MIXTURE_SIM2) $(EXPORT_SOURCES)
@@ -228,11 +237,11 @@ $(ADAPT_EVAL2): $(CALIBRATION_SIM2)
 	$(FW) demo build/bundles/sim2 --out build/reports/adapt/eval_sim2 $(ADAPT_DEMO) --seed $(ADAPT_EVAL_SEED)
 
 $(ADAPT_REPORT): $(CLOSED_LOOP) $(ADAPT_EVAL2) $(ADAPT_EVAL1)
-	$(BIN)/python -m sim_collect.closed_loop.adapt report $@ $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2
+	$(FW) adapt compare $(CLOSED_LOOP) build/bundles/sim build/reports/adapt/eval_sim build/bundles/sim2 build/reports/adapt/eval_sim2 --out $@
 
 # Likelihood share of each member on member 2's own windows and on member 1's validation data.
 $(ADAPT_SHARE): $(CALIBRATION_SIM2) $(DATASET_STUCK)
-	$(BIN)/python -m sim_collect.closed_loop.adapt share $@ build/bundles/sim2 build/datasets/sim_stuck:train build/datasets/sim_stuck:val build/datasets/sim:val
+	$(FW) adapt share --out $@ build/bundles/sim2 build/datasets/sim_stuck:train build/datasets/sim_stuck:val build/datasets/sim:val
 
 $(SEQUENCE_SIM): $(CALIBRATION_SIM)
 	$(FW) demo build/bundles/sim --out build/reports/sequence/sim $(SEQUENCE_FLAGS)
@@ -241,8 +250,13 @@ $(SEQUENCE_SIM2): $(CALIBRATION_SIM2)
 	$(FW) demo build/bundles/sim2 --out build/reports/sequence/sim2 $(SEQUENCE_FLAGS)
 
 adapt: $(ADAPT_REPORT) $(ADAPT_SHARE) ## Stuck closed-loop episodes of bundle 1 train member 2 -> bundle sim2; compare 1 vs 2 members
-	@$(BIN)/python -m sim_collect.closed_loop.adapt show $(ADAPT_REPORT) $(ADAPT_SHARE)
+	@$(FW) adapt show $(ADAPT_REPORT) --share $(ADAPT_SHARE)
 
+# --- all: every stage, then the summary -------------------------------------------------------
 # Measured: `make adapt` after `make demo` took 149 s on 2 cores (268 s with other jobs running);
 # `make all` (about 200 s before) stays far below 20 min, so it includes the loop.
-all: $(ADAPT_REPORT) $(ADAPT_SHARE) $(EVALUATE_SIM2) $(SEQUENCE_SIM) $(SEQUENCE_SIM2)
+.PHONY: all
+all: $(EVALUATE_SIM) $(DEMO_SIM) $(ADAPT_REPORT) $(ADAPT_SHARE) $(EVALUATE_SIM2) $(SEQUENCE_SIM) $(SEQUENCE_SIM2) ## collect -> dataset -> train -> export -> calibrate -> evaluate -> demo -> adapt, then print a summary
+	@$(FW) report build/bundles/sim build/reports/demo --calibration-plots build/reports/calibration \
+	  --evaluate $(EVALUATE_SIM) --evaluate $(EVALUATE_SIM2) --adapt $(ADAPT_REPORT) --share $(ADAPT_SHARE) \
+	  --sequence $(SEQUENCE_SIM) --sequence $(SEQUENCE_SIM2)

@@ -20,7 +20,20 @@ import forcewatch
 from forcewatch import commands
 
 # The verbs of DESIGN.md in pipeline order; modules not listed here come after them.
-VERB_ORDER = ("collect", "info", "dataset", "train", "export", "calibrate", "demo", "plot", "bench")
+VERB_ORDER = (
+    "collect",
+    "info",
+    "dataset",
+    "train",
+    "export",
+    "calibrate",
+    "evaluate",
+    "demo",
+    "adapt",
+    "report",
+    "plot",
+    "bench",
+)
 
 
 class ForcewatchGroup(TyperGroup):

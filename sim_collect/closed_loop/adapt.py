@@ -1,32 +1,25 @@
-"""The incremental-mixture loop (`make adapt`): member check and 1-vs-2-member summary.
+"""The incremental-mixture loop's checks and reports (`forcewatch adapt`, `make adapt`).
 
-`python -m sim_collect.closed_loop.adapt check OLD_MIXTURE NEW_MIXTURE` verifies that every member
-of the old
-mixture is in the new one with byte-identical files (sha256 of model.safetensors and model.json
-on disk in both folders and as listed in both mixture.json files).
-
-`python -m sim_collect.closed_loop.adapt report OUT_JSON RECORDING BUNDLE DEMO [BUNDLE DEMO ...]`
-writes
-OUT_JSON, the comparison of bundles run on the same closed-loop episodes (demo summary.json of
-`forcewatch demo`): episodes back to NORMAL, stuck, detection latency and false alarms in closed
-loop, and each bundle's calibration figures. `python -m sim_collect.closed_loop.adapt show OUT_JSON
-[SHARE_JSON]` prints it side by side. `python -m sim_collect.closed_loop.adapt share OUT_JSON BUNDLE
-DATASET[:SPLIT] ...` writes each member's likelihood share on dataset windows (the added
-member must carry real share on the windows it was trained for; ONNX Runtime, no torch).
+- `check_members_unchanged`: every member of the old mixture is in the new one with
+  byte-identical files (sha256 of model.safetensors and model.json on disk in both folders and
+  as listed in both mixture.json files).
+- `compare`: bundles run on the same closed-loop episodes (demo summary.json of
+  `forcewatch demo`): episodes back to NORMAL, stuck, detection latency and false alarms in
+  closed loop, and each bundle's calibration figures; `report_lines` prints it side by side.
+- `member_share`: each member's likelihood share on dataset windows (the added member must
+  carry real share on the windows it was trained for; ONNX Runtime, no torch).
 The rest reads only JSON.
 """
 
 from __future__ import annotations
 
 import statistics
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from export.errors import ExportError
-from export.runtime.bundle import atomic_write_json, read_json, sha256_file
-from forcewatch.base.errors import ForcewatchError
+from export.runtime.bundle import read_json, sha256_file
 
 MEMBER_FILES = ("model.safetensors", "model.json")
 
@@ -316,53 +309,3 @@ def share_lines(shares: Sequence[dict[str, Any]]) -> list[str]:
             f"mean [{mean}]  dominant [{dom}]"
         )
     return lines
-
-
-USAGE = (
-    "usage: python -m sim_collect.closed_loop.adapt check OLD_MIXTURE NEW_MIXTURE\n"
-    "       python -m sim_collect.closed_loop.adapt report OUT_JSON RECORDING_MANIFEST BUNDLE DEMO "
-    "[BUNDLE DEMO ...]\n"
-    "       python -m sim_collect.closed_loop.adapt share OUT_JSON BUNDLE DATASET[:SPLIT] ...\n"
-    "       python -m sim_collect.closed_loop.adapt show OUT_JSON [SHARE_JSON]"
-)
-
-
-def main(argv: list[str]) -> int:
-    """Entry point of `python -m sim_collect.closed_loop.adapt` (see the module docstring)."""
-    try:
-        if len(argv) == 3 and argv[0] == "check":
-            checked = check_members_unchanged(Path(argv[1]), Path(argv[2]))
-            for c in checked:
-                print(f"unchanged {c['member']}/{c['file']} sha256 {c['sha256']}")
-            return 0
-        if len(argv) >= 5 and argv[0] == "report" and len(argv) % 2 == 1:
-            pairs = [(Path(argv[i]), Path(argv[i + 1])) for i in range(3, len(argv), 2)]
-            comparison = compare(Path(argv[2]), pairs)
-            atomic_write_json(Path(argv[1]), comparison)
-            print(f"wrote {argv[1]}")
-            return 0
-        if len(argv) >= 4 and argv[0] == "share":
-            shares = []
-            for spec in argv[3:]:
-                path, _, split = spec.partition(":")
-                shares.append(member_share(Path(argv[2]), Path(path), split or "val"))
-            atomic_write_json(Path(argv[1]), {"shares": shares})
-            for line in share_lines(shares):
-                print(line)
-            return 0
-        if len(argv) in (2, 3) and argv[0] == "show":
-            for line in report_lines(read_json(Path(argv[1]), "adapt comparison")):
-                print(line)
-            if len(argv) == 3:
-                for line in share_lines(read_json(Path(argv[2]), "member shares")["shares"]):
-                    print(line)
-            return 0
-    except ForcewatchError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(USAGE, file=sys.stderr)
-    return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))

@@ -1,16 +1,14 @@
 """The short summary `make all` ends with: calibration figures, demo outcomes, plot paths.
 
-Run as `python -m sim_collect.closed_loop.report BUNDLE DEMO_DIR`; reads only calibration.json,
-bundle.json,
-the demo's summary.json and, when present, `make evaluate`'s build/reports/evaluate/*.json and
-`make adapt`'s build/reports/adapt/comparison.json and share.json, and the `sequence` demos
-under build/reports/sequence (no torch, no simulation).
+`forcewatch report BUNDLE DEMO_DIR` reads only calibration.json, bundle.json, the demo's
+summary.json and the reports named in `SummaryInputs` (evaluate, adapt comparison and member
+shares, `sequence` demos): no torch, no simulation.
 """
 
 from __future__ import annotations
 
 import json
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,13 +17,26 @@ def _fmt(value: Any, spec: str = ".0f", unit: str = "") -> str:
     return "n/a" if value is None else f"{value:{spec}}{unit}"
 
 
-ADAPT_COMPARISON = Path("build/reports/adapt/comparison.json")
-EVALUATE_DIR = Path("build/reports/evaluate")
-SEQUENCE_DIR = Path("build/reports/sequence")
+@dataclass(frozen=True)
+class SummaryInputs:
+    """The reports a summary adds, each only when its file exists.
+
+    evaluate: `forcewatch evaluate --json` files; adapt / share: `forcewatch adapt compare` and
+    `adapt share` JSON; sequence: demo summary.json files of `sequence` runs; calibration_plots:
+    the folder `calibrate --reports` drew into.
+    """
+
+    evaluate: tuple[Path, ...] = ()
+    adapt: Path | None = None
+    share: Path | None = None
+    sequence: tuple[Path, ...] = ()
+    calibration_plots: Path | None = None
 
 
-def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARISON) -> list[str]:
-    """Lines of the end-of-pipeline summary (with `make adapt`'s comparison when it exists)."""
+def summary_lines(
+    bundle: Path, demo_dir: Path, inputs: SummaryInputs = SummaryInputs()
+) -> list[str]:
+    """Lines of the end-of-pipeline summary, with the reports of `inputs` that exist."""
     manifest = json.loads((bundle / "bundle.json").read_text())
     cal = json.loads((bundle / "calibration.json").read_text())
     fig, meth = cal.get("figures") or {}, cal.get("method") or {}
@@ -61,29 +72,24 @@ def summary_lines(bundle: Path, demo_dir: Path, adapt_file: Path = ADAPT_COMPARI
                 f"{ep['adaptive_entries']}, false alarms {ep['false_alarms']}, min stiffness "
                 f"{ep['min_stiffness_scale']:.2f}, final mode {ep['final_mode']}"
             )
-    plots = (
-        sorted(Path("build/reports/calibration").glob("*.png"))
-        if Path("build/reports/calibration").is_dir()
-        else []
-    )
+    cal_plots = inputs.calibration_plots
+    plots = sorted(cal_plots.glob("*.png")) if cal_plots is not None and cal_plots.is_dir() else []
     plots += sorted(demo_dir.glob("*.png"))
     lines += [f"plot {p}" for p in plots]
-    for name in ("sim", "sim2"):
-        evaluated = EVALUATE_DIR / f"{name}.json"
-        if evaluated.is_file():
-            from export.calibration.evaluate import format_tables
+    for evaluated in (p for p in inputs.evaluate if p.is_file()):
+        from export.calibration.evaluate import format_tables
 
-            lines.append(f"evaluate build/bundles/{name} on unseen episodes ({evaluated}):")
-            lines += format_tables(json.loads(evaluated.read_text()))
-    if adapt_file.is_file():
+        result = json.loads(evaluated.read_text())
+        lines.append(f"evaluate {result['bundle']} on unseen episodes ({evaluated}):")
+        lines += format_tables(result)
+    if inputs.adapt is not None and inputs.adapt.is_file():
         from sim_collect.closed_loop.adapt import report_lines, share_lines
 
-        lines += report_lines(json.loads(adapt_file.read_text()))
-        lines.append(f"adapt comparison {adapt_file}")
-        share_file = adapt_file.parent / "share.json"
-        if share_file.is_file():
-            lines += share_lines(json.loads(share_file.read_text())["shares"])
-    for summary_file in sorted(SEQUENCE_DIR.glob("*/summary.json")):
+        lines += report_lines(json.loads(inputs.adapt.read_text()))
+        lines.append(f"adapt comparison {inputs.adapt}")
+        if inputs.share is not None and inputs.share.is_file():
+            lines += share_lines(json.loads(inputs.share.read_text())["shares"])
+    for summary_file in (p for p in inputs.sequence if p.is_file()):
         lines += sequence_lines(json.loads(summary_file.read_text()), summary_file)
     return lines
 
@@ -106,17 +112,3 @@ def sequence_lines(summary: dict[str, Any], path: Path) -> list[str]:
             f"{ep['final_mode']}; Fig. 7 {ep.get('fig7', 'not drawn')}"
         )
     return lines
-
-
-def main(argv: list[str]) -> int:
-    """Print the summary of bundle argv[0] and demo folder argv[1]."""
-    if len(argv) != 2:
-        print("usage: python -m sim_collect.closed_loop.report BUNDLE DEMO_DIR", file=sys.stderr)
-        return 2
-    for line in summary_lines(Path(argv[0]), Path(argv[1])):
-        print(line)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1:]))

@@ -23,7 +23,7 @@ from pipeline.schema import FORCE_NAMES, VELOCITY_NAMES
 from tests.synthetic import writers
 from tests.synthetic.generator import Anomaly, make_episode, true_force
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 T0 = 1_700_000_000_000_000_000
 MS = 1_000_000
 

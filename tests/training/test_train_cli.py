@@ -19,7 +19,7 @@ from training.mixture import load_mixture
 from training.synthetic import write_synthetic_dataset
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 TINY_YAML = """
 model: {hidden_size: 8, num_components: 2}

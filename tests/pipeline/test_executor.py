@@ -31,7 +31,7 @@ from sim_collect.collect import EpisodeJob, collect
 from tests.synthetic.generator import Anomaly, make_episode
 from tests.synthetic.writers import write_mcap_ros2
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.xdist_group("ray")  # one worker, so one Ray instance per session
 
 
@@ -247,7 +247,7 @@ def test_ray_collect_is_byte_identical_to_local(ray_instance: Any, tmp_path: Pat
 )
 def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
-    from tests.test_interrupt import _ctrl_c, _group_gone, _start, _wait_for
+    from tests.cli.test_interrupt import _ctrl_c, _group_gone, _start, _wait_for
 
     out, partial = tmp_path / "episodes", tmp_path / ".episodes.partial"
     args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1", "--jobs", "2"]

@@ -11,7 +11,7 @@ import yaml
 from pipeline.errors import RecipeError
 from pipeline.recipe import ColumnStamp, load_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REALDATA = ROOT.parent / "shared" / "realdata"
 
 CHANNELS: dict[str, dict[str, Any]] = {

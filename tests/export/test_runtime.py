@@ -30,7 +30,7 @@ from tests.bundle_factory import (
     write_bundle_dir,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 L = 4
 RATE = 100.0
 MS = 1_000_000

@@ -99,7 +99,7 @@ def test_released_ns_survives_mcap_ingest_and_canonical_parquet(tmp_path: Path) 
         "end_ns": 3_500_000_000,
     }
     path = write_episode_mcap(tmp_path / "collision.mcap", ep)
-    recipe = Path(__file__).resolve().parents[1] / "datasets" / "sim.yaml"
+    recipe = Path(__file__).resolve().parents[2] / "datasets" / "sim.yaml"
     ingested = read_episode(path, recipe)
     assert ingested.events == ep.events
     again = read_canonical(write_canonical(tmp_path / "collision.parquet", ingested))

@@ -46,7 +46,7 @@ from training.synthetic import synthetic_episode
 from training.train_run import add_member, train_new_mixture
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CMD = "target_force.z"
 L = 20
 RATE = 100.0

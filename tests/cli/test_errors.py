@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from forcewatch.cli import build_app
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VERBS = sorted(p.stem for p in (ROOT / "forcewatch" / "commands").glob("[!_]*.py"))
 
 

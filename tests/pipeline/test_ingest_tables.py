@@ -21,7 +21,7 @@ from pipeline.errors import ReaderError, SchemaError
 from pipeline.ingest import ingest_file
 from pipeline.recipe import AntiAliasSpec, Recipe, load_recipe
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 N = 3000  # samples at 1 kHz: 3 s
 AXES = "xyz"
 CHANNELS = ("force", "lin_vel", "ang_vel")

@@ -29,7 +29,7 @@ from tests.synthetic.generator import Anomaly, make_episode
 from tests.synthetic.writers import write_mcap_ros2
 
 RATE = 100.0
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _normal_stream(seed: int, duration_s: float = 20.0) -> ScoredEpisode:

@@ -28,7 +28,7 @@ from tests.synthetic.generator import make_episode
 from tests.synthetic.writers import write_csv
 
 SOURCE_HZ = 200.0  # the log's rate; the dataset's is 100 Hz
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _recipe(folder: Path, file: str = "own.yaml", **patch: Any) -> Recipe:

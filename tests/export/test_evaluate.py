@@ -29,7 +29,7 @@ from pipeline.ingest import write_canonical
 from tests.bundle_factory import OracleScorer, make_module_bundle
 from tests.synthetic.generator import Anomaly, make_episode
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 T = np.arange(0, 10.0, 0.01)  # 100 Hz ticks over 10 s
 
 

@@ -24,7 +24,7 @@ from pipeline.window_dataset import WindowDataset
 from tests.synthetic.generator import Anomaly, make_episode
 from tests.synthetic.writers import write_mcap_ros2
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REALDATA = ROOT.parent / "shared" / "realdata"
 N_EPISODES = 5
 

@@ -31,7 +31,7 @@ from sim_collect.closed_loop.recording import EpisodeRecording
 from sim_collect.closed_loop.stuck import judge_stuck
 from tests.bundle_factory import BandScorer, calibrate_by_hand, make_mixture, make_module_bundle
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STUCK_RECIPE = REPO / "datasets" / "sim_stuck.yaml"
 DEFAULT_CONFIG = REPO / "training" / "configs" / "default.yaml"
 DURATION_S = "11"

@@ -17,7 +17,7 @@ from sim_collect.mcap_writer import EVENTS_TOPIC, POSE_TOPIC, TWIST_TOPIC, WRENC
 from tests.synthetic import writers
 from tests.synthetic.generator import Anomaly, make_episode
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REALDATA = REPO.parent / "shared" / "realdata"
 needs_realdata = pytest.mark.skipif(
     not REALDATA.is_dir(), reason=f"real recordings not found at {REALDATA}"

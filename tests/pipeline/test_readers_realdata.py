@@ -13,7 +13,7 @@ from pipeline.readers import LogReader, open_log
 from pipeline.readers.rosbag1 import Rosbag1LogReader
 from pipeline.readers.rosbag2 import Rosbag2LogReader
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+REALDATA = Path(__file__).resolve().parents[2].parent / "shared" / "realdata"
 pytestmark = pytest.mark.skipif(
     not REALDATA.is_dir(), reason=f"real recordings not found at {REALDATA}"
 )

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REALDATA = REPO.parent / "shared" / "realdata"
 CSV = REALDATA / "csv" / "kuka_iiwa_tag_multimodal.csv"
 pytestmark = pytest.mark.skipif(not CSV.is_file(), reason=f"real recordings not found at {CSV}")

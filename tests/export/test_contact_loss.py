@@ -31,7 +31,7 @@ from pipeline.ingest import write_canonical
 from tests.bundle_factory import calibrate_by_hand, make_toy_bundle
 from tests.synthetic.generator import Anomaly, make_episode
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 # Unloaded spans [ms] of the trace below: touch-down bounce (before arming), a normal 80 ms
 # step down, a 100 ms one soon after, and a 600 ms contact loss.
 APPROACH_MS = 50

@@ -20,7 +20,7 @@ from pipeline.readers import open_log
 from sim_collect.mcap_writer import WRENCH_TOPIC
 from training.synthetic import write_synthetic_dataset
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FORCEWATCH = [sys.executable, "-m", "forcewatch"]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 

@@ -1,0 +1,1 @@
+"""Tests of the forcewatch command line, packaging and end-to-end walkthroughs."""

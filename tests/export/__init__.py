@@ -1,0 +1,1 @@
+"""Tests of bundle building, the runtime and calibration (export/)."""

@@ -1,0 +1,1 @@
+"""Tests of pipeline/ (readers, ingest, recipes, window datasets, executors)."""

@@ -1,0 +1,1 @@
+"""Tests of the simulator, reference controller, episodes and closed loop (sim_collect/)."""

@@ -1,0 +1,1 @@
+"""Tests of training/ (the Bi-GRU mixture density models, configs, mixtures)."""
