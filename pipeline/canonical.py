@@ -9,15 +9,13 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
 
-from forcewatch.base.files import atomic_write_bytes
+from forcewatch.base.files import AtomicFile, atomic_write_bytes
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import ReaderError, SchemaError
 from pipeline.schema import CHANNELS_BY_NAME, EVENT_COLUMN, TIME_COLUMN
@@ -81,10 +79,8 @@ class CanonicalWriter:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.tmp-", dir=self.path.parent)
-        os.close(fd)
-        self._tmp = Path(tmp)
+        self._atomic = AtomicFile(self.path)
+        self._tmp = self._atomic.tmp
         self._writer: Any = None
         self.rows = 0
 
@@ -102,17 +98,13 @@ class CanonicalWriter:
         if self._writer is None:
             raise SchemaError(f"{self.path}: episode has no samples")
         self._writer.close()
-        with self._tmp.open("rb+") as fh:
-            os.fsync(fh.fileno())
-        self._tmp.chmod(0o644)
-        self._tmp.replace(self.path)
-        return self.path
+        return self._atomic.commit()
 
     def abort(self) -> None:
         """Drop the unfinished file."""
         if self._writer is not None:
             self._writer.close()
-        self._tmp.unlink(missing_ok=True)
+        self._atomic.abort()
 
     def __enter__(self) -> CanonicalWriter:
         return self

@@ -38,6 +38,7 @@ from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
 from forcewatch.base.files import replace_dir, staging_dir
+from forcewatch.base.manifest import read_manifest
 from pipeline.episode import EpisodeLog
 from pipeline.errors import DatasetError
 from pipeline.schema import CHANNELS_BY_NAME, FORCE_NAMES, VELOCITY_NAMES
@@ -402,24 +403,17 @@ class WindowDataset:
         """Open a dataset folder; DatasetError when info.json is missing, unreadable or newer."""
         root = Path(path)
         info_path = root / INFO_FILE
-        if not info_path.is_file():
-            raise DatasetError(f"{root}: not a window dataset ({INFO_FILE} missing)")
-        try:
-            info = json.loads(info_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetError(f"{info_path}: cannot read dataset manifest ({exc})") from exc
-        version = info.get("format_version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
-            raise DatasetError(
-                f"{info_path}: format_version {version!r} is not supported "
-                f"(this forcewatch reads up to {FORMAT_VERSION})"
-            )
+        info = read_manifest(
+            info_path,
+            "dataset manifest",
+            DatasetError,
+            max_version=FORMAT_VERSION,
+            required=("L", "stride", "rate_hz", "inputs", "targets", "splits", "normalization"),
+            missing=f"{root}: not a window dataset ({INFO_FILE} missing)",
+        )
         unknown = sorted(set(info) - KNOWN_INFO_KEYS)
         if unknown:
             warnings.warn(f"{info_path}: ignoring unknown keys {unknown}", stacklevel=2)
-        for key in ("L", "stride", "rate_hz", "inputs", "targets", "splits", "normalization"):
-            if key not in info:
-                raise DatasetError(f"{info_path}: required key {key!r} is missing")
         return cls(root, info)
 
     @property

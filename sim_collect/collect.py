@@ -19,7 +19,7 @@ from typing import Any
 
 import forcewatch
 from export.runtime.detection import Detector
-from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
+from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file, staging_dir
 from pipeline.executor import Executor, LocalExecutor
 from sim_collect.errors import SimError
 
@@ -125,7 +125,8 @@ def collect(
     """Collect `jobs` into out_dir with `workers` processes (or `executor`, e.g. a
     RayExecutor, which must see out_dir's parent); return the manifest's path.
 
-    Episodes go to a sibling folder `.<name>.partial` that replaces out_dir only when every
+    Episodes go to a staging folder (`forcewatch.base.files.staging_dir`) that replaces out_dir
+    only when every
     episode and the manifest are written, so out_dir never mixes old and new episodes and a killed
     run leaves the previous collection intact. A non-empty out_dir without a manifest is not
     replaced (SimError). A failed episode aborts the collection with a SimError naming it.
@@ -138,11 +139,7 @@ def collect(
         raise SimError(
             f"{out_dir}: exists, is not empty and has no {MANIFEST_NAME}; refusing to replace it"
         )
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    partial = out_dir.parent / f".{out_dir.name}.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir()
+    partial = staging_dir(out_dir)
     entries: list[dict[str, Any]] = []
 
     def finished(entry: dict[str, Any]) -> None:
@@ -168,7 +165,9 @@ def collect(
         )
         write_manifest(partial, entries, info or {})
     except KeyboardInterrupt:
-        kept = _keep_finished(partial, entries, {**(info or {}), "requested": len(jobs)})
+        kept = _keep_finished(
+            partial, interrupted_dir(out_dir), entries, {**(info or {}), "requested": len(jobs)}
+        )
         raise CollectInterrupted(len(entries), len(jobs), kept) from None
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
@@ -188,7 +187,9 @@ def _collect_tagged(
         return job.name, None, str(exc)
 
 
-def _keep_finished(partial: Path, entries: list[dict[str, Any]], info: dict[str, Any]) -> Path:
+def _keep_finished(
+    partial: Path, kept: Path, entries: list[dict[str, Any]], info: dict[str, Any]
+) -> Path:
     """Move the finished episodes of an interrupted run, with their manifest, beside out_dir."""
     names = {str(e["file"]) for e in entries}
     for path in partial.iterdir():
@@ -198,6 +199,5 @@ def _keep_finished(partial: Path, entries: list[dict[str, Any]], info: dict[str,
             else:
                 path.unlink(missing_ok=True)
     write_manifest(partial, entries, {**info, "interrupted": True})
-    kept = interrupted_dir(partial.parent / partial.name.removeprefix(".").removesuffix(".partial"))
     replace_dir(partial, kept)
     return kept

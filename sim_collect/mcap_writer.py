@@ -43,6 +43,7 @@ from typing import IO, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from forcewatch.base.files import AtomicFile
 from pipeline.episode import EpisodeLog, Event
 from pipeline.errors import SchemaError
 from pipeline.readers.mcap import CONTENT_TYPE_KEY, JSON_CONTENT_TYPE
@@ -260,9 +261,8 @@ class McapEpisodeWriter:
             "none": CompressionType.NONE,
         }[compression]
         record = metadata_to_record(metadata or {})
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        self._file: IO[bytes] | None = self._tmp.open("wb")
+        self._atomic = AtomicFile(self.path)
+        self._file: IO[bytes] | None = self._atomic.tmp.open("wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
         self._writer.start(profile="ros2", library="forcewatch.sim_collect.mcap_writer")
         self._writer.add_metadata(METADATA_NAME, record)
@@ -452,15 +452,14 @@ class McapEpisodeWriter:
         self._writer.finish()  # type: ignore[no-untyped-call]
         self._file.close()
         self._file = None
-        self._tmp.replace(self.path)
-        return self.path
+        return self._atomic.commit()
 
     def abort(self) -> None:
         """Drop the temporary file; nothing appears under `path`."""
         if self._file is not None:
             self._file.close()
             self._file = None
-        self._tmp.unlink(missing_ok=True)
+        self._atomic.abort()
 
     def __enter__(self) -> McapEpisodeWriter:
         return self

@@ -6,13 +6,13 @@ KeyError on some valid files) and the ROS2 messages decoded with mcap_ros2's dec
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from forcewatch.base.files import AtomicFile
 from pipeline.schema import Mode
 from sim_collect.errors import SimError
 
@@ -134,9 +134,9 @@ def plot_episodes(series: list[EpisodeSeries], out: Path) -> Path:
         ax_m.set_ylabel("mode")
         ax_m.set_xlabel("time [s]")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
+    try:
+        with AtomicFile(out, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return out

@@ -8,7 +8,6 @@ and versions. Loading never unpickles.
 
 from __future__ import annotations
 
-import json
 import platform
 import shutil
 from pathlib import Path
@@ -18,6 +17,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from forcewatch.base.files import atomic_write_json, sha256_file, staging_dir
+from forcewatch.base.manifest import read_manifest
 from training.config import ModelConfig
 from training.errors import ArtifactError
 from training.model import ForceMDN
@@ -68,25 +68,15 @@ def save_member(member_dir: Path, model: ForceMDN, card: dict[str, Any]) -> Path
 
 def read_card(member_dir: Path) -> dict[str, Any]:
     """Parse and check model.json of a member folder."""
-    path = member_dir / CARD_FILE
-    if not path.is_file():
-        raise ArtifactError(f"{member_dir}: not a model member ({CARD_FILE} missing)")
-    try:
-        card: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{path}: cannot read model card ({exc})") from None
-    if card.get("format") != MODEL_FORMAT:
-        raise ArtifactError(f"{path}: format {card.get('format')!r} is not {MODEL_FORMAT!r}")
-    version = card.get("format_version")
-    if not isinstance(version, int) or version > MODEL_FORMAT_VERSION:
-        raise ArtifactError(
-            f"{path}: format_version {version!r} is not supported "
-            f"(this forcewatch reads up to {MODEL_FORMAT_VERSION})"
-        )
-    for key in ("architecture", "inputs", "targets", "normalization", "L"):
-        if key not in card:
-            raise ArtifactError(f"{path}: required key {key!r} is missing")
-    return card
+    return read_manifest(
+        member_dir / CARD_FILE,
+        "model card",
+        ArtifactError,
+        format=MODEL_FORMAT,
+        max_version=MODEL_FORMAT_VERSION,
+        required=("architecture", "inputs", "targets", "normalization", "L"),
+        missing=f"{member_dir}: not a model member ({CARD_FILE} missing)",
+    )
 
 
 def command_names_of(card: dict[str, Any]) -> tuple[str, ...]:

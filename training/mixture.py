@@ -6,12 +6,12 @@ touches existing members' files; only mixture.json is rewritten (atomically).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from forcewatch.base.files import atomic_write_json, sha256_file
+from forcewatch.base.manifest import read_manifest
 from training.artifacts import (
     CARD_FILE,
     WEIGHTS_FILE,
@@ -155,17 +155,14 @@ class Mixture:
 
 def read_entries(path: Path) -> tuple[Weighting, list[MemberEntry]]:
     """Parse mixture.json without loading members."""
-    if not path.is_file():
-        raise ArtifactError(f"{path}: mixture file not found")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{path}: cannot read mixture ({exc})") from None
-    if data.get("format") != MIXTURE_FORMAT:
-        raise ArtifactError(f"{path}: format {data.get('format')!r} is not {MIXTURE_FORMAT!r}")
-    version = data.get("format_version")
-    if not isinstance(version, int) or version > MIXTURE_FORMAT_VERSION:
-        raise ArtifactError(f"{path}: format_version {version!r} is not supported")
+    data = read_manifest(
+        path,
+        "mixture",
+        ArtifactError,
+        format=MIXTURE_FORMAT,
+        max_version=MIXTURE_FORMAT_VERSION,
+        missing=f"{path}: mixture file not found",
+    )
     weighting = data.get("weighting")
     if weighting not in ("data_share", "given"):
         raise ArtifactError(f"{path}: weighting {weighting!r} is not 'data_share' or 'given'")

@@ -25,7 +25,13 @@ from lightning.pytorch.callbacks import (
 )
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
+from forcewatch.base.files import (
+    AtomicFile,
+    atomic_write_json,
+    replace_dir,
+    resumable_staging_dir,
+    sha256_file,
+)
 from pipeline.window_dataset import INFO_FILE, WindowDataset
 from training.artifacts import command_names_of, read_card, save_member, versions
 from training.config import TrainConfig
@@ -99,9 +105,8 @@ class InterruptCheckpoint(Callback):
             return
         self.dirpath.mkdir(parents=True, exist_ok=True)
         final = self.dirpath / INTERRUPTED_CKPT
-        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-        trainer.save_checkpoint(tmp, weights_only=False)
-        tmp.replace(final)
+        with AtomicFile(final) as tmp:
+            trainer.save_checkpoint(tmp, weights_only=False)
         self.saved = final
 
 
@@ -276,7 +281,7 @@ def train_new_mixture(
     config: TrainConfig, data_dir: Path, out: Path, resume: Path | None = None
 ) -> dict[str, Any] | None:
     """Train member-000 and write out/mixture.json (replacing out as a whole); rank 0 reports."""
-    staging = out.parent / f".{out.name}.partial"
+    staging = resumable_staging_dir(out)
     rank_zero = launcher_is_rank_zero()
     if rank_zero:
         if resume is not None and _inside(resume, staging):

@@ -17,7 +17,6 @@ Every file is written to a temporary name and renamed into place.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from export.errors import BundleError, TamperedBundleError
 from forcewatch.base.files import atomic_write_bytes as atomic_write_bytes
 from forcewatch.base.files import atomic_write_json as atomic_write_json
 from forcewatch.base.files import sha256_file as sha256_file
+from forcewatch.base.manifest import read_json_object, read_manifest
 
 FORMAT_VERSION = 1
 BUNDLE_FILE = "bundle.json"
@@ -47,15 +47,7 @@ def input_names_for(n_commands: int) -> tuple[str, ...]:
 
 def read_json(path: Path, what: str) -> dict[str, Any]:
     """Read a JSON object; BundleError naming the file when it is missing or malformed."""
-    if not path.is_file():
-        raise BundleError(f"{path}: {what} not found")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{path}: cannot read {what} ({exc})") from exc
-    if not isinstance(data, dict):
-        raise BundleError(f"{path}: {what} must be a JSON object")
-    return data
+    return read_json_object(path, what, BundleError)
 
 
 @dataclass(frozen=True)
@@ -125,13 +117,7 @@ def load_bundle(root: Path | str, *, verify: bool = True) -> BundleInfo:
     """
     base = Path(root)
     path = base / BUNDLE_FILE
-    raw = read_json(path, "bundle manifest")
-    version = raw.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        raise BundleError(
-            f"{path}: format_version {version!r} is not supported "
-            f"(this forcewatch reads up to {FORMAT_VERSION})"
-        )
+    raw = read_manifest(path, "bundle manifest", BundleError, max_version=FORMAT_VERSION)
     try:
         files = {str(k): str(v) for k, v in dict(raw["files"]).items()}
         info = BundleInfo(

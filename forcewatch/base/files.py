@@ -1,7 +1,14 @@
-"""File primitives every stage shares: sha256 of a file, atomic writes, atomic folder swaps.
+"""File primitives every stage shares: sha256 of a file, atomic files, staging folders.
 
 Every artifact is written under a temporary name and renamed into place (DESIGN.md
 "Conventions"), so a killed run never leaves a half-written file that a later stage would read.
+One naming scheme for everything unfinished, so `ls -a` tells what a stopped run left:
+- `.<name>.tmp-XXXXXXXX`: a file (`AtomicFile`) or folder (`staging_dir`) being written; removed
+  on failure, and stale ones of killed runs are removed by the next run;
+- `.<name>.partial`: the one staging folder an interrupted run keeps on purpose so the next run
+  resumes from it (`resumable_staging_dir`, training's checkpoints).
+Finished files are fsynced before the rename and get the mode the umask gives (mkstemp's 0600
+is not kept: artifacts are for everyone to read).
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 
@@ -30,21 +38,60 @@ def _umask() -> int:
     return mask
 
 
+class AtomicFile:
+    """A file that appears at `path` complete or not at all.
+
+    `with AtomicFile(path) as tmp:` yields the temporary sibling `.<name>.tmp-XXXXXXXX<suffix>`
+    to write (by path, so any library can write it); a clean exit fsyncs it, sets the umask's
+    mode and renames it onto `path`, an exception removes it. Writers that outlive one block
+    (streaming writers) call `commit()` or `abort()` themselves. suffix: for libraries that
+    pick the format from the extension (matplotlib's `.png`).
+    """
+
+    def __init__(self, path: Path | str, suffix: str = "") -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{self.path.name}.tmp-", suffix=suffix, dir=self.path.parent
+        )
+        os.close(fd)
+        self.tmp = Path(tmp)
+
+    def commit(self) -> Path:
+        """fsync the written temporary file and rename it onto `path`; return `path`."""
+        try:
+            with self.tmp.open("rb+") as fh:
+                os.fsync(fh.fileno())
+            self.tmp.chmod(0o666 & ~_umask())
+            self.tmp.replace(self.path)
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def abort(self) -> None:
+        """Remove the temporary file; `path` stays as it was."""
+        self.tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> Path:
+        return self.tmp
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary sibling of `path`, fsync it and rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        Path(tmp).chmod(0o666 & ~_umask())  # mkstemp makes 0600; artifacts are for all to read
-        Path(tmp).replace(path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `data` to `path` atomically (`AtomicFile`)."""
+    with AtomicFile(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
@@ -64,6 +111,16 @@ def staging_dir(out: Path) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
     return tmp
+
+
+def resumable_staging_dir(out: Path) -> Path:
+    """The fixed staging folder `.<name>.partial` beside `out` (not created here).
+
+    For runs that keep it on an interrupt so the next run resumes from what is inside (a
+    training checkpoint); the caller creates it, or empties it when a run starts afresh.
+    """
+    out = Path(out)
+    return out.parent / f".{out.name}.partial"
 
 
 def replace_dir(staging: Path, out: Path) -> None:

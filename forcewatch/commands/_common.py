@@ -5,13 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 import typer
 
 from forcewatch.base.errors import ForcewatchError
-
-T = TypeVar("T")
 
 # Options of the verbs that feed episodes to the runtime (calibrate, evaluate, plot).
 RecipeOption = Annotated[
@@ -79,13 +77,6 @@ def user_errors() -> Iterator[None]:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         raise typer.Exit(code=INTERRUPTED_EXIT) from None
-
-
-def run_reporting_errors(fn: Callable[[], T]) -> T:
-    """Call fn inside `user_errors`."""
-    with user_errors():
-        return fn()
-    raise AssertionError("unreachable")  # pragma: no cover
 
 
 @contextmanager

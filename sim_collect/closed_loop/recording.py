@@ -1,7 +1,8 @@
 """Write closed-loop episodes as MCAP files with a manifest of their stuck verdicts.
 
-Layout of a recording folder (built as a hidden sibling `.<name>.partial` and renamed into place
-when complete, so a folder with manifest.json is whole and a killed run leaves the old one):
+Layout of a recording folder (built in a staging folder, `forcewatch.base.files.staging_dir`,
+and renamed into place when complete, so a folder with manifest.json is whole and a killed run
+leaves the old one):
 
     manifest.json            every episode: file, scenario, seed, events, stuck verdict, sha256;
                              "failed": episodes whose simulation failed (no file written)
@@ -20,7 +21,7 @@ from typing import Any
 
 import forcewatch
 from export.errors import ExportError
-from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file
+from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file, staging_dir
 from pipeline.episode import EpisodeLog
 
 MANIFEST_NAME = "manifest.json"
@@ -43,10 +44,8 @@ class EpisodeRecording:
                 f"{self.out}: exists, is not empty and has no {MANIFEST_NAME}; "
                 "refusing to replace it"
             )
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.partial = self.out.parent / f".{self.out.name}.partial"
-        shutil.rmtree(self.partial, ignore_errors=True)
-        (self.partial / STUCK_DIR).mkdir(parents=True)
+        self.partial = staging_dir(self.out)
+        (self.partial / STUCK_DIR).mkdir()
         (self.partial / NOT_STUCK_DIR).mkdir()
         self.entries: list[dict[str, Any]] = []
         self.failed: list[dict[str, Any]] = []  # episodes whose simulation failed (no file)

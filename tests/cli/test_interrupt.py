@@ -72,12 +72,12 @@ def test_collect_stops_within_a_second_and_keeps_finished_episodes(
     tmp_path: Path, jobs: int
 ) -> None:
     out = tmp_path / "episodes"
-    partial = tmp_path / ".episodes.partial"
+    staged = ".episodes.tmp-*"  # forcewatch.base.files.staging_dir
     args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1"]
     proc = _start([*args, "--jobs", str(jobs), "--out", str(out)], tmp_path)
     # A file on disk may be one whose result is still on its way to the driver (and so is not
     # kept): wait for more files than workers can have in flight.
-    _wait_for(proc, lambda: len(list(partial.glob("*.mcap"))) >= 2 + jobs)
+    _wait_for(proc, lambda: len(list(tmp_path.glob(f"{staged}/*.mcap"))) >= 2 + jobs)
     sent = time.monotonic()
     _ctrl_c(proc)
     _, err = proc.communicate(timeout=30)
@@ -100,7 +100,7 @@ def test_collect_stops_within_a_second_and_keeps_finished_episodes(
         path = kept_dir / entry["file"]
         assert sha256_file(path) == entry["sha256"]
         assert open_log(path).topics()[WRENCH_TOPIC].count == entry["samples"]
-    assert not out.exists() and not partial.exists()
+    assert not out.exists() and not list(tmp_path.glob(staged))
     assert _group_gone(proc.pid), "a worker outlived the interrupted collect"
 
 

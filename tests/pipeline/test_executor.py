@@ -249,10 +249,10 @@ def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
     from tests.cli.test_interrupt import _ctrl_c, _group_gone, _start, _wait_for
 
-    out, partial = tmp_path / "episodes", tmp_path / ".episodes.partial"
+    out, staged = tmp_path / "episodes", ".episodes.tmp-*"  # forcewatch.base.files.staging_dir
     args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1", "--jobs", "2"]
     proc = _start([*args, "--out", str(out), "--executor", "ray"], tmp_path)
-    _wait_for(proc, lambda: len(list(partial.glob("*.mcap"))) >= 4)
+    _wait_for(proc, lambda: len(list(tmp_path.glob(f"{staged}/*.mcap"))) >= 4)
     _ctrl_c(proc)  # to the whole process group: the local Ray instance's processes too
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-2000:]
@@ -266,7 +266,7 @@ def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     )
     manifest = json.loads((kept_dir / "manifest.json").read_text())
     assert sorted(e["file"] for e in manifest["episodes"]) == episodes
-    assert not out.exists() and not partial.exists()
+    assert not out.exists() and not list(tmp_path.glob(staged))
     assert _group_gone(proc.pid, 15.0), "a Ray process outlived the interrupted collect"
 
 

@@ -1,0 +1,1 @@
+"""Tests of forcewatch/base/ (files, manifests, errors)."""
