@@ -114,7 +114,7 @@ def test_the_base_imports_nothing_of_ours() -> None:
         f"{path.relative_to(REPO)}:{line}: {target}"
         for path in sorted((REPO / "forcewatch" / "base").rglob("*.py"))
         for line, target in _imports(path)
-        if target.split(".")[0] in PACKAGES
+        if target.split(".")[0] in PACKAGES and not target.startswith("forcewatch.base.")
     ]
     assert not ours, "forcewatch.base imports:\n" + "\n".join(ours)
 

@@ -10,6 +10,7 @@ import dataclasses
 import os
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -145,83 +146,29 @@ def train_member(
         lr=config.optim.lr,
         weight_decay=config.optim.weight_decay,
     )
-    checkpoint = ModelCheckpoint(
-        dirpath=log_dir / "checkpoints",
-        filename="best",
-        monitor="val_nll",
-        mode="min",
-        save_top_k=1,
-        save_last=True,
-    )
-    history = EpochHistory()
-    on_interrupt = InterruptCheckpoint(log_dir / "checkpoints")
-    callbacks: list[Callback] = [
-        EarlyStopping(monitor="val_nll", mode="min", patience=t.patience, min_delta=t.min_delta),
-        checkpoint,
-        history,
-        on_interrupt,
-        *_progress_bar(t.progress_bar),
-    ]
-    trainer = pl.Trainer(
-        accelerator=t.accelerator,
-        strategy=t.strategy,
-        devices=t.devices,
-        num_nodes=t.num_nodes,
-        precision=t.precision,  # type: ignore[arg-type]
-        max_epochs=t.max_epochs,
-        max_time=t.max_time,
-        deterministic=t.deterministic,
-        gradient_clip_val=config.optim.grad_clip,
-        limit_train_batches=None if t.limit_train_batches == 1.0 else t.limit_train_batches,
-        log_every_n_steps=t.log_every_n_steps,
-        callbacks=callbacks,
-        logger=[
-            CSVLogger(log_dir, name="csv", version=""),
-            TensorBoardLogger(log_dir, name="tensorboard", version=""),
-        ],
-        enable_progress_bar=t.progress_bar != "none",
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        default_root_dir=log_dir,
-    )
-    start = time.perf_counter()
-    try:
-        trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
-    except SystemExit:
-        if not trainer.interrupted:
-            raise
-        # Lightning turns Ctrl-C into sys.exit(1) after the hooks ran: resume from what is kept.
-        last = Path(checkpoint.dirpath or log_dir / "checkpoints") / "last.ckpt"
-        kept = on_interrupt.saved or (last if last.is_file() else None)
-        raise TrainingInterrupted(kept) from None
-    wall = time.perf_counter() - start
-    if not trainer.is_global_zero:
+    run = _FitRun.start(config, log_dir)
+    wall = run.fit(module, dm, resume)
+    if not run.trainer.is_global_zero:
         return None
-    if checkpoint.best_model_path:
-        state = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+    if run.checkpoint.best_model_path:
+        state = torch.load(run.checkpoint.best_model_path, map_location="cpu", weights_only=True)
         module.load_state_dict(state["state_dict"])
     model = module.model.cpu().eval()
-    commands = dm.command_names
-    norm = dict(dataset.info["normalization"])
-    if not commands:  # velocity only (no command, or use_command: false)
-        norm.pop("command_mean", None)
-        norm.pop("command_std", None)
+    norm = _member_normalization(dataset, dm.command_names)
     val = dataset.split(config.data.val_split)
     member_eval = evaluate_split(
-        [MemberScorer(model, norm, commands)],
+        [MemberScorer(model, norm, dm.command_names)],
         [1.0],
         val,
         dataset.target_names,
         [member_dir.name],
         windows=window_indices(val, config.data.window_step, config.data.normal_only),
     )
-    n_train = dm.n_train_windows
     data = {
         "path": str(data_dir),
         "info_sha256": sha256_file(Path(data_dir) / INFO_FILE),
-        "train_windows": n_train,
+        "train_windows": dm.n_train_windows,
     }
-    best = checkpoint.best_model_score
     card = {
         "architecture": {
             "type": "bigru-mdn",
@@ -234,7 +181,7 @@ def train_member(
         "stride": dataset.stride,
         "inputs": dataset.info["inputs"],
         "targets": dataset.info["targets"],
-        "commands": dataset.info.get("commands", []) if commands else [],
+        "commands": dataset.info.get("commands", []) if dm.command_names else [],
         "normalization": norm,
         "dataset": {
             **data,
@@ -242,20 +189,111 @@ def train_member(
             "splits": [config.data.train_split, config.data.val_split],
         },
         "training": config.to_json(),
-        "metrics": {
-            "best_val_nll_norm": float(best) if best is not None else None,
-            "epochs": trainer.current_epoch,
-            "global_steps": trainer.global_step,
-            "wall_s": wall,
-            "train_windows_per_s": n_train * max(trainer.current_epoch, 1) / max(wall, 1e-9),
-            "history": history.rows,
-            "validation": member_eval["members"][0]
-            | {"split": member_eval["split"], "windows": member_eval["windows"]},
-        },
+        "metrics": run.metrics(dm.n_train_windows, wall, member_eval),
         "versions": versions(),
     }
     save_member(member_dir, model, card)
     return MemberResult(member_dir, card, data)
+
+
+def _member_normalization(dataset: WindowDataset, commands: Sequence[str]) -> dict[str, Any]:
+    """The dataset's normalisation as the member uses it: without command statistics when the
+    member sees velocity only (no command channel, or `use_command: false`)."""
+    norm = dict(dataset.info["normalization"])
+    if not commands:
+        norm.pop("command_mean", None)
+        norm.pop("command_std", None)
+    return norm
+
+
+@dataclass
+class _FitRun:
+    """One Lightning fit: the trainer with its loggers and the callbacks whose state the member
+    card and an interrupted run need (best/last checkpoint, epoch history, Ctrl-C checkpoint)."""
+
+    trainer: pl.Trainer
+    checkpoint: ModelCheckpoint
+    history: EpochHistory
+    on_interrupt: InterruptCheckpoint
+    log_dir: Path
+
+    @classmethod
+    def start(cls, config: TrainConfig, log_dir: Path) -> _FitRun:
+        """The trainer of `config.trainer`, logging CSV and TensorBoard under log_dir."""
+        t = config.trainer
+        checkpoint = ModelCheckpoint(
+            dirpath=log_dir / "checkpoints",
+            filename="best",
+            monitor="val_nll",
+            mode="min",
+            save_top_k=1,
+            save_last=True,
+        )
+        history = EpochHistory()
+        on_interrupt = InterruptCheckpoint(log_dir / "checkpoints")
+        callbacks: list[Callback] = [
+            EarlyStopping(
+                monitor="val_nll", mode="min", patience=t.patience, min_delta=t.min_delta
+            ),
+            checkpoint,
+            history,
+            on_interrupt,
+            *_progress_bar(t.progress_bar),
+        ]
+        trainer = pl.Trainer(
+            accelerator=t.accelerator,
+            strategy=t.strategy,
+            devices=t.devices,
+            num_nodes=t.num_nodes,
+            precision=t.precision,  # type: ignore[arg-type]
+            max_epochs=t.max_epochs,
+            max_time=t.max_time,
+            deterministic=t.deterministic,
+            gradient_clip_val=config.optim.grad_clip,
+            limit_train_batches=None if t.limit_train_batches == 1.0 else t.limit_train_batches,
+            log_every_n_steps=t.log_every_n_steps,
+            callbacks=callbacks,
+            logger=[
+                CSVLogger(log_dir, name="csv", version=""),
+                TensorBoardLogger(log_dir, name="tensorboard", version=""),
+            ],
+            enable_progress_bar=t.progress_bar != "none",
+            enable_model_summary=False,
+            num_sanity_val_steps=0,
+            default_root_dir=log_dir,
+        )
+        return cls(trainer, checkpoint, history, on_interrupt, log_dir)
+
+    def fit(self, module: ForceMDNModule, dm: WindowDataModule, resume: Path | None) -> float:
+        """Fit (from `resume` when given); the wall time [s]. TrainingInterrupted on Ctrl-C,
+        naming the checkpoint kept to resume from (None when there is none)."""
+        start = time.perf_counter()
+        try:
+            self.trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
+        except SystemExit:
+            if not self.trainer.interrupted:
+                raise
+            # Lightning turns Ctrl-C into sys.exit(1) after the hooks ran: resume from what is kept.
+            last = Path(self.checkpoint.dirpath or self.log_dir / "checkpoints") / "last.ckpt"
+            kept = self.on_interrupt.saved or (last if last.is_file() else None)
+            raise TrainingInterrupted(kept) from None
+        return time.perf_counter() - start
+
+    def metrics(self, n_train: int, wall: float, member_eval: dict[str, Any]) -> dict[str, Any]:
+        """The member card's `metrics`: best validation NLL, epochs, throughput, history and
+        the validation figures of `evaluate_split`."""
+        best = self.checkpoint.best_model_score
+        epochs = self.trainer.current_epoch
+        return {
+            "best_val_nll_norm": float(best) if best is not None else None,
+            "epochs": epochs,
+            "global_steps": self.trainer.global_step,
+            "wall_s": wall,
+            "train_windows_per_s": n_train * max(epochs, 1) / max(wall, 1e-9),
+            "history": self.history.rows,
+            "validation": member_eval["members"][0]
+            | {"split": member_eval["split"], "windows": member_eval["windows"]},
+        }
 
 
 def evaluate_mixture(mixture_path: Path, data_dir: Path, config: TrainConfig) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from typing import Any
 
 from export.errors import ExportError
 from export.runtime.bundle import read_json, sha256_file
+from sim_collect.closed_loop.summaries import AdaptComparison, BundleColumn, BundleFigures
 
 MEMBER_FILES = ("model.safetensors", "model.json")
 
@@ -122,7 +123,7 @@ def closed_loop_figures(demo: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def bundle_figures(bundle: Path) -> dict[str, Any]:
+def bundle_figures(bundle: Path) -> BundleFigures:
     """Members and calibration figures of a calibrated bundle."""
     manifest = read_json(bundle / "bundle.json", "bundle manifest")
     cal = read_json(bundle / "calibration.json", "calibration")
@@ -143,20 +144,20 @@ def bundle_figures(bundle: Path) -> dict[str, Any]:
     }
 
 
-def compare(recording: Path, runs: Sequence[tuple[Path, Path]]) -> dict[str, Any]:
+def compare(recording: Path, runs: Sequence[tuple[Path, Path]]) -> AdaptComparison:
     """The comparison object: the training recording's counts and one column per bundle."""
     rec = read_json(recording, "recording manifest")
-    columns = []
+    columns: list[BundleColumn] = []
     for bundle, demo_dir in runs:
         demo = read_json(demo_dir / "summary.json", "demo summary")
         columns.append(
-            {
+            BundleColumn(
                 **bundle_figures(bundle),
-                "demo": str(demo_dir),
-                "seed": demo.get("seed"),
-                "simulator_sha256": demo.get("simulator_sha256"),
-                "closed_loop": closed_loop_figures(demo),
-            }
+                demo=str(demo_dir),
+                seed=demo.get("seed"),
+                simulator_sha256=demo.get("simulator_sha256"),
+                closed_loop=closed_loop_figures(demo),
+            )
         )
     seeds = {c["seed"] for c in columns}
     sims = {c["simulator_sha256"] for c in columns}

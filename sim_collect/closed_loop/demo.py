@@ -14,7 +14,7 @@ member.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ from pipeline.schema import FORCE_NAMES, Mode, is_abnormal_event
 from sim_collect.closed_loop.recording import EpisodeRecording
 from sim_collect.closed_loop.recovery import judge_events
 from sim_collect.closed_loop.stuck import judge_stuck
+from sim_collect.closed_loop.summaries import DemoCounts, DemoEpisode, EventVerdict
 
 DEMO_SCENARIOS = ("collision", "blocking", "dragging", "contact_loss", "flat")
 # Its episodes also get the paper's Fig. 7 (`export.calibration.plots.plot_fig7`).
@@ -74,7 +75,7 @@ class RecordingDetector:
         return det
 
 
-def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> dict[str, Any]:
+def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> DemoEpisode:
     """Mode record of a closed-loop episode against its ground-truth events
     (`sim_collect.closed_loop.recovery.judge_events`): per-event detection, recovery and ADAPTIVE
     entries.
@@ -93,7 +94,7 @@ def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> d
     events = [e for e in episode.events if is_abnormal_event(e.kind)]
     final_normal = bool(mode[-1] == Mode.NORMAL)
 
-    def event_back(v: dict[str, Any]) -> bool:
+    def event_back(v: EventVerdict) -> bool:
         if v["judgeable"]:
             return bool(v["back_to_normal"])
         # Too short to judge in time: NORMAL for good before the end (or at the end when the
@@ -145,7 +146,7 @@ def _use_runtime(runtime: DetectorRuntime, out_dir: str, settings: dict[str, Any
     )
 
 
-def _run_one(job: tuple[str, int]) -> tuple[dict[str, Any], EpisodeLog | None]:
+def _run_one(job: tuple[str, int]) -> tuple[DemoEpisode, EpisodeLog | None]:
     """Simulate one closed-loop episode; (summary entry, the episode when recording)."""
     from sim_collect.errors import SimulationError
     from sim_collect.runner import run_episode
@@ -188,7 +189,7 @@ def run_demo(
     grace_s: float | None = None,
     plots: bool = True,
     jobs: int = 1,
-    on_done: Callable[[dict[str, Any], int, int], None] | None = None,
+    on_done: Callable[[DemoEpisode, int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run closed-loop episodes, write plots and summary.json into out_dir; return the summary.
 
@@ -214,11 +215,11 @@ def run_demo(
     }
     runtime = DetectorRuntime(bundle_dir)  # a bad bundle fails here, in one line
     args = (str(bundle_dir), str(out), settings)
-    results: list[dict[str, Any]] = []
+    results: list[DemoEpisode] = []
     try:
         if jobs <= 1 or len(plan) <= 1:
             _use_runtime(runtime, str(out), settings)
-            done: Iterable[tuple[dict[str, Any], EpisodeLog | None]] = map(_run_one, plan)
+            done: Iterable[tuple[DemoEpisode, EpisodeLog | None]] = map(_run_one, plan)
             pool = None
         else:
             ctx = multiprocessing.get_context("forkserver")
@@ -271,7 +272,7 @@ def simulator_sha256() -> str:
     return h.hexdigest()
 
 
-def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def counts_of(results: Sequence[DemoEpisode]) -> DemoCounts:
     """Counts of a demo: episodes run and failed; with events, detected (all their events),
     back to NORMAL, stuck; per event: detected, judgeable, back to NORMAL; ADAPTIVE entries per
     event episode, chatter, entries outside events and false alarms."""
@@ -300,7 +301,7 @@ def counts_of(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _plot(
-    out: Path, name: str, episode: EpisodeLog, entry: dict[str, Any], recorder: RecordingDetector
+    out: Path, name: str, episode: EpisodeLog, entry: DemoEpisode, recorder: RecordingDetector
 ) -> Path:
     from export.calibration.plots import plot_closed_loop
 
@@ -322,7 +323,7 @@ def _plot(
     )
 
 
-def plot_title(title: str, entry: dict[str, Any]) -> str:
+def plot_title(title: str, entry: Mapping[str, Any]) -> str:
     """The plot title, with a second line "STUCK: <reason>" when the episode got stuck (the
     episodes `adapt` trains the next member on are the ones to look at)."""
     if not entry.get("stuck"):
@@ -332,7 +333,7 @@ def plot_title(title: str, entry: dict[str, Any]) -> str:
 
 
 def _spans(
-    episode: EpisodeLog, entry: dict[str, Any], to_release: bool
+    episode: EpisodeLog, entry: DemoEpisode, to_release: bool
 ) -> list[tuple[str, float, float]]:
     """(kind, start, end) [s from the first sample] of the entry's events; with to_release the
     span ends at the physical end (`released_ns`) when it is known."""
@@ -345,7 +346,7 @@ def _spans(
 
 
 def _fig7(
-    out: Path, name: str, episode: EpisodeLog, entry: dict[str, Any], runtime: DetectorRuntime
+    out: Path, name: str, episode: EpisodeLog, entry: DemoEpisode, runtime: DetectorRuntime
 ) -> Path:
     """The paper's Fig. 7 for one episode: the logged windows scored again by the full graph
     (band and member scores), beside the logged A, mode and stiffness."""

@@ -23,6 +23,7 @@ import forcewatch
 from export.errors import ExportError
 from forcewatch.base.files import atomic_write_json, replace_dir, sha256_file, staging_dir
 from pipeline.episode import EpisodeLog
+from sim_collect.closed_loop.summaries import DemoEpisode
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "forcewatch-closed-loop-recording"
@@ -48,9 +49,9 @@ class EpisodeRecording:
         (self.partial / STUCK_DIR).mkdir()
         (self.partial / NOT_STUCK_DIR).mkdir()
         self.entries: list[dict[str, Any]] = []
-        self.failed: list[dict[str, Any]] = []  # episodes whose simulation failed (no file)
+        self.failed: list[DemoEpisode] = []  # episodes whose simulation failed (no file)
 
-    def add(self, episode: EpisodeLog, name: str, summary: dict[str, Any]) -> Path:
+    def add(self, episode: EpisodeLog, name: str, summary: DemoEpisode) -> Path:
         """Write one episode's MCAP into stuck/ or not_stuck/ by `summary["stuck"]`."""
         from sim_collect.mcap_writer import write_episode_mcap
 

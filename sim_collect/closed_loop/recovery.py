@@ -17,14 +17,13 @@ before the first event are the episode's false alarms.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode, is_abnormal_event
 from sim_collect.closed_loop.stuck import default_grace_s
+from sim_collect.closed_loop.summaries import EventVerdict, EventVerdicts
 
 DETECT_GRACE_S = 0.5  # s after an event's end where an ADAPTIVE entry still counts for it
 
@@ -35,7 +34,7 @@ def adaptive_entries(mode: NDArray[np.int64]) -> NDArray[np.int64]:
     return np.flatnonzero((mode == Mode.ADAPTIVE) & (prev != Mode.ADAPTIVE))
 
 
-def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> dict[str, Any]:
+def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> EventVerdicts:
     """Per-event verdicts (see the module docstring) and the episode's entry counts.
 
     Returns {"grace_s", "events": [...], "adaptive_entries", "false_alarms",
@@ -51,7 +50,7 @@ def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> dict[str,
         (e for e in episode.events if is_abnormal_event(e.kind)), key=lambda e: e.start_ns
     )
     claimed = np.zeros(entries.shape[0], dtype=bool)
-    out: list[dict[str, Any]] = []
+    out: list[EventVerdict] = []
     for j, e in enumerate(events):
         start, end = (e.start_ns - t0) / 1e9, (e.end_ns - t0) / 1e9
         released_ns = e.released_ns
@@ -61,7 +60,7 @@ def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> dict[str,
         settle_until = (release if release is not None else end) + grace
         mine = (entries >= start) & (entries < min(settle_until, span_end))
         claimed |= mine
-        verdict: dict[str, Any] = {
+        verdict: EventVerdict = {
             "kind": e.kind,
             "start_s": start,
             "end_s": end,
