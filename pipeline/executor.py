@@ -14,12 +14,18 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import shutil
 import signal
 import socket
+import subprocess
+import sys
+import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import closing, contextmanager
+from contextlib import closing, contextmanager, suppress
+from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from pipeline.errors import ExecutorError
@@ -30,6 +36,8 @@ MAX_RETRIES = 3
 """Times Ray reruns a task whose worker process died (an exception a task raises is final)."""
 RAY_OBJECT_STORE_BYTES = 256 * 2**20
 """Object store of a local Ray instance: results are small objects, so a small store will do."""
+RAY_HEAD_START_S = 180.0
+"""How long a local Ray head may take to start (about 15 s on a loaded 2-core machine)."""
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -146,9 +154,8 @@ def _run_ray_task(fn: Callable[[Any], Any], setup: Setup | None, item: Any) -> A
 
 @contextmanager
 def _sigint_ignored() -> Iterator[None]:
-    """Ignore Ctrl-C while Ray starts its processes, which inherit that: Ctrl-C in a terminal
-    reaches the whole process group, and a local instance's services would die under the
-    driver; the driver alone handles it (it cancels the tasks, then shuts the instance down)."""
+    """Ignore Ctrl-C while connecting to Ray: the driver alone handles it, once it can (it
+    cancels the tasks, then shuts the instance down)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -157,6 +164,73 @@ def _sigint_ignored() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+class LocalRayHead:
+    """A local Ray instance (`ray start --head --block`) in a session of its own.
+
+    Ctrl-C in a terminal reaches the whole foreground process group. With `ray.init` the
+    instance's services (GCS, raylet) share the driver's group, and a SIGINT that reached them
+    sometimes crashed the driver's core worker (exit 1 with a raylet stack trace) before the
+    driver could cancel its tasks. In its own session the instance only stops when `stop` says
+    so. Its temporary folder `fw-ray-<driver pid>-*` (logs included) goes with it.
+    """
+
+    def __init__(self, cpus: int) -> None:
+        self.temp_dir = tempfile.mkdtemp(prefix=f"fw-ray-{os.getpid()}-")
+        with socket.socket() as probe:  # a free port for the GCS
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        self.address = f"127.0.0.1:{port}"
+        log_path = Path(self.temp_dir) / "head.log"
+        command = [
+            sys.executable,
+            "-m",
+            "ray.scripts.scripts",
+            "start",
+            "--head",
+            "--block",
+            f"--port={port}",
+            "--node-ip-address=127.0.0.1",
+            f"--num-cpus={max(1, cpus)}",
+            f"--object-store-memory={RAY_OBJECT_STORE_BYTES}",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            f"--temp-dir={self.temp_dir}",
+        ]
+        with log_path.open("w") as log:
+            self._process = subprocess.Popen(
+                command,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        deadline = time.monotonic() + RAY_HEAD_START_S
+        while True:
+            text = log_path.read_text(errors="replace")
+            if "Ray runtime started" in text:
+                return
+            if self._process.poll() is not None or time.monotonic() > deadline:
+                lines = [line for line in text.splitlines() if line.strip()]
+                self.stop()
+                raise ExecutorError(
+                    "cannot start a local Ray instance (ray start --head): "
+                    + (lines[-1].strip() if lines else "no output")
+                )
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        """Stop the instance (SIGTERM to `ray start`, which stops its services; whatever is
+        left of its session after 30 s is killed) and remove its temporary folder."""
+        if self._process.poll() is None:
+            self._process.terminate()
+            with suppress(subprocess.TimeoutExpired):
+                self._process.wait(timeout=30.0)
+        with suppress(ProcessLookupError, PermissionError):  # its session's stragglers, if any
+            os.killpg(self._process.pid, signal.SIGKILL)
+        self._process.wait()
+        shutil.rmtree(self.temp_dir, ignore_errors=True)
 
 
 def _check_reachable(address: str) -> None:
@@ -188,9 +262,9 @@ def _import_ray() -> Any:
 class RayExecutor:
     """One Ray task per item, on the cluster at RAY_ADDRESS or on a local Ray instance.
 
-    A local instance gets `cpus` CPUs, no dashboard and workers' output in Ray's log files, not
-    on the console. If Ray is already initialised in this process, that instance is used (and
-    left running by close).
+    A local instance (`LocalRayHead`, in a session of its own) gets `cpus` CPUs, no dashboard
+    and workers' output in Ray's log files, not on the console. If Ray is already initialised
+    in this process, that instance is used (and left running by close).
     """
 
     name = "ray"
@@ -199,30 +273,25 @@ class RayExecutor:
         self._ray = ray = _import_ray()
         self.max_retries = max_retries
         self._started = False
+        self._head: LocalRayHead | None = None
         if not ray.is_initialized():
             address = os.environ.get("RAY_ADDRESS") or None
             if address is not None:
                 _check_reachable(address)
-            # "local": a new instance, never a `ray start` cluster that ray.init would find
-            # on this machine by itself (its address file outlives a killed head)
-            local: dict[str, Any] = (
-                {}
-                if address is not None
-                else {
-                    "num_cpus": max(1, cpus),
-                    "object_store_memory": RAY_OBJECT_STORE_BYTES,
-                }
-            )
+            else:  # a new instance, never a `ray start` cluster ray.init would find by itself
+                self._head = LocalRayHead(cpus)
             try:
                 with _sigint_ignored():
                     ray.init(
-                        address=address or "local",
-                        include_dashboard=False,
+                        address=address or self._head.address,  # type: ignore[union-attr]
                         log_to_driver=False,
                         configure_logging=False,
-                        **local,
                     )
-            except ConnectionError as exc:
+            except BaseException as exc:
+                if self._head is not None:
+                    self._head.stop()
+                if not isinstance(exc, ConnectionError):
+                    raise
                 first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                 raise ExecutorError(f"cannot connect to Ray at {address}: {first}") from None
             self._started = True
@@ -280,6 +349,9 @@ class RayExecutor:
         if self._started:
             self._ray.shutdown()
             self._started = False
+        if self._head is not None:
+            self._head.stop()
+            self._head = None
 
 
 def executor_scope(name: str, workers: int) -> closing[Executor]:

@@ -13,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -240,12 +241,25 @@ def test_ray_collect_is_byte_identical_to_local(ray_instance: Any, tmp_path: Pat
     assert ray_manifest["episodes"] == local_manifest["episodes"]
 
 
-@pytest.mark.skip(
-    reason="known defect: a Ctrl-C to the process group sometimes crashes Ray's core worker "
-    "(raylet stack trace, exit 1 instead of 130; seen in 1 of 3 CI-like runs), because Ray's "
-    "task workers share the terminal's process group; see the issue-15 note"
-)
+def _ray_head_processes(driver_pid: int) -> list[str]:
+    """Command lines of live processes of the local Ray head a forcewatch process started."""
+    marker = f"fw-ray-{driver_pid}-"
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in cmdline:
+            found.append(cmdline)
+    return found
+
+
 def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
+    """The local Ray head runs in a session of its own (pipeline.executor.LocalRayHead): a
+    Ctrl-C to the terminal's process group reaches the driver only, which cancels the tasks,
+    keeps the finished episodes and stops the head. Before, the SIGINT also reached Ray's
+    services and sometimes crashed the driver's core worker (exit 1)."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
     from tests.cli.test_interrupt import _ctrl_c, _group_gone, _start, _wait_for
 
@@ -268,6 +282,11 @@ def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     assert sorted(e["file"] for e in manifest["episodes"]) == episodes
     assert not out.exists() and not list(tmp_path.glob(staged))
     assert _group_gone(proc.pid, 15.0), "a Ray process outlived the interrupted collect"
+    deadline = time.monotonic() + 15.0
+    while _ray_head_processes(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _ray_head_processes(proc.pid), "the local Ray head outlived the collect"
+    assert not list(Path(tempfile.gettempdir()).glob(f"fw-ray-{proc.pid}-*"))
 
 
 def _plain(value: Any) -> Any:
