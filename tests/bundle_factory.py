@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -290,3 +291,22 @@ def make_module_bundle(
     data = tmp.read_bytes()
     tmp.unlink()
     return write_bundle_dir(root, data, L=L, rate_hz=rate_hz)
+
+
+class NanAboveScorer(torch.nn.Module):
+    """ToyScorer's score (gain 0), but NaN for a window whose force.z exceeds `limit` [N].
+
+    A stand-in for a model that breaks down on inputs outside its training range: the runtime
+    must treat the non-finite score as a fault, never as a number.
+    """
+
+    def __init__(self, limit: float = 40.0) -> None:
+        super().__init__()
+        self.limit = limit
+
+    def forward(self, velocity: torch.Tensor, force: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        fz = force[..., 2]
+        score = (-0.5 * (fz - 10.0) ** 2).sum(dim=-1) + 0.0 * velocity.sum(dim=(1, 2))
+        score = torch.where(fz.amax(dim=-1) > self.limit, torch.full_like(score, math.nan), score)
+        mean = torch.zeros_like(force) + torch.tensor([0.0, 0.0, 10.0])
+        return score, score.unsqueeze(-1), mean, torch.ones_like(force)

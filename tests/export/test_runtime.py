@@ -23,8 +23,10 @@ from export.runtime.detection import Detector
 from export.runtime.detector import DetectorRuntime, decimate
 from export.runtime.threshold import AbnormalIntegrator, IntegrationRule, integrate
 from tests.bundle_factory import (
+    NanAboveScorer,
     calibrate_by_hand,
     failing_onnx_bytes,
+    make_module_bundle,
     make_toy_bundle,
     toy_score,
     write_bundle_dir,
@@ -63,14 +65,13 @@ def _samples(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, 
 
 def test_scores_are_those_of_period_averages(bundle: Path) -> None:
     rt = DetectorRuntime(bundle, require_calibration=False)
-    detector: Detector = rt  # the controller's protocol (checked by mypy)
-    assert detector is rt
+    detector: Detector = rt  # fed through the controller's protocol (checked by mypy)
     rng = np.random.default_rng(0)
     t, vel, force = _samples(200, rng)
     got = []
     for i in range(t.shape[0]):
         before = rt.ticks
-        det = rt.update(int(t[i]), vel[i], force[i])
+        det = detector.update(int(t[i]), vel[i], force[i])
         if rt.ticks != before:
             assert rt.last_tick_ns == t[i]  # scored on the arrival of the next period's sample
             got.append((rt.last_window_ns, det.score))
@@ -82,7 +83,7 @@ def test_scores_are_those_of_period_averages(bundle: Path) -> None:
         j = k + L - 1
         assert stamp == stamps[j]
         assert score == pytest.approx(
-            toy_score(v_avg[j - L + 1 : j + 1], f_avg[j - L + 1 : j + 1]), rel=1e-4, abs=1e-3
+            toy_score(v_avg[j - L + 1 : j + 1], f_avg[j - L + 1 : j + 1]), rel=1e-4, abs=1e-5
         )
 
 
@@ -137,6 +138,86 @@ def test_nan_input_is_abnormal_then_recovers(bundle: Path) -> None:
     assert not rt.update(int(t[201]), vel[201], force[201]).abnormal
 
 
+def _scored(rt: DetectorRuntime, t: np.ndarray, vel: np.ndarray, force: np.ndarray) -> list[float]:
+    """Feed samples; the score of every model tick (none of them may be abnormal)."""
+    scores = []
+    for i in range(t.shape[0]):
+        before = rt.ticks
+        det = rt.update(int(t[i]), vel[i], force[i])
+        assert not det.abnormal, (i, rt.last_fault)
+        if rt.ticks != before:
+            scores.append(det.score)
+    return scores
+
+
+@pytest.mark.parametrize(("step_back_ms", "what"), [(0, "repeated"), (5, "backwards")])
+def test_repeated_or_backwards_stamp_is_a_fault_and_the_sample_is_dropped(
+    bundle: Path, step_back_ms: int, what: str
+) -> None:
+    calibrate_by_hand(bundle, reference=-1.0, threshold=0.05)
+    rt = DetectorRuntime(bundle)
+    rng = np.random.default_rng(4)
+    t, vel, force = _samples(400, rng)
+    before = _scored(rt, t[:200], vel[:200], force[:200])
+    assert rt.faults == 0 and len(before) > 0
+    last = int(t[199])
+    stamp = last - step_back_ms * MS
+    wild = force[200] + np.array([0.0, 0.0, 50.0])  # would wreck its period's average
+    det = rt.update(stamp, vel[200], wild)
+    assert det.abnormal and math.isnan(det.score), what
+    assert rt.faults == 1
+    assert rt.last_fault == f"non-increasing stamp {stamp} ns after {last} ns"
+    # The faulted sample is dropped: the rest of the stream scores as if it never came.
+    after = _scored(rt, t[200:], vel[200:], force[200:])
+    clean = DetectorRuntime(bundle)
+    assert _scored(clean, t, vel, force) == before + after
+    assert rt.faults == 1
+
+
+@pytest.mark.parametrize(
+    ("n_vel", "n_force"), [(6, 2), (6, 4), (5, 3), (7, 3)], ids=["f2", "f4", "v5", "v7"]
+)
+def test_wrongly_shaped_sample_is_a_fault(bundle: Path, n_vel: int, n_force: int) -> None:
+    calibrate_by_hand(bundle, reference=-1.0, threshold=0.05)
+    rt = DetectorRuntime(bundle)
+    rng = np.random.default_rng(5)
+    t, vel, force = _samples(300, rng)
+    _scored(rt, t[:200], vel[:200], force[:200])
+    det = rt.update(int(t[200]), np.full(n_vel, 0.01), np.full(n_force, 10.0))
+    assert det.abnormal and math.isnan(det.score)
+    assert rt.faults == 1
+    assert rt.last_fault == f"sample shape ({n_vel}, {n_force}) is not (6, 3)"
+    _scored(rt, t[201:], vel[201:], force[201:])  # well-shaped samples are normal again
+    assert rt.faults == 1
+
+
+def test_nan_score_is_a_fault_until_the_window_is_sane_again(tmp_path: Path) -> None:
+    root = make_module_bundle(tmp_path / "b", NanAboveScorer(limit=40.0), L=L, rate_hz=RATE)
+    # A reference far below any finite score: A stays 0, so only a fault can flag.
+    calibrate_by_hand(root, reference=-1e9, threshold=0.05)
+    rt = DetectorRuntime(root)
+    rng = np.random.default_rng(6)
+    t, vel, force = _samples(800, rng)
+    force[400:450, 2] += 50.0  # 50 ms above the scorer's 40 N limit
+    dets, tick_scores = [], []
+    for i in range(800):
+        before = rt.ticks
+        dets.append(rt.update(int(t[i]), vel[i], force[i]))
+        if rt.ticks != before:
+            tick_scores.append(dets[-1].score)
+    nan_ticks = sum(1 for s in tick_scores if math.isnan(s))
+    # Windows holding a period above 40 N: the 5 disturbed periods plus L - 1 more, give or
+    # take the periods the step shares with its neighbours.
+    assert 5 <= nan_ticks <= 5 + L + 1
+    assert rt.faults == nan_ticks
+    assert not any(d.abnormal for d in dets[:400])
+    hit = [i for i, d in enumerate(dets) if math.isnan(d.score) and i >= 400]
+    assert hit and all(dets[i].abnormal for i in range(hit[0], hit[-1] + 1))
+    assert rt.last_fault == "non-finite score"
+    assert not any(d.abnormal for d in dets[600:])
+    assert all(math.isfinite(d.score) for d in dets[600:])
+
+
 def test_stale_data_is_abnormal_until_window_refills(bundle: Path) -> None:
     calibrate_by_hand(bundle, reference=-1.0, threshold=0.05, stale_periods=5)
     rt = DetectorRuntime(bundle)
@@ -163,7 +244,7 @@ def test_stale_data_is_abnormal_until_window_refills(bundle: Path) -> None:
     j = int(np.flatnonzero(stamps == first[0])[0])
     assert j == L - 1  # the first tick after the gap scores the first L post-gap periods
     expected = toy_score(v_avg[j - L + 1 : j + 1], f_avg[j - L + 1 : j + 1])
-    assert first[1] == pytest.approx(expected, rel=1e-4, abs=1e-3)
+    assert first[1] == pytest.approx(expected, rel=1e-4, abs=1e-5)
 
 
 def test_runtime_error_counts_as_abnormal(tmp_path: Path) -> None:
