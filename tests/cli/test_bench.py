@@ -19,6 +19,8 @@ def test_bench_lists_every_script() -> None:
         "detector",
         "detection",
         "closed_loop",
+        "mcap_writer",
+        "cli",
     ):
         assert expected in names
 

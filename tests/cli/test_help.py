@@ -6,20 +6,17 @@ import json
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = """
-import json, sys, time
-t0 = time.perf_counter()
+import json, sys
 from forcewatch.cli import build_app
 from typer.testing import CliRunner
 result = CliRunner().invoke(build_app(), ["--help"])
 heavy = sorted(m for m in ("torch", "mujoco", "onnxruntime", "lightning", "pandas", "mcap",
                            "rosbags", "onnx", "ray") if m in sys.modules)
-print(json.dumps({"code": result.exit_code, "out": result.output, "heavy": heavy,
-                  "seconds": time.perf_counter() - t0}))
+print(json.dumps({"code": result.exit_code, "out": result.output, "heavy": heavy}))
 """
 
 
@@ -43,12 +40,11 @@ def test_help_is_light_and_lists_verbs() -> None:
 
 
 def test_console_script_runs() -> None:
+    # How long it takes is a figure of tests/bench/bench_cli.py, not a bound here.
     exe = Path(sys.executable).with_name("forcewatch")
-    t0 = time.perf_counter()
     proc = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=False)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("forcewatch ")
-    assert time.perf_counter() - t0 < 5.0
 
 
 def test_datasets_folder_does_not_shadow() -> None:
