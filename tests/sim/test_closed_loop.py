@@ -70,11 +70,27 @@ def test_demo_cli_writes_plots_and_summary(band_bundle: Path, tmp_path: Path) ->
     out = tmp_path / "demo"
     res = CliRunner().invoke(
         build_app(),
-        ["demo", str(band_bundle), "--out", str(out), "--scenarios", "dragging", "--duration", "6"],
+        [
+            "demo",
+            str(band_bundle),
+            "--out",
+            str(out),
+            "--scenarios",
+            "dragging",
+            "--duration",
+            "9",  # the pull (about 2.8 s) and the stuck check's grace (3.5 s) fit
+            "--event-start",
+            "2",
+        ],
     )
     assert res.exit_code == 0, res.output
     summary = json.loads((out / "summary.json").read_text())
     (entry,) = summary["episodes"]
     assert entry["scenario"] == "dragging" and Path(entry["plot"]).is_file()
-    assert entry["final_mode"] in {m.name for m in Mode}
+    # The pull is detected, the loop recovers and ends stiff in NORMAL.
+    assert entry["onset_s"] == pytest.approx(2.0)
+    assert entry["detected"] and 0.0 <= entry["latency_ms"] <= 600.0, entry
+    assert entry["judgeable"] and entry["back_to_normal"], json.dumps(entry)
+    assert entry["false_alarms"] == 0 and not entry["stuck"]
+    assert entry["final_mode"] == Mode.NORMAL.name
     assert "final mode" in res.output
