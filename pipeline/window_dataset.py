@@ -240,17 +240,18 @@ def _channel_json(names: Sequence[str]) -> list[dict[str, str]]:
     return out
 
 
-def _stack_command(
-    episode: EpisodeLog, names: Sequence[str], out: Path, split: str
+def _stack_channels(
+    episode: EpisodeLog, names: Sequence[str], kind: str, out: Path, split: str
 ) -> NDArray[np.float32]:
-    """(N, C) float32 command samples of an episode; DatasetError naming a missing channel."""
+    """(N, len(names)) float32 samples of an episode's `kind` (input, target, command)
+    channels; DatasetError naming a missing channel."""
     if not names:
         return np.zeros((len(episode), 0), dtype=np.float32)
     missing = [n for n in names if n not in episode.columns]
     if missing:
         label = episode.metadata.get("name", "?")
         raise DatasetError(
-            f"{out}: split {split!r} episode {label!r} has no command channel {missing[0]!r}"
+            f"{out}: split {split!r} episode {label!r} has no {kind} channel {missing[0]!r}"
         )
     return episode.stack(list(names)).astype(np.float32)
 
@@ -302,9 +303,11 @@ def write_window_dataset(
         for split_name, episodes in splits.items():
             split_dir = tmp / split_name
             split_dir.mkdir()
-            ins = [ep.stack(list(input_names)).astype(np.float32) for ep in episodes]
-            tgs = [ep.stack(list(target_names)).astype(np.float32) for ep in episodes]
-            cms = [_stack_command(ep, command_names, out, split_name) for ep in episodes]
+            ins = [_stack_channels(ep, input_names, "input", out, split_name) for ep in episodes]
+            tgs = [_stack_channels(ep, target_names, "target", out, split_name) for ep in episodes]
+            cms = [
+                _stack_channels(ep, command_names, "command", out, split_name) for ep in episodes
+            ]
             labs = [ep.labels() for ep in episodes]
             for k, (ep, xi, yi, ci) in enumerate(zip(episodes, ins, tgs, cms, strict=True)):
                 for arr, names in ((xi, input_names), (yi, target_names), (ci, command_names)):

@@ -77,6 +77,10 @@ def test_errors(tmp_path: Path) -> None:
     nan_ep.columns["force.y"][7] = np.nan
     with pytest.raises(DatasetError, match=r"'ep4' has a non-finite 'force\.y' at sample 7"):
         write_window_dataset(tmp_path / "nan", {"train": [nan_ep]})
+    no_vel = _episode(30, 0, 5)
+    del no_vel.columns["ang_vel.y"]
+    with pytest.raises(DatasetError, match=r"episode 'ep5' has no input channel 'ang_vel\.y'"):
+        write_window_dataset(tmp_path / "novel", {"train": [_episode(30, 0, 1)], "val": [no_vel]})
     assert (out.stat().st_mode & 0o755) == 0o755
     (out / "train" / "labels.npy").unlink()
     with pytest.raises(DatasetError, match="missing file of split 'train'"):
@@ -88,7 +92,9 @@ def test_failed_write_leaves_previous_dataset(tmp_path: Path) -> None:
     out = write_window_dataset(tmp_path / "ds", {"train": [_episode(30, 0, 1)]})
     bad = _episode(30, 0, 2)
     del bad.columns["force.z"]
-    with pytest.raises(KeyError):
+    with pytest.raises(
+        DatasetError, match=r"split 'train' episode 'ep2' has no target channel 'force\.z'"
+    ):
         write_window_dataset(out, {"train": [bad]})
     assert WindowDataset.open(out).split("train").inputs.shape == (30, 6)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
