@@ -131,7 +131,7 @@ def test_a_failed_build_keeps_the_previous_dataset_and_leaves_no_temp(tmp_path: 
         build_dataset(recipe, out, jobs=2)
     assert (out / "info.json").read_text() == info_before
     fresh = tmp_path / "build" / "other"
-    with pytest.raises(ReaderError):
+    with pytest.raises(ReaderError, match=r"empty file \(0 bytes\): .*ep01\.mcap"):
         build_dataset(recipe, fresh, jobs=1)
     assert not fresh.exists()
     leftovers = [p.name for p in (tmp_path / "build").iterdir() if p.name not in (".cache", "ds")]

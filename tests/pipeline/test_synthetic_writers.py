@@ -187,7 +187,7 @@ def test_writer_failure_leaves_nothing(tmp_path: Path, episode: EpisodeLog):
     broken = EpisodeLog(episode.t_ns, {k: v for k, v in episode.columns.items() if k != "pos.y"})
     with pytest.raises(SchemaError, match=r"pose columns are incomplete \(missing: pos\.y\)"):
         writers.write_rosbag2(tmp_path / "bag", broken)
-    with pytest.raises(KeyError):
+    with pytest.raises(KeyError, match=r"'force\.x'"):  # the test writer's own lookup
         writers.write_rosbag1(tmp_path / "ep.bag", EpisodeLog(episode.t_ns, {}))
     assert list(tmp_path.iterdir()) == []
 
