@@ -234,7 +234,12 @@ def test_known_anomalies_detected_and_false_alarms_bounded() -> None:
         bool(evaluate(cal, [ep], [], settings.grace_s)["false_alarms_normal"]) for ep in held_out
     )
     assert episodes_with_alarm / len(held_out) <= 0.2 + 0.08  # alpha plus sampling slack
-    assert fig_h["false_alarms_per_hour_normal"] is not None
+    # Every episode with an alarm has at least one rising edge; the rate is edges per hour.
+    assert fig_h["false_alarms_normal"] >= episodes_with_alarm
+    assert fig_h["normal_hours"] == pytest.approx(len(held_out) * 20.0 / 3600.0, rel=1e-12)
+    assert fig_h["false_alarms_per_hour_normal"] == pytest.approx(
+        fig_h["false_alarms_normal"] / fig_h["normal_hours"], rel=1e-12
+    )
 
 
 def test_small_dips_below_reference_are_not_events() -> None:
