@@ -1,30 +1,43 @@
 """Typed training config read from YAML: model, data, optim and trainer sections.
 
-Unknown keys and wrong types are errors (ConfigError naming the file and the key), never silent
-defaults. Channel counts and normalisation are not configured here: they come from the dataset.
+The sections are frozen pydantic dataclasses (`forcewatch.base.config_model`): unknown keys and
+wrong types are errors (ConfigError naming the file and the key), never silent defaults.
+Channel counts and normalisation are not configured here: they come from the dataset.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import re
 import types
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, field
 from pathlib import Path
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Annotated, Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
+from pydantic import (
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
+from pydantic_core import ErrorDetails
 
+from forcewatch.base.config_model import invalid, problem, section, type_name, validate
 from training.errors import ConfigError
 
 Covariance = Literal["diag", "full"]
 ProgressBar = Literal["tqdm", "rich", "none"]
-_MAX_TIME = re.compile(r"^\d{2}:\d{2}:\d{2}:\d{2}$")
+Count = Annotated[StrictInt, Field(ge=1)]
 
 
-@dataclass(frozen=True)
+@section
 class ModelConfig:
     """Bi-GRU MDN architecture; scale_floor / scale_ceiling bound every component std.
 
@@ -33,59 +46,88 @@ class ModelConfig:
     otherwise get a wide band, and a force far off the band scores as merely unlikely.
     """
 
-    hidden_size: int = 48
-    num_layers: int = 1
-    num_components: int = 4
+    hidden_size: Count = 48
+    num_layers: Count = 1
+    num_components: Count = 4
     covariance: Covariance = "diag"
-    scale_floor: float = 1e-2
-    dropout: float = 0.0
-    scale_ceiling: float | None = None
+    scale_floor: Annotated[StrictFloat, Field(gt=0)] = 1e-2
+    dropout: StrictFloat = 0.0
+    scale_ceiling: StrictFloat | None = None
+
+    @field_validator("dropout")
+    @classmethod
+    def _fraction(cls, dropout: float) -> float:
+        if not 0.0 <= dropout < 1.0:
+            raise invalid("must be in [0, 1)")
+        return dropout
+
+    @model_validator(mode="after")
+    def _ceiling(self) -> ModelConfig:
+        if self.scale_ceiling is not None and not self.scale_ceiling > self.scale_floor:
+            raise invalid("must be > model.scale_floor", "scale_ceiling")
+        return self
 
 
-@dataclass(frozen=True)
+@section
 class DataConfig:
     """Which splits to read and how to batch them (samples in memory, batches gathered)."""
 
-    train_split: str = "train"
-    val_split: str = "val"
-    batch_size: int = 256
-    num_workers: int = 0
-    window_step: int = 1  # keep every n-th window of the dataset (1 = all)
-    normal_only: bool = True  # drop windows holding an abnormal-labelled sample
-    use_command: bool = True  # feed the dataset's command channels (if any); false: velocity only
+    train_split: StrictStr = "train"
+    val_split: StrictStr = "val"
+    batch_size: Count = 256
+    num_workers: Annotated[StrictInt, Field(ge=0)] = 0
+    window_step: Count = 1  # keep every n-th window of the dataset (1 = all)
+    normal_only: StrictBool = True  # drop windows holding an abnormal-labelled sample
+    use_command: StrictBool = True  # feed the dataset's command channels (if any); false: not
 
 
-@dataclass(frozen=True)
+@section
 class OptimConfig:
     """Adam with optional weight decay and gradient-norm clipping."""
 
-    lr: float = 3e-3
-    weight_decay: float = 0.0
-    grad_clip: float | None = 1.0
+    lr: Annotated[StrictFloat, Field(gt=0)] = 3e-3
+    weight_decay: Annotated[StrictFloat, Field(ge=0)] = 0.0
+    grad_clip: StrictFloat | None = 1.0
+
+    @field_validator("grad_clip")
+    @classmethod
+    def _clip(cls, clip: float | None) -> float | None:
+        if clip is not None and not clip > 0:
+            raise invalid("must be > 0 or null")
+        return clip
 
 
-@dataclass(frozen=True)
+@section
 class TrainerConfig:
     """Lightning Trainer settings; max_time is "DD:HH:MM:SS"; patience counts validation runs."""
 
-    max_epochs: int = 30
-    max_time: str | None = "00:00:03:00"
-    patience: int = 4
-    min_delta: float = 0.0
-    seed: int = 0
-    deterministic: bool = True
-    strategy: str = "auto"
-    devices: int | str = "auto"
-    num_nodes: int = 1
-    accelerator: str = "cpu"
-    precision: str = "32-true"
+    max_epochs: Count = 30
+    max_time: Annotated[StrictStr, Field(pattern=r"^\d{2}:\d{2}:\d{2}:\d{2}$")] | None = (
+        "00:00:03:00"
+    )
+    patience: Count = 4
+    min_delta: Annotated[StrictFloat, Field(ge=0)] = 0.0
+    seed: StrictInt = 0
+    deterministic: StrictBool = True
+    strategy: StrictStr = "auto"
+    devices: StrictInt | StrictStr = "auto"
+    num_nodes: Count = 1
+    accelerator: StrictStr = "cpu"
+    precision: StrictStr = "32-true"
     progress_bar: ProgressBar = "tqdm"
-    log_every_n_steps: int = 50
-    torch_threads: int | None = None
-    limit_train_batches: float | int = 1.0
+    log_every_n_steps: Count = 50
+    torch_threads: Count | None = None
+    limit_train_batches: StrictFloat | StrictInt = 1.0
+
+    @field_validator("limit_train_batches")
+    @classmethod
+    def _limit(cls, limit: float) -> float:
+        if not (limit >= 1 if isinstance(limit, int) else 0 < limit <= 1):
+            raise invalid("must be a fraction in (0, 1] or a count >= 1")
+        return limit
 
 
-@dataclass(frozen=True)
+@section
 class TrainConfig:
     """The whole training config file."""
 
@@ -94,126 +136,62 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
+    @field_validator("model", "data", "optim", "trainer", mode="before")
+    @classmethod
+    def _empty(cls, value: Any) -> Any:
+        return {} if value is None else value  # an empty section: its defaults
+
     def to_json(self) -> dict[str, Any]:
         """Plain nested dict (for model.json and hyperparameters)."""
-        return dataclasses.asdict(self)
+        return asdict(self)
 
 
-def _check_value(value: Any, tp: Any, where: str) -> Any:
-    """Return value if it matches type tp (int accepted for float); raise ConfigError otherwise."""
-    origin = get_origin(tp)
-    if origin is Literal:
-        if value not in get_args(tp):
-            allowed = ", ".join(repr(a) for a in get_args(tp))
-            raise ConfigError(f"{where}: {value!r} is not one of {allowed}")
-        return value
-    if origin in (Union, types.UnionType):
-        for option in _options(tp):  # int before float: a count stays a count
-            try:
-                return _check_value(value, option, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{where}: {value!r} has the wrong type (expected {tp})")
-    if tp is type(None):
-        if value is not None:
-            raise ConfigError(f"{where}: expected null, got {value!r}")
-        return None
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported config type {tp}")  # pragma: no cover
+_TYPES = {
+    "int_type": "expected an integer",
+    "float_type": "expected a number",
+    "bool_type": "expected true/false",
+    "string_type": "expected a string",
+    "mapping": "expected a mapping",
+}
+_VALUES = ("invalid", "greater_than", "greater_than_equal", "string_pattern_mismatch")
+"""Error types of a value of the right type that is out of range: `where must be ...`."""
 
 
-def _build(cls: type[Any], data: Any, where: str) -> Any:
-    """Instantiate dataclass cls from a mapping, rejecting unknown keys."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        allowed = ", ".join(sorted(names))
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {allowed})")
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        tp = hints[key]
-        sub = f"{where}.{key}"
-        if dataclasses.is_dataclass(tp):
-            kwargs[key] = _build(tp, value, sub)  # type: ignore[arg-type]
-        else:
-            kwargs[key] = _check_value(value, tp, sub)
-    return cls(**kwargs)
-
-
-def _validate(cfg: TrainConfig, where: str) -> None:
-    """Range checks that types alone cannot express."""
-    m, d, o, t = cfg.model, cfg.data, cfg.optim, cfg.trainer
-    checks = [
-        (m.hidden_size >= 1, "model.hidden_size must be >= 1"),
-        (m.num_layers >= 1, "model.num_layers must be >= 1"),
-        (m.num_components >= 1, "model.num_components must be >= 1"),
-        (m.scale_floor > 0, "model.scale_floor must be > 0"),
-        (
-            m.scale_ceiling is None or m.scale_ceiling > m.scale_floor,
-            "model.scale_ceiling must be > model.scale_floor",
-        ),
-        (0.0 <= m.dropout < 1.0, "model.dropout must be in [0, 1)"),
-        (d.batch_size >= 1, "data.batch_size must be >= 1"),
-        (d.num_workers >= 0, "data.num_workers must be >= 0"),
-        (d.window_step >= 1, "data.window_step must be >= 1"),
-        (o.lr > 0, "optim.lr must be > 0"),
-        (o.weight_decay >= 0, "optim.weight_decay must be >= 0"),
-        (o.grad_clip is None or o.grad_clip > 0, "optim.grad_clip must be > 0 or null"),
-        (t.max_epochs >= 1, "trainer.max_epochs must be >= 1"),
-        (
-            t.max_time is None or bool(_MAX_TIME.match(t.max_time)),
-            "trainer.max_time must look like DD:HH:MM:SS",
-        ),
-        (t.patience >= 1, "trainer.patience must be >= 1"),
-        (t.min_delta >= 0, "trainer.min_delta must be >= 0"),
-        (t.log_every_n_steps >= 1, "trainer.log_every_n_steps must be >= 1"),
-        (
-            t.limit_train_batches >= 1
-            if isinstance(t.limit_train_batches, int)
-            else 0 < t.limit_train_batches <= 1,
-            "trainer.limit_train_batches must be a fraction in (0, 1] or a count >= 1",
-        ),
-        (t.num_nodes >= 1, "trainer.num_nodes must be >= 1"),
-        (t.torch_threads is None or t.torch_threads >= 1, "trainer.torch_threads must be >= 1"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise ConfigError(f"{where}: {message}")
+def _phrase(kind: str, err: ErrorDetails, info: FieldInfo | None) -> str | None:
+    """What is wrong, in the words of the config errors (`expected ..., got ...`)."""
+    tp, value = info.annotation if info is not None else None, err.get("input")
+    if kind == "mapping":
+        return f"expected a mapping, got {type(value).__name__}"
+    if kind == "greater_than":
+        return "must be > 0"
+    if kind == "greater_than_equal":
+        return f"must be >= {err.get('ctx', {}).get('ge', 0):g}"
+    if kind == "string_pattern_mismatch":
+        return "must look like DD:HH:MM:SS"
+    if get_origin(tp) in (Union, types.UnionType):
+        return f"{value!r} has the wrong type (expected {type_name(tp)})"
+    if kind == "literal_error":
+        return f"{value!r} is not one of {', '.join(repr(a) for a in get_args(tp))}"
+    return f"{_TYPES[kind]}, got {value!r}" if kind in _TYPES else None
 
 
 def config_from_dict(data: Any, where: str = "config") -> TrainConfig:
     """Build and validate a TrainConfig from a parsed YAML mapping."""
-    cfg: TrainConfig = _build(TrainConfig, data, where)
-    _validate(cfg, where)
-    return cfg
+    try:
+        return validate(TrainConfig, {} if data is None else data)
+    except ValidationError as exc:
+        p = problem(exc, TrainConfig, _phrase)
+    if p.kind in _VALUES:
+        raise ConfigError(f"{where}: {p.where} {p.message}") from None
+    raise ConfigError(f"{where}: {p.where + ': ' if p.keys else ''}{p.message}") from None
 
 
 def _dotted_keys() -> dict[str, Any]:
     """Every settable "section.field" of TrainConfig with its type."""
     keys: dict[str, Any] = {}
-    for section, cls in get_type_hints(TrainConfig).items():
+    for section_name, cls in get_type_hints(TrainConfig).items():
         for name, tp in get_type_hints(cls).items():
-            keys[f"{section}.{name}"] = tp
+            keys[f"{section_name}.{name}"] = tp
     return keys
 
 
@@ -247,7 +225,10 @@ def _coerce(text: str, tp: Any, where: str) -> Any:
         if option is str:
             return text
         if get_origin(option) is Literal:
-            return _check_value(text, option, where)
+            if text in get_args(option):
+                return text
+            allowed = ", ".join(repr(a) for a in get_args(option))
+            raise ConfigError(f"{where}: {text!r} is not one of {allowed}")
     raise ConfigError(f"{where}: {text!r} is not a valid value (expected {_type_name(tp)})")
 
 

@@ -1,0 +1,1 @@
+"""Shared building blocks of forcewatch that import nothing of ours."""
