@@ -38,8 +38,8 @@ from forcewatch.base.config_model import invalid, keys_of, problem, section, unk
 from pipeline.errors import RecipeError
 from pipeline.readers.layout import DEFAULT_LAYOUT, SEPARATOR_WORDS, TableLayout
 
-FORMATS = ("auto", "mcap", "ros1", "ros2", "csv", "parquet")
 Format = Literal["auto", "mcap", "ros1", "ros2", "csv", "parquet"]
+FORMATS = get_args(Format)
 _STEM = re.compile(r"\{stem(?:/([^/{}]*)/([^/{}]*))?\}")
 StampMode = Literal["header", "log"]
 
@@ -62,7 +62,8 @@ EXTRA_CHANNELS: dict[str, str] = {
 }
 _POSE = ("position", "orientation")
 
-STAMP_UNITS = ("s", "ms", "us", "ns", "index")
+StampUnit = Literal["s", "ms", "us", "ns", "index"]
+STAMP_UNITS = get_args(StampUnit)
 """Units of a stamp column; `index` is a sample counter and needs the stamp's `rate_hz`."""
 
 # Value types: a float field takes an int too (stored as float); the errors are `_phrase`d.
@@ -160,9 +161,7 @@ class ColumnStamp:
     secs: OptStr = None
     nsecs: OptStr = None
     column: Annotated[Column | None, _no_null("must be a string, got None")] = None
-    unit: Annotated[
-        Literal["s", "ms", "us", "ns", "index"] | None, _no_null("must be a string, got None")
-    ] = None
+    unit: Annotated[StampUnit | None, _no_null("must be a string, got None")] = None
     rate_hz: OptRate = None
     __keys__ = ("field",)  # a message field: the same as a column of a table
 
