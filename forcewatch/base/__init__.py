@@ -1,2 +1,4 @@
-"""The base every forcewatch package builds on: errors, files, manifests. Imports nothing of
-ours."""
+"""The base every forcewatch package builds on: errors, files, manifests, config sections.
+
+Imports nothing of ours (tests/test_import_layers.py).
+"""
