@@ -89,5 +89,5 @@ def test_sections_are_frozen_dataclasses_that_validate_on_replace(tmp_path: Path
     assert dataclasses.replace(recipe, rate_hz=50).rate_hz == 50.0
     with pytest.raises(ValueError, match="greater than 0"):
         dataclasses.replace(recipe, rate_hz=-1.0)
-    cfg = load_config(Path(__file__).parents[1] / "training" / "configs" / "default.yaml")
+    cfg = load_config(Path(__file__).parents[2] / "training" / "configs" / "default.yaml")
     assert dataclasses.asdict(cfg) == cfg.to_json()
