@@ -77,6 +77,7 @@ _PACK6 = struct.Struct("6d").pack_into
 _PACK12 = struct.Struct("12d").pack_into
 _LOWER: list[float] = JOINT_LOWER.tolist()
 _UPPER: list[float] = JOINT_UPPER.tolist()
+_DT = TIMESTEP  # s, the control period
 
 
 @dataclass(frozen=True)
@@ -230,6 +231,18 @@ class ReferenceController:
         # Tool speed [m/s] of the last ADAPTIVE step (the mode machine's rest test reads it).
         self.adaptive_speed = 0.0
         self.guarded_steps = 0  # steps where the joint-limit guard acted
+        # Gains and bounds read every step, as attributes of their own (the config is frozen).
+        self._contact_threshold = cfg.contact_threshold
+        self._torque_loop = bool(cfg.torque_kp or cfg.torque_ki)
+        self._rot_kp, self._rot_ki = cfg.rot_kp, cfg.rot_ki
+        self._max_rot_velocity = cfg.max_rot_velocity
+        self._max_offset = cfg.max_force_offset
+        self._kc_trans, self._kc_rot = cfg.kc_trans, cfg.kc_rot
+        self._dc_trans, self._dc_rot = cfg.dc_trans, cfg.dc_rot
+        self._damping_floor = cfg.damping_floor
+        self._max_spring_force = cfg.max_spring_force
+        self._max_spring_torque = cfg.max_spring_torque
+        self._zone, self._normal_zone = cfg.limit_zone, cfg.normal_limit_zone
         self.reset_reference()
 
     # ------------------------------------------------------------------ state
@@ -304,28 +317,106 @@ class ReferenceController:
         would dominate. The matrix products stay numpy (BLAS) calls, into preallocated arrays,
         so the numbers are the same as with plain numpy expressions; ndarray.dot rather than
         np.dot / @ (the same products, without the ~0.7 us dispatch of the function forms).
+
+        The parts, in order (module docstring): measured twist and filtered wrench, V_f and the
+        force offset, V_r (+ V_t) and the orientation reference R_d, the set-point deviation of
+        the mode transitions, the impedance wrench F_m, the joint torques with the limit guard.
         """
-        cfg = self.config
-        dt = TIMESTEP
         mujoco.mj_jacSite(self.m, self.d, self._jacp, self._jacr, self.site_id)
-        # R[i][j] = r[3 i + j]; column j is tool axis j in the world.
-        r0, r1, r2, r3, r4, r5, r6, r7, r8 = self._xmat.tolist()
+        # rot[3 i + j] = R[i][j]: column j is tool axis j in the world.
+        rot: list[float] = self._xmat.tolist()
         # World twist of the tool point; the full (contiguous) Jacobian has zero columns for the
         # dofs that do not move the tool (sponge slide, table, tray, forearm).
         v0, v1, v2, w0, w1, w2 = self._jac.dot(self._qvel_all, self._twist).tolist()
-        tv = (
-            r0 * v0 + r3 * v1 + r6 * v2,
-            r1 * v0 + r4 * v1 + r7 * v2,
-            r2 * v0 + r5 * v1 + r8 * v2,
-            r0 * w0 + r3 * w1 + r6 * w2,
-            r1 * w0 + r4 * w1 + r7 * w2,
-            r2 * w0 + r5 * w1 + r8 * w2,
+        twist_tool = self._tool_twist(rot, v0, v1, v2, w0, w1, w2)
+        wrench = self._filtered_wrench(rot, noise)
+        _PACK12(self._state_mv, 0, *wrench, *twist_tool)
+        x0, x1, x2 = self._x.tolist()
+        # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
+        self.sample = (*wrench, *twist_tool, x0, x1, x2, *rot)
+        f_n = wrench[2]
+        z0, z1, z2 = rot[2], rot[5], rot[8]  # tool axis (world)
+        p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
+
+        v_f = self._force_velocity(
+            target_force, target_rate, f_n, p0 - x0, p1 - x1, p2 - x2, z0, z1, z2, sigma, adaptive
+        )
+        o0, o1, o2 = self._integrate_force_offset(v_f, z0, z1, z2)
+
+        if f_n > self._contact_threshold and sigma > 0.0:
+            # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
+            # friction fit and the normal estimate.
+            if not adaptive:
+                self._update_contact_normal(rot, wrench, v0, v1, v2)
+            wr0, wr1, wr2 = self._rotation_velocity(rot, wrench[3], wrench[4], sigma, adaptive)
+            quat = self._integrate_rotation_reference(wr0, wr1, wr2)
+        else:
+            wr0 = wr1 = wr2 = 0.0
+            quat = self._quat_d
+
+        if adaptive:
+            d0, d1, d2 = self._yield_setpoint(x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2)
+        else:
+            d0, d1, d2, rv0, rv1, rv2 = self._return_setpoint(f_n, z0, z1, z2)
+            if not self._rot_attached:
+                self._return_rotation_setpoint(quat)
+        if not self._rot_attached:
+            quat = self._q_sp
+
+        eo0, eo1, eo2 = self._orientation_error(quat, rot)
+        kt_ep0, kt_ep1, kt_ep2, kr_eo0, kr_eo1, kr_eo2 = self._spring_wrench(
+            p0 + o0 + d0 - x0, p1 + o1 + d1 - x1, p2 + o2 + d2 - x2, eo0, eo1, eo2, sigma
+        )
+        s_d = sigma if sigma >= self._damping_floor else self._damping_floor
+        if adaptive:
+            self._adaptive_wrench(
+                kt_ep0, kt_ep1, kt_ep2, kr_eo0, kr_eo1, kr_eo2, v0, v1, v2, w0, w1, w2, s_d
+            )
+        else:
+            # Desired velocity v_d = V_VMP + V_f (along the tool axis) + the set-point's return.
+            dtr = s_d * self._dc_trans
+            drr = s_d * self._dc_rot
+            _PACK6(
+                self._fm_mv,
+                0,
+                kt_ep0 + dtr * (ref_vel[0] + v_f * z0 + rv0 - v0),
+                kt_ep1 + dtr * (ref_vel[1] + v_f * z1 + rv1 - v1),
+                kt_ep2 + dtr * (ref_vel[2] + v_f * z2 + rv2 - v2),
+                kr_eo0 + drr * (wr0 - w0),
+                kr_eo1 + drr * (wr1 - w1),
+                kr_eo2 + drr * (wr2 - w2),
+            )
+        self._joint_torques(self._zone if adaptive or sigma < 1.0 else self._normal_zone)
+
+    # ------------------------------------------------------------------ parts of a step
+
+    @staticmethod
+    def _tool_twist(
+        rot: list[float], v0: float, v1: float, v2: float, w0: float, w1: float, w2: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """The tool twist (6,) [m/s, rad/s] in the tool frame, R^T v and R^T w, from the world
+        twist (v, w) and rot (9,), R row-major."""
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        return (
+            r00 * v0 + r10 * v1 + r20 * v2,
+            r01 * v0 + r11 * v1 + r21 * v2,
+            r02 * v0 + r12 * v1 + r22 * v2,
+            r00 * w0 + r10 * w1 + r20 * w2,
+            r01 * w0 + r11 * w1 + r21 * w2,
+            r02 * w0 + r12 * w1 + r22 * w2,
         )
 
-        # F/T: the sensor reads the flange's wrench on the tool; add back the tool's weight and
-        # move the torque to the tool point (the tool frame's axes are the sensor's).
+    def _filtered_wrench(
+        self, rot: list[float], noise: list[float] | None
+    ) -> tuple[float, float, float, float, float, float]:
+        """The gravity-compensated, low-pass filtered wrench (fx, fy, f_n, mx, my, mz) [N, N*m]
+        the tool exerts, tool frame, at the tool point; rot (9,) R row-major, noise (6,) or None.
+
+        The sensor reads the flange's wrench on the tool: add back the tool's weight and move
+        the torque to the tool point (the tool frame's axes are the sensor's)."""
         wz = self._weight_z
-        g0, g1, g2 = r6 * wz, r7 * wz, r8 * wz
+        # The tool's weight (0, 0, m g_z) (world) in the tool frame: R^T (0, 0, m g_z).
+        g0, g1, g2 = rot[6] * wz, rot[7] * wz, rot[8] * wz
         f0, f1, f2, t0, t1, t2 = self._ft.tolist()
         if noise is not None:
             f0, f1, f2 = f0 + noise[0], f1 + noise[1], f2 + noise[2]
@@ -335,7 +426,6 @@ class ReferenceController:
         t0 += -c * g1 + L * f1
         t1 += c * g0 - L * f0
         a = self._a_ft
-        # The filtered wrench: force (fx, fy, f_n), torque (mx, my, mz), tool frame.
         fx, fy, f_n, mx, my, mz = self._wrench
         fx += a * (f0 - fx)
         fy += a * (f1 - fy)
@@ -343,17 +433,32 @@ class ReferenceController:
         mx += a * (t0 - mx)
         my += a * (t1 - my)
         mz += a * (t2 - mz)
-        self._wrench = (fx, fy, f_n, mx, my, mz)
-        _PACK12(self._state_mv, 0, fx, fy, f_n, mx, my, mz, *tv)
-        z0, z1, z2 = r2, r5, r8
+        wrench = (fx, fy, f_n, mx, my, mz)
+        self._wrench = wrench
+        return wrench
 
-        # V_f: force PID along the tool axis (+ feed-forward of the target's rate).
+    def _force_velocity(
+        self,
+        target_force: float,
+        target_rate: float,
+        f_n: float,
+        ex: float,
+        ey: float,
+        ez: float,
+        z0: float,
+        z1: float,
+        z2: float,
+        sigma: float,
+        adaptive: bool,
+    ) -> float:
+        """V_f [m/s] along the tool axis z (3,): PID on the normal force error target_force -
+        f_n [N] plus the feed-forward of target_rate [N/s]; (ex, ey, ez) [m] is ref_pos - x.
+
+        Pressing deeper is held while the tool is far from its reference across the surface
+        (it was pushed or pulled away: it would only slam in on return) or returning off
+        contact."""
+        cfg = self.config
         err = target_force - f_n
-        # Hold the force loop while the tool is far from its reference across the surface (it
-        # was pushed or pulled away): pressing deeper then would only slam it in on return.
-        x0, x1, x2 = self._x.tolist()
-        p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
-        ex, ey, ez = p0 - x0, p1 - x1, p2 - x2
         en = ex * z0 + ey * z1 + ez * z2
         ex, ey, ez = ex - en * z0, ey - en * z1, ez - en * z2
         returning = not self._attached and f_n < cfg.contact_threshold
@@ -364,243 +469,328 @@ class ReferenceController:
         elif sigma > 0.0:
             # Clamps as comparisons: exactly min(max(x, lo), hi), without two calls.
             lim = cfg.force_int_limit
-            f_int = self._f_int + sigma * err * dt
+            f_int = self._f_int + sigma * err * _DT
             if f_int < -lim:
                 f_int = -lim
             if f_int > lim:
                 f_int = lim
             self._f_int = f_int
-        d_err = (err - self._f_err_prev) / dt
+        d_err = (err - self._f_err_prev) / _DT
         self._f_err_prev = err
-        vf = sigma * (
+        v_f = sigma * (
             cfg.force_kp * err
             + cfg.force_ki * self._f_int
             + cfg.force_kd * d_err
             + self._ff_gain * target_rate
         )
         lim = cfg.max_force_velocity
-        if vf < -lim:
-            vf = -lim
-        if vf > lim:
-            vf = lim
+        if v_f < -lim:
+            v_f = -lim
+        if v_f > lim:
+            v_f = lim
+        return v_f
+
+    def _integrate_force_offset(
+        self, v_f: float, z0: float, z1: float, z2: float
+    ) -> tuple[float, float, float]:
+        """The force offset (3,) [m] of the reference, world: += V_f dt along the tool axis z,
+        bounded in norm by max_force_offset."""
         o0, o1, o2 = self._offset
-        o0 += vf * dt * z0
-        o1 += vf * dt * z1
-        o2 += vf * dt * z2
+        o0 += v_f * _DT * z0
+        o1 += v_f * _DT * z1
+        o2 += v_f * _DT * z2
         n_off = sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-        if n_off > cfg.max_force_offset:
-            k = cfg.max_force_offset / n_off
+        if n_off > self._max_offset:
+            k = self._max_offset / n_off
             o0, o1, o2 = o0 * k, o1 * k, o2 * k
-        self._offset = (o0, o1, o2)
+        offset = (o0, o1, o2)
+        self._offset = offset
+        return offset
 
-        # V_r: align the tool axis with the contact normal estimated from force and friction,
-        # updated only while sliding (static friction makes the force direction ambiguous).
-        wr0 = wr1 = wr2 = 0.0
-        qw, qx, qy, qz = self._quat_d
-        if f_n > cfg.contact_threshold and sigma > 0.0:
-            # Sliding velocity in the plane of the current normal estimate.
-            n0, n1, n2 = self._n_hat
-            vn = v0 * n0 + v1 * n1 + v2 * n2
-            vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
-            speed = sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
-            # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
-            # friction fit and the normal estimate.
-            if speed > cfg.min_slide_speed and not adaptive:
-                # Force of the surface on the tool (world) and its friction part along -v_t.
-                e0 = -(r0 * fx + r1 * fy + r2 * f_n)
-                e1 = -(r3 * fx + r4 * fy + r5 * f_n)
-                e2 = -(r6 * fx + r7 * fy + r8 * f_n)
-                u0, u1, u2 = vt0 / speed, vt1 / speed, vt2 / speed
-                f_t = -(e0 * u0 + e1 * u1 + e2 * u2)
-                # Recursive least squares of f_t = mu f_n with forgetting.
-                lam = cfg.friction_forgetting
-                p = self._p_rls
-                gain = p * f_n / (lam + f_n * p * f_n)
-                mu = self.mu + gain * (f_t - self.mu * f_n)
-                if mu < 0.0:
-                    mu = 0.0
-                if mu > 1.5:
-                    mu = 1.5
-                self.mu = mu
-                p = (p - gain * f_n * p) / lam
-                self._p_rls = 10.0 if p > 10.0 else p
-                mf = mu * f_n
-                e0, e1, e2 = e0 + mf * u0, e1 + mf * u1, e2 + mf * u2
-                nrm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-                an = self._a_n
-                n0 += an * (e0 / nrm - n0)
-                n1 += an * (e1 / nrm - n1)
-                n2 += an * (e2 / nrm - n2)
-                self._n_hat = (n0, n1, n2)
-            # e = z x (-n_hat): the rotation taking the tool axis onto the inward normal.
-            e0, e1, e2 = z2 * n1 - z1 * n2, z0 * n2 - z2 * n0, z1 * n0 - z0 * n1
-            # Dead band: the estimate's noise (a few degrees at mu ~ 0.5) must not steer the tool.
-            e_norm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-            if e_norm > self._deadband:
-                k = 1.0 - self._deadband / e_norm
-                e0, e1, e2 = e0 * k, e1 * k, e2 * k
-            else:
-                e0 = e1 = e2 = 0.0
-            ri0, ri1, ri2 = self._r_int
-            if adaptive:
-                decay = self._int_decay
-                ri0, ri1, ri2 = ri0 * decay, ri1 * decay, ri2 * decay
-                ti0, ti1 = self._t_int
-                self._t_int = (ti0 * decay, ti1 * decay)
-            else:
-                ri0 += e0 * dt
-                ri1 += e1 * dt
-                ri2 += e2 * dt
-            self._r_int = (ri0, ri1, ri2)
-            kp, ki = sigma * cfg.rot_kp, sigma * cfg.rot_ki
-            wr0, wr1, wr2 = kp * e0 + ki * ri0, kp * e1 + ki * ri1, kp * e2 + ki * ri2
-            if cfg.torque_kp or cfg.torque_ki:
-                ti0, ti1 = self._t_int
-                if not adaptive:
-                    ti0 += mx * dt
-                    ti1 += my * dt
-                    self._t_int = (ti0, ti1)
-                a0 = -sigma * (cfg.torque_kp * mx + cfg.torque_ki * ti0)
-                a1 = -sigma * (cfg.torque_kp * my + cfg.torque_ki * ti1)
-                wr0, wr1, wr2 = (
-                    wr0 + r0 * a0 + r1 * a1,
-                    wr1 + r3 * a0 + r4 * a1,
-                    wr2 + r6 * a0 + r7 * a1,
-                )
-            w_norm = sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
-            if w_norm > cfg.max_rot_velocity:
-                k = cfg.max_rot_velocity / w_norm
-                wr0, wr1, wr2 = wr0 * k, wr1 * k, wr2 * k
-            # Integrate the reference quaternion with the world angular velocity: dq = w q / 2.
-            h = 0.5 * dt
-            qw, qx, qy, qz = (
-                qw - h * (wr0 * qx + wr1 * qy + wr2 * qz),
-                qx + h * (wr0 * qw + wr1 * qz - wr2 * qy),
-                qy + h * (wr1 * qw + wr2 * qx - wr0 * qz),
-                qz + h * (wr2 * qw + wr0 * qy - wr1 * qx),
-            )
-            qn = 1.0 / sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
-            # Keep the reference's tool axis within max_tilt of the start axis (a safety bound:
-            # an obstacle's push must not steer the tool into the arm's joint limits).
-            za = self._z_start
-            cos_tilt = (
-                2.0 * (qx * qz + qy * qw) * za[0]
-                + 2.0 * (qy * qz - qx * qw) * za[1]
-                + (1.0 - 2.0 * (qx * qx + qy * qy)) * za[2]
-            )
-            if cos_tilt >= self._cos_max_tilt:
-                self._quat_d = [qw, qx, qy, qz]
-            else:
-                qw, qx, qy, qz = self._quat_d
+    def _update_contact_normal(
+        self, rot: list[float], wrench: tuple[float, ...], v0: float, v1: float, v2: float
+    ) -> None:
+        """Refit the friction coefficient `mu` and low-pass the contact normal estimate n_hat
+        (3,) (world) from the wrench (6,) [N] and the world tool velocity v [m/s], while sliding
+        faster than min_slide_speed (static friction makes the force direction ambiguous)."""
+        cfg = self.config
+        # Sliding velocity in the plane of the current normal estimate.
+        n0, n1, n2 = self._n_hat
+        vn = v0 * n0 + v1 * n1 + v2 * n2
+        vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+        speed = sqrt(vt0 * vt0 + vt1 * vt1 + vt2 * vt2)
+        if not speed > cfg.min_slide_speed:
+            return
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        fx, fy, f_n = wrench[0], wrench[1], wrench[2]
+        # Force of the surface on the tool (world) and its friction part along -v_t.
+        e0 = -(r00 * fx + r01 * fy + r02 * f_n)
+        e1 = -(r10 * fx + r11 * fy + r12 * f_n)
+        e2 = -(r20 * fx + r21 * fy + r22 * f_n)
+        u0, u1, u2 = vt0 / speed, vt1 / speed, vt2 / speed
+        f_t = -(e0 * u0 + e1 * u1 + e2 * u2)
+        # Recursive least squares of f_t = mu f_n with forgetting.
+        lam = cfg.friction_forgetting
+        p = self._p_rls
+        gain = p * f_n / (lam + f_n * p * f_n)
+        mu = self.mu + gain * (f_t - self.mu * f_n)
+        if mu < 0.0:
+            mu = 0.0
+        if mu > 1.5:
+            mu = 1.5
+        self.mu = mu
+        p = (p - gain * f_n * p) / lam
+        self._p_rls = 10.0 if p > 10.0 else p
+        # The normal: the surface's force with the fitted friction part removed.
+        mf = mu * f_n
+        e0, e1, e2 = e0 + mf * u0, e1 + mf * u1, e2 + mf * u2
+        nrm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        an = self._a_n
+        n0 += an * (e0 / nrm - n0)
+        n1 += an * (e1 / nrm - n1)
+        n2 += an * (e2 / nrm - n2)
+        self._n_hat = (n0, n1, n2)
 
-        # Set-point deviation: yield in ADAPTIVE, bounded return otherwise (module docstring).
-        d0, d1, d2 = self._dev
-        rv0 = rv1 = rv2 = 0.0  # return velocity of the set-point [m/s]
-        if adaptive:
-            b = self._a_yield
-            d0 += b * (x0 - p0 - o0 - d0)
-            d1 += b * (x1 - p1 - o1 - d1)
-            d2 += b * (x2 - p2 - o2 - d2)
-            self._dev = (d0, d1, d2)
-            self._attached = False
-            mujoco.mju_mat2Quat(self._quat_meas, self._xmat)
-            mw, mx_, my_, mz_ = self._quat_meas.tolist()
-            self._q_sp = self._toward(mw, mx_, my_, mz_, b, 0.0)
-            self._rot_attached = False
+    def _rotation_velocity(
+        self, rot: list[float], mx: float, my: float, sigma: float, adaptive: bool
+    ) -> tuple[float, float, float]:
+        """V_r (+ V_t) (3,) [rad/s], world, bounded in norm by max_rot_velocity. V_r: PI on the
+        rotation taking the tool axis (column 2 of rot (9,), R row-major) onto the inward contact
+        normal -n_hat, with a dead band of rot_deadband_deg (the estimate's noise, a few degrees
+        at mu ~ 0.5, must not steer the tool); the integrator decays in ADAPTIVE."""
+        z0, z1, z2 = rot[2], rot[5], rot[8]
+        n0, n1, n2 = self._n_hat
+        # e = z x (-n_hat).
+        e0, e1, e2 = z2 * n1 - z1 * n2, z0 * n2 - z2 * n0, z1 * n0 - z0 * n1
+        e_norm = sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if e_norm > self._deadband:
+            k = 1.0 - self._deadband / e_norm
+            e0, e1, e2 = e0 * k, e1 * k, e2 * k
         else:
-            if not self._attached:
-                # Slow in contact and within approach_distance of the nominal depth along the
-                # tool axis: the surface is near, the tool must touch down gently.
-                above = -(d0 * z0 + d1 * z1 + d2 * z2)
-                speed = (
-                    cfg.return_speed_contact
-                    if f_n > cfg.contact_threshold or above < cfg.approach_distance
-                    else cfg.return_speed
-                )
-                n_dev = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                if n_dev <= speed * dt:
-                    d0 = d1 = d2 = 0.0
-                    self._attached = True
-                else:
-                    k = 1.0 - speed * dt / n_dev
-                    d0, d1, d2 = d0 * k, d1 * k, d2 * k
-                    k = -speed / n_dev
-                    rv0, rv1, rv2 = d0 * k, d1 * k, d2 * k
-                self._dev = (d0, d1, d2)
-            if not self._rot_attached:
-                self._q_sp = self._toward(qw, qx, qy, qz, 0.0, self._ret_rot_step)
-                self._rot_attached = self._q_sp == [qw, qx, qy, qz]
-        if not self._rot_attached:
-            qw, qx, qy, qz = self._q_sp
+            e0 = e1 = e2 = 0.0
+        ri0, ri1, ri2 = self._r_int
+        if adaptive:
+            decay = self._int_decay
+            ri0, ri1, ri2 = ri0 * decay, ri1 * decay, ri2 * decay
+        else:
+            ri0 += e0 * _DT
+            ri1 += e1 * _DT
+            ri2 += e2 * _DT
+        self._r_int = (ri0, ri1, ri2)
+        kp, ki = sigma * self._rot_kp, sigma * self._rot_ki
+        wr0, wr1, wr2 = kp * e0 + ki * ri0, kp * e1 + ki * ri1, kp * e2 + ki * ri2
+        if self._torque_loop:
+            # V_t about the tool's x and y axes, in the world: columns 0 and 1 of R.
+            a0, a1 = self._torque_velocity(mx, my, sigma, adaptive)
+            wr0, wr1, wr2 = (
+                wr0 + rot[0] * a0 + rot[1] * a1,
+                wr1 + rot[3] * a0 + rot[4] * a1,
+                wr2 + rot[6] * a0 + rot[7] * a1,
+            )
+        w_norm = sqrt(wr0 * wr0 + wr1 * wr1 + wr2 * wr2)
+        if w_norm > self._max_rot_velocity:
+            k = self._max_rot_velocity / w_norm
+            wr0, wr1, wr2 = wr0 * k, wr1 * k, wr2 * k
+        return wr0, wr1, wr2
 
-        # Orientation error: vee of the skew part of R_d R^T (world), R_d from the quaternion.
-        c0 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        c1 = 2.0 * (qx * qy - qz * qw)
-        c2 = 2.0 * (qx * qz + qy * qw)
-        c3 = 2.0 * (qx * qy + qz * qw)
-        c4 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        c5 = 2.0 * (qy * qz - qx * qw)
-        c6 = 2.0 * (qx * qz - qy * qw)
-        c7 = 2.0 * (qy * qz + qx * qw)
-        c8 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        eo0 = 0.5 * ((c6 * r3 + c7 * r4 + c8 * r5) - (c3 * r6 + c4 * r7 + c5 * r8))
-        eo1 = 0.5 * ((c0 * r6 + c1 * r7 + c2 * r8) - (c6 * r0 + c7 * r1 + c8 * r2))
-        eo2 = 0.5 * ((c3 * r0 + c4 * r1 + c5 * r2) - (c0 * r3 + c1 * r4 + c2 * r5))
+    def _torque_velocity(
+        self, mx: float, my: float, sigma: float, adaptive: bool
+    ) -> tuple[float, float]:
+        """V_t [rad/s] about the tool's x and y axes: PI turning the tool against the contact
+        torque (mx, my) [N*m] (tool frame); the integrator decays in ADAPTIVE. Only called with
+        torque_kp or torque_ki set (both zero by default)."""
+        cfg = self.config
+        ti0, ti1 = self._t_int
+        if adaptive:
+            decay = self._int_decay
+            ti0, ti1 = ti0 * decay, ti1 * decay
+        else:
+            ti0 += mx * _DT
+            ti1 += my * _DT
+        self._t_int = (ti0, ti1)
+        return (
+            -sigma * (cfg.torque_kp * mx + cfg.torque_ki * ti0),
+            -sigma * (cfg.torque_kp * my + cfg.torque_ki * ti1),
+        )
 
-        # Impedance at the tool point (world coordinates).
-        # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
-        self.sample = (fx, fy, f_n, mx, my, mz, *tv, x0, x1, x2, r0, r1, r2, r3, r4, r5, r6, r7, r8)
-        kt, kr = sigma * cfg.kc_trans, sigma * cfg.kc_rot
-        s_d = sigma if sigma >= cfg.damping_floor else cfg.damping_floor
-        dtr, drr = s_d * cfg.dc_trans, s_d * cfg.dc_rot
-        ep0 = p0 + o0 + d0 - x0
-        ep1 = p1 + o1 + d1 - x1
-        ep2 = p2 + o2 + d2 - x2
-        # Bounded spring terms: clip the errors so that |K e| stays below the limits.
+    def _integrate_rotation_reference(self, wr0: float, wr1: float, wr2: float) -> list[float]:
+        """R_d, the quaternion (w, x, y, z), integrated over one step with the world angular
+        velocity V_r (+ V_t) (3,) [rad/s]: dq = w q / 2, normalised. The step is refused when the
+        new tool axis would leave max_tilt_deg around the start axis (a safety bound: an
+        obstacle's push must not steer the tool into the arm's joint limits)."""
+        qw, qx, qy, qz = quat = self._quat_d
+        h = 0.5 * _DT
+        qw, qx, qy, qz = (
+            qw - h * (wr0 * qx + wr1 * qy + wr2 * qz),
+            qx + h * (wr0 * qw + wr1 * qz - wr2 * qy),
+            qy + h * (wr1 * qw + wr2 * qx - wr0 * qz),
+            qz + h * (wr2 * qw + wr0 * qy - wr1 * qx),
+        )
+        qn = 1.0 / sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
+        za = self._z_start
+        # The new tool axis (column 2 of R_d) against the start axis.
+        cos_tilt = (
+            2.0 * (qx * qz + qy * qw) * za[0]
+            + 2.0 * (qy * qz - qx * qw) * za[1]
+            + (1.0 - 2.0 * (qx * qx + qy * qy)) * za[2]
+        )
+        if cos_tilt >= self._cos_max_tilt:
+            quat = [qw, qx, qy, qz]
+            self._quat_d = quat
+        return quat
+
+    def _yield_setpoint(self, e0: float, e1: float, e2: float) -> tuple[float, float, float]:
+        """ADAPTIVE: the set-point deviation delta (3,) [m] moved toward (e0, e1, e2) = x - x_n
+        (the measured position's offset from the nominal set-point) with time constant
+        yield_tau, and the orientation set-point q_sp toward the measured orientation; both
+        detach."""
+        d0, d1, d2 = self._dev
+        b = self._a_yield
+        d0 += b * (e0 - d0)
+        d1 += b * (e1 - d1)
+        d2 += b * (e2 - d2)
+        dev = (d0, d1, d2)
+        self._dev = dev
+        self._attached = False
+        mujoco.mju_mat2Quat(self._quat_meas, self._xmat)
+        mw, mx, my, mz = self._quat_meas.tolist()
+        self._q_sp = self._toward(mw, mx, my, mz, b, 0.0)
+        self._rot_attached = False
+        return dev
+
+    def _return_setpoint(
+        self, f_n: float, z0: float, z1: float, z2: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """NORMAL / RECOVERY: the set-point deviation delta (3,) [m] shrunk toward 0 at most
+        return_speed, or return_speed_contact in contact (f_n [N]) or within approach_distance
+        of the nominal depth along the tool axis z (3,) (the tool must touch down gently), and
+        the return velocity (3,) [m/s] that adds to v_d; it reattaches on reaching 0."""
+        d0, d1, d2 = self._dev
+        if self._attached:
+            return d0, d1, d2, 0.0, 0.0, 0.0
+        cfg = self.config
+        rv0 = rv1 = rv2 = 0.0
+        above = -(d0 * z0 + d1 * z1 + d2 * z2)
+        speed = (
+            cfg.return_speed_contact
+            if f_n > cfg.contact_threshold or above < cfg.approach_distance
+            else cfg.return_speed
+        )
+        n_dev = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if n_dev <= speed * _DT:
+            d0 = d1 = d2 = 0.0
+            self._attached = True
+        else:
+            k = 1.0 - speed * _DT / n_dev
+            d0, d1, d2 = d0 * k, d1 * k, d2 * k
+            k = -speed / n_dev
+            rv0, rv1, rv2 = d0 * k, d1 * k, d2 * k
+        self._dev = (d0, d1, d2)
+        return d0, d1, d2, rv0, rv1, rv2
+
+    def _return_rotation_setpoint(self, quat: list[float]) -> None:
+        """NORMAL / RECOVERY, detached: turn q_sp toward R_d (quat (4,), w first) at most
+        return_rot_speed; it reattaches on reaching it."""
+        qw, qx, qy, qz = quat
+        self._q_sp = self._toward(qw, qx, qy, qz, 0.0, self._ret_rot_step)
+        self._rot_attached = self._q_sp == quat
+
+    @staticmethod
+    def _orientation_error(quat: list[float], rot: list[float]) -> tuple[float, float, float]:
+        """e_rot (3,) [rad], world: the vee of the skew part of R_sp R^T, R_sp from the
+        orientation set-point quat (4,) (w, x, y, z), R from rot (9,) row-major."""
+        qw, qx, qy, qz = quat
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        # R_sp, row-major.
+        c00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        c01 = 2.0 * (qx * qy - qz * qw)
+        c02 = 2.0 * (qx * qz + qy * qw)
+        c10 = 2.0 * (qx * qy + qz * qw)
+        c11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        c12 = 2.0 * (qy * qz - qx * qw)
+        c20 = 2.0 * (qx * qz - qy * qw)
+        c21 = 2.0 * (qy * qz + qx * qw)
+        c22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        return (
+            0.5 * ((c20 * r10 + c21 * r11 + c22 * r12) - (c10 * r20 + c11 * r21 + c12 * r22)),
+            0.5 * ((c00 * r20 + c01 * r21 + c02 * r22) - (c20 * r00 + c21 * r01 + c22 * r02)),
+            0.5 * ((c10 * r00 + c11 * r01 + c12 * r02) - (c00 * r10 + c01 * r11 + c02 * r12)),
+        )
+
+    def _spring_wrench(
+        self,
+        ep0: float,
+        ep1: float,
+        ep2: float,
+        eo0: float,
+        eo1: float,
+        eo2: float,
+        sigma: float,
+    ) -> tuple[float, float, float, float, float, float]:
+        """The impedance's spring terms K_c e (6,) [N, N*m], world: sigma kc_trans times the
+        position error ep = x_sp - x (3,) [m] and sigma kc_rot times the orientation error eo
+        (3,) [rad], each error clipped so that the term stays within max_spring_force /
+        max_spring_torque (counted in clipped_steps)."""
+        kt, kr = sigma * self._kc_trans, sigma * self._kc_rot
         e2 = (ep0 * ep0 + ep1 * ep1 + ep2 * ep2) * kt * kt
         if e2 > self._max_force2:
-            k = cfg.max_spring_force / sqrt(e2)
+            k = self._max_spring_force / sqrt(e2)
             ep0, ep1, ep2 = ep0 * k, ep1 * k, ep2 * k
             self.clipped_steps += 1
         e2 = (eo0 * eo0 + eo1 * eo1 + eo2 * eo2) * kr * kr
         if e2 > self._max_torque2:
-            k = cfg.max_spring_torque / sqrt(e2)
+            k = self._max_spring_torque / sqrt(e2)
             eo0, eo1, eo2 = eo0 * k, eo1 * k, eo2 * k
             self.clipped_steps += 1
-        if adaptive:
-            # Damp toward rest (the held reference velocity would drive the soft arm), and brake
-            # above max_adaptive_speed: the safe-compliance departure from eq. 7.
-            speed = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-            self.adaptive_speed = speed
-            brake = 0.0
-            if speed > cfg.max_adaptive_speed:
-                brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
-                self.braked_steps += 1
-            c = dtr + brake
-            _PACK6(
-                self._fm_mv,
-                0,
-                kt * ep0 - c * v0,
-                kt * ep1 - c * v1,
-                kt * ep2 - c * v2,
-                kr * eo0 - drr * w0,
-                kr * eo1 - drr * w1,
-                kr * eo2 - drr * w2,
-            )
-        else:
-            _PACK6(
-                self._fm_mv,
-                0,
-                kt * ep0 + dtr * (ref_vel[0] + vf * z0 + rv0 - v0),
-                kt * ep1 + dtr * (ref_vel[1] + vf * z1 + rv1 - v1),
-                kt * ep2 + dtr * (ref_vel[2] + vf * z2 + rv2 - v2),
-                kr * eo0 + drr * (wr0 - w0),
-                kr * eo1 + drr * (wr1 - w1),
-                kr * eo2 + drr * (wr2 - w2),
-            )
-        # tau = J^T F_m + qfrc_bias + tau_posture, the posture torque projected out of the task
-        # space (projector every 5 ms): tau_posture = c - (N kp) q - (N kd) qd.
+        return kt * ep0, kt * ep1, kt * ep2, kr * eo0, kr * eo1, kr * eo2
+
+    def _adaptive_wrench(
+        self,
+        fs0: float,
+        fs1: float,
+        fs2: float,
+        ts0: float,
+        ts1: float,
+        ts2: float,
+        v0: float,
+        v1: float,
+        v2: float,
+        w0: float,
+        w1: float,
+        w2: float,
+        s_d: float,
+    ) -> None:
+        """ADAPTIVE: F_m (6,) [N, N*m] into the wrench buffer: the spring terms (fs, ts) plus
+        damping toward rest (the held reference velocity would drive the soft arm) with the
+        damping scale s_d, and above max_adaptive_speed a brake on the tool's world velocity v
+        [m/s] (w [rad/s] the angular one): the safe-compliance departure from eq. 7."""
+        cfg = self.config
+        speed = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        self.adaptive_speed = speed
+        brake = 0.0
+        if speed > cfg.max_adaptive_speed:
+            brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
+            self.braked_steps += 1
+        c = s_d * self._dc_trans + brake
+        drr = s_d * self._dc_rot
+        _PACK6(
+            self._fm_mv,
+            0,
+            fs0 - c * v0,
+            fs1 - c * v1,
+            fs2 - c * v2,
+            ts0 - drr * w0,
+            ts1 - drr * w1,
+            ts2 - drr * w2,
+        )
+
+    def _joint_torques(self, zone: float) -> None:
+        """data.ctrl (N_JOINTS,) [N*m] = J^T F_m + qfrc_bias + the null-space posture torque,
+        plus the joint-limit guard within `zone` [rad] of a limit.
+
+        The posture torque is projected out of the task space (projector every 5 ms):
+        tau_posture = c - (N kp) q - (N kd) qd."""
         posture = self._posture
         if self._steps % 5 == 0:
             posture.update(self._J, self.q_posture)
@@ -609,7 +799,7 @@ class ReferenceController:
         self._jac_t.dot(self._fm, self._tau)
         np.add(self._tau_arm, self._bias, ctrl)
         posture.add_torque(ctrl, self._qpos, self._qvel)
-        self._limit_guard(cfg.limit_zone if adaptive or sigma < 1.0 else cfg.normal_limit_zone)
+        self._limit_guard(zone)
 
     def _limit_guard(self, zone: float) -> None:
         """Add the joint-limit guard torque (module docstring) to data.ctrl where a joint is

@@ -9,7 +9,8 @@
    collision and blocking event (obstacle taken away after 2 s), against target + 10 N.
 5. Random (scenario, seed) episodes: instabilities (NaN, joint-limit hits, contact explosions).
 
-Run: .venv/bin/python tests/bench/bench_sim.py [--seeds 100] [--episode-s 3.0]
+Run: .venv/bin/python tests/bench/bench_sim.py [--seeds 100] [--episode-s 3.0] [--rtf-only]
+(`--rtf-only`: part 1 alone, in a few seconds; `--rtf-repeats` sets its repeats.)
 """
 
 from __future__ import annotations
@@ -270,12 +271,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, default=100, help="random episodes for stability")
     parser.add_argument("--episode-s", type=float, default=3.0, help="their duration [s]")
+    parser.add_argument(
+        "--rtf-only", action="store_true", help="only the real-time factor and step parts (1.)"
+    )
+    parser.add_argument(
+        "--rtf-repeats", type=int, default=3, help="interleaved repeats of 1. (best is printed)"
+    )
     args = parser.parse_args()
     print(
         f"[load] load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
         "(timings are for one core and shrink under load)"
     )
-    real_time_factor()
+    real_time_factor(repeats=args.rtf_repeats)
+    if args.rtf_only:
+        return
     force_rmse()
     adaptive_time()
     recovery_peaks()
