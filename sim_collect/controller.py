@@ -58,6 +58,7 @@ soft mode never slams the tool back onto its path:
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from dataclasses import asdict, dataclass, field
 from math import sqrt
@@ -77,7 +78,11 @@ _PACK6 = struct.Struct("6d").pack_into
 _PACK12 = struct.Struct("12d").pack_into
 _LOWER: list[float] = JOINT_LOWER.tolist()
 _UPPER: list[float] = JOINT_UPPER.tolist()
+_lt = operator.lt
 _DT = TIMESTEP  # s, the control period
+# rad: the joint-limit guard's quick test keeps this far inside its zone, far above the
+# rounding of q - limit (~1e-16 rad), so that it never skips a joint the exact test would catch.
+_GUARD_SLACK = 1e-9
 
 
 @dataclass(frozen=True)
@@ -242,7 +247,16 @@ class ReferenceController:
         self._damping_floor = cfg.damping_floor
         self._max_spring_force = cfg.max_spring_force
         self._max_spring_torque = cfg.max_spring_torque
-        self._zone, self._normal_zone = cfg.limit_zone, cfg.normal_limit_zone
+        # The joint-limit guard's zones, NORMAL (index 0) and soft (1), with their quick-test
+        # bounds (N_JOINTS,) [rad].
+        self._guard_zones: tuple[tuple[float, list[float], list[float]], ...] = tuple(
+            (
+                zone,
+                [lo + zone + _GUARD_SLACK for lo in _LOWER],
+                [hi - zone - _GUARD_SLACK for hi in _UPPER],
+            )
+            for zone in (cfg.normal_limit_zone, cfg.limit_zone)
+        )
         self.reset_reference()
 
     # ------------------------------------------------------------------ state
@@ -328,14 +342,23 @@ class ReferenceController:
         # World twist of the tool point; the full (contiguous) Jacobian has zero columns for the
         # dofs that do not move the tool (sponge slide, table, tray, forearm).
         v0, v1, v2, w0, w1, w2 = self._jac.dot(self._qvel_all, self._twist).tolist()
-        twist_tool = self._tool_twist(rot, v0, v1, v2, w0, w1, w2)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        # The tool twist R^T (v, w) in the tool frame.
+        twist_tool = (
+            r00 * v0 + r10 * v1 + r20 * v2,
+            r01 * v0 + r11 * v1 + r21 * v2,
+            r02 * v0 + r12 * v1 + r22 * v2,
+            r00 * w0 + r10 * w1 + r20 * w2,
+            r01 * w0 + r11 * w1 + r21 * w2,
+            r02 * w0 + r12 * w1 + r22 * w2,
+        )
         wrench = self._filtered_wrench(rot, noise)
         _PACK12(self._state_mv, 0, *wrench, *twist_tool)
         x0, x1, x2 = self._x.tolist()
         # One log row: wrench (6), twist (6) in the tool frame, position (3), rotation (9).
         self.sample = (*wrench, *twist_tool, x0, x1, x2, *rot)
         f_n = wrench[2]
-        z0, z1, z2 = rot[2], rot[5], rot[8]  # tool axis (world)
+        z0, z1, z2 = r02, r12, r22  # tool axis (world)
         p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
 
         v_f = self._force_velocity(
@@ -356,55 +379,44 @@ class ReferenceController:
 
         if adaptive:
             d0, d1, d2 = self._yield_setpoint(x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2)
+            vd0 = vd1 = vd2 = 0.0  # damped toward rest (see _impedance_wrench)
         else:
             d0, d1, d2, rv0, rv1, rv2 = self._return_setpoint(f_n, z0, z1, z2)
             if not self._rot_attached:
                 self._return_rotation_setpoint(quat)
+            # v_d = V_VMP + V_f (along the tool axis) + the set-point's return velocity.
+            vd0 = ref_vel[0] + v_f * z0 + rv0
+            vd1 = ref_vel[1] + v_f * z1 + rv1
+            vd2 = ref_vel[2] + v_f * z2 + rv2
         if not self._rot_attached:
             quat = self._q_sp
 
         eo0, eo1, eo2 = self._orientation_error(quat, rot)
-        kt_ep0, kt_ep1, kt_ep2, kr_eo0, kr_eo1, kr_eo2 = self._spring_wrench(
-            p0 + o0 + d0 - x0, p1 + o1 + d1 - x1, p2 + o2 + d2 - x2, eo0, eo1, eo2, sigma
+        self._impedance_wrench(
+            p0 + o0 + d0 - x0,
+            p1 + o1 + d1 - x1,
+            p2 + o2 + d2 - x2,
+            eo0,
+            eo1,
+            eo2,
+            vd0,
+            vd1,
+            vd2,
+            wr0,
+            wr1,
+            wr2,
+            v0,
+            v1,
+            v2,
+            w0,
+            w1,
+            w2,
+            sigma,
+            adaptive,
         )
-        s_d = sigma if sigma >= self._damping_floor else self._damping_floor
-        if adaptive:
-            self._adaptive_wrench(
-                kt_ep0, kt_ep1, kt_ep2, kr_eo0, kr_eo1, kr_eo2, v0, v1, v2, w0, w1, w2, s_d
-            )
-        else:
-            # Desired velocity v_d = V_VMP + V_f (along the tool axis) + the set-point's return.
-            dtr = s_d * self._dc_trans
-            drr = s_d * self._dc_rot
-            _PACK6(
-                self._fm_mv,
-                0,
-                kt_ep0 + dtr * (ref_vel[0] + v_f * z0 + rv0 - v0),
-                kt_ep1 + dtr * (ref_vel[1] + v_f * z1 + rv1 - v1),
-                kt_ep2 + dtr * (ref_vel[2] + v_f * z2 + rv2 - v2),
-                kr_eo0 + drr * (wr0 - w0),
-                kr_eo1 + drr * (wr1 - w1),
-                kr_eo2 + drr * (wr2 - w2),
-            )
-        self._joint_torques(self._zone if adaptive or sigma < 1.0 else self._normal_zone)
+        self._joint_torques(adaptive or sigma < 1.0)
 
     # ------------------------------------------------------------------ parts of a step
-
-    @staticmethod
-    def _tool_twist(
-        rot: list[float], v0: float, v1: float, v2: float, w0: float, w1: float, w2: float
-    ) -> tuple[float, float, float, float, float, float]:
-        """The tool twist (6,) [m/s, rad/s] in the tool frame, R^T v and R^T w, from the world
-        twist (v, w) and rot (9,), R row-major."""
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
-        return (
-            r00 * v0 + r10 * v1 + r20 * v2,
-            r01 * v0 + r11 * v1 + r21 * v2,
-            r02 * v0 + r12 * v1 + r22 * v2,
-            r00 * w0 + r10 * w1 + r20 * w2,
-            r01 * w0 + r11 * w1 + r21 * w2,
-            r02 * w0 + r12 * w1 + r22 * w2,
-        )
 
     def _filtered_wrench(
         self, rot: list[float], noise: list[float] | None
@@ -718,7 +730,7 @@ class ReferenceController:
             0.5 * ((c10 * r00 + c11 * r01 + c12 * r02) - (c00 * r10 + c01 * r11 + c02 * r12)),
         )
 
-    def _spring_wrench(
+    def _impedance_wrench(
         self,
         ep0: float,
         ep1: float,
@@ -726,13 +738,34 @@ class ReferenceController:
         eo0: float,
         eo1: float,
         eo2: float,
+        vd0: float,
+        vd1: float,
+        vd2: float,
+        wd0: float,
+        wd1: float,
+        wd2: float,
+        v0: float,
+        v1: float,
+        v2: float,
+        w0: float,
+        w1: float,
+        w2: float,
         sigma: float,
-    ) -> tuple[float, float, float, float, float, float]:
-        """The impedance's spring terms K_c e (6,) [N, N*m], world: sigma kc_trans times the
-        position error ep = x_sp - x (3,) [m] and sigma kc_rot times the orientation error eo
-        (3,) [rad], each error clipped so that the term stays within max_spring_force /
-        max_spring_torque (counted in clipped_steps)."""
+        adaptive: bool,
+    ) -> None:
+        """F_m = K_c e + D_c (v_d - v) (6,) [N, N*m], world, into the wrench buffer.
+
+        ep = x_sp - x (3,) [m] and eo (3,) [rad] are the position and orientation errors, v_d
+        (3,) [m/s] and w_d (3,) [rad/s] (V_r + V_t) the desired velocities, v, w the measured
+        ones. K_c = sigma (kc_trans, kc_rot), each error clipped so that the spring term stays
+        within max_spring_force / max_spring_torque (counted in clipped_steps); D_c = max(sigma,
+        damping_floor) (dc_trans, dc_rot). ADAPTIVE damps toward rest instead (v_d = 0: the held
+        reference velocity would drive the soft arm) and brakes the tool above
+        max_adaptive_speed: the safe-compliance departure from eq. 7.
+        """
         kt, kr = sigma * self._kc_trans, sigma * self._kc_rot
+        s_d = sigma if sigma >= self._damping_floor else self._damping_floor
+        dtr, drr = s_d * self._dc_trans, s_d * self._dc_rot
         e2 = (ep0 * ep0 + ep1 * ep1 + ep2 * ep2) * kt * kt
         if e2 > self._max_force2:
             k = self._max_spring_force / sqrt(e2)
@@ -743,51 +776,40 @@ class ReferenceController:
             k = self._max_spring_torque / sqrt(e2)
             eo0, eo1, eo2 = eo0 * k, eo1 * k, eo2 * k
             self.clipped_steps += 1
-        return kt * ep0, kt * ep1, kt * ep2, kr * eo0, kr * eo1, kr * eo2
+        if adaptive:
+            cfg = self.config
+            speed = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            self.adaptive_speed = speed
+            brake = 0.0
+            if speed > cfg.max_adaptive_speed:
+                brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
+                self.braked_steps += 1
+            c = dtr + brake
+            _PACK6(
+                self._fm_mv,
+                0,
+                kt * ep0 - c * v0,
+                kt * ep1 - c * v1,
+                kt * ep2 - c * v2,
+                kr * eo0 - drr * w0,
+                kr * eo1 - drr * w1,
+                kr * eo2 - drr * w2,
+            )
+        else:
+            _PACK6(
+                self._fm_mv,
+                0,
+                kt * ep0 + dtr * (vd0 - v0),
+                kt * ep1 + dtr * (vd1 - v1),
+                kt * ep2 + dtr * (vd2 - v2),
+                kr * eo0 + drr * (wd0 - w0),
+                kr * eo1 + drr * (wd1 - w1),
+                kr * eo2 + drr * (wd2 - w2),
+            )
 
-    def _adaptive_wrench(
-        self,
-        fs0: float,
-        fs1: float,
-        fs2: float,
-        ts0: float,
-        ts1: float,
-        ts2: float,
-        v0: float,
-        v1: float,
-        v2: float,
-        w0: float,
-        w1: float,
-        w2: float,
-        s_d: float,
-    ) -> None:
-        """ADAPTIVE: F_m (6,) [N, N*m] into the wrench buffer: the spring terms (fs, ts) plus
-        damping toward rest (the held reference velocity would drive the soft arm) with the
-        damping scale s_d, and above max_adaptive_speed a brake on the tool's world velocity v
-        [m/s] (w [rad/s] the angular one): the safe-compliance departure from eq. 7."""
-        cfg = self.config
-        speed = sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        self.adaptive_speed = speed
-        brake = 0.0
-        if speed > cfg.max_adaptive_speed:
-            brake = cfg.speed_brake * (speed - cfg.max_adaptive_speed) / speed
-            self.braked_steps += 1
-        c = s_d * self._dc_trans + brake
-        drr = s_d * self._dc_rot
-        _PACK6(
-            self._fm_mv,
-            0,
-            fs0 - c * v0,
-            fs1 - c * v1,
-            fs2 - c * v2,
-            ts0 - drr * w0,
-            ts1 - drr * w1,
-            ts2 - drr * w2,
-        )
-
-    def _joint_torques(self, zone: float) -> None:
+    def _joint_torques(self, soft: bool) -> None:
         """data.ctrl (N_JOINTS,) [N*m] = J^T F_m + qfrc_bias + the null-space posture torque,
-        plus the joint-limit guard within `zone` [rad] of a limit.
+        plus the joint-limit guard (its wider zone when soft: out of NORMAL).
 
         The posture torque is projected out of the task space (projector every 5 ms):
         tau_posture = c - (N kp) q - (N kd) qd."""
@@ -799,19 +821,19 @@ class ReferenceController:
         self._jac_t.dot(self._fm, self._tau)
         np.add(self._tau_arm, self._bias, ctrl)
         posture.add_torque(ctrl, self._qpos, self._qvel)
-        self._limit_guard(zone)
+        self._limit_guard(soft)
 
-    def _limit_guard(self, zone: float) -> None:
-        """Add the joint-limit guard torque (module docstring) to data.ctrl where a joint is
-        within limit_zone of a limit."""
-        cfg = self.config
-        # The common case, in floats: every joint at least `zone` from both limits (a NaN
-        # joint fails the test and goes on to the array code, as before).
-        for qj, lo, hi in zip(self._qpos.tolist(), _LOWER, _UPPER, strict=True):
-            if not (qj - lo >= zone and hi - qj >= zone):
-                break
-        else:
+    def _limit_guard(self, soft: bool) -> None:
+        """Add the joint-limit guard torque (module docstring) to data.ctrl (N_JOINTS,) where a
+        joint is within limit_zone (soft: out of NORMAL) or normal_limit_zone of a limit."""
+        zone, inner_low, inner_high = self._guard_zones[soft]
+        # The common case, in C-level comparisons: every joint strictly inside bounds a hair
+        # (_GUARD_SLACK) inside the zone, so surely at least `zone` from both limits. Joints
+        # nearer (or NaN) go on to the exact test in array code.
+        q_list = self._qpos.tolist()
+        if all(map(_lt, inner_low, q_list)) and all(map(_lt, q_list, inner_high)):
             return
+        cfg = self.config
         q = self._qpos
         low = q - JOINT_LOWER
         high = JOINT_UPPER - q

@@ -29,6 +29,7 @@ class PostureProjector:
         self._eye = np.eye(n_joints)
         self._kp, self._kd = kp, kd
         self._a = np.zeros((6, 6))
+        self._j = np.zeros((6, n_joints))  # J, contiguous (the caller's is a slice of (6, nv))
         self._null = np.zeros((n_joints, n_joints))
         self.null_kp = np.zeros((n_joints, n_joints))
         self.null_kd = self._null if kd == 1.0 else np.zeros((n_joints, n_joints))
@@ -40,6 +41,9 @@ class PostureProjector:
         """Recompute the projector from J (6, n) and the posture target q_posture (n,) [rad]."""
         # ndarray.dot and positional out arguments: the dispatch of np.dot / np.matmul and
         # keyword parsing are a measurable part of a 6x6 product (same BLAS calls, same results).
+        # A contiguous copy of J: the products of a strided slice go through a copy each.
+        np.copyto(self._j, J)
+        J = self._j
         A = J.dot(J.T, self._a)
         np.add(A, self._lam, A)
         null = J.T.dot(_solve(A, J), self._null)

@@ -19,6 +19,7 @@ gains are back, then NORMAL); without one the controller stays stiff.
 
 from __future__ import annotations
 
+import gc
 import math
 import platform
 import struct
@@ -147,65 +148,75 @@ class EpisodeSim:
         watch_from = driver.start if driver.records else n + 1
         mode_code = float(sched.mode)
         step1, step2, control = mujoco.mj_step1, mujoco.mj_step2, ctl.step
-        for i in range(n):
-            t = i * TIMESTEP
-            if not idle or i == begin:
-                driver.before_step(i, k)
-            step1(m, d)
-            if detector is not None:
-                # The rest test only matters in ADAPTIVE, whose steps keep adaptive_speed fresh.
-                sigma = sched.update(t, abnormal, ctl.adaptive_speed)
-                mode_code = float(sched.mode)
-            ref_pos = pos_list[k]
-            ref_vel = vel_list[k]
-            if moving:
-                ref_pos = [
-                    ref_pos[0],
-                    ref_pos[1] + surf.drive_amplitude * math.sin(drive_w * t),
-                    ref_pos[2],
-                ]
-                ref_vel = [
-                    ref_vel[0],
-                    ref_vel[1] + surf.drive_amplitude * drive_w * math.cos(drive_w * t),
-                    ref_vel[2],
-                ]
-            target = force_list[k]
-            control(target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
-            step2(m, d)
-            if mode_code != ADAPTIVE:
-                k += 1
-            sample = ctl.sample
-            height = sample[14] - ref_pos[2]
-            if detector is not None:
-                det = detector.update(
-                    i * 1_000_000,
-                    ctl.velocity_tool,
-                    ctl.force_tool,
-                    np.array([target]),
-                    [height] if aux_names else None,
+        # No cyclic garbage comes from the loop (floats, tuples, lists that die young), but the
+        # allocations trigger the collector every few steps, a few % of the run: pause it.
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        try:
+            for i in range(n):
+                t = i * TIMESTEP
+                if not idle or i == begin:
+                    driver.before_step(i, k)
+                step1(m, d)
+                if detector is not None:
+                    # The rest test only matters in ADAPTIVE, whose steps keep adaptive_speed fresh.
+                    sigma = sched.update(t, abnormal, ctl.adaptive_speed)
+                    mode_code = float(sched.mode)
+                ref_pos = pos_list[k]
+                ref_vel = vel_list[k]
+                if moving:
+                    ref_pos = [
+                        ref_pos[0],
+                        ref_pos[1] + surf.drive_amplitude * math.sin(drive_w * t),
+                        ref_pos[2],
+                    ]
+                    ref_vel = [
+                        ref_vel[0],
+                        ref_vel[1] + surf.drive_amplitude * drive_w * math.cos(drive_w * t),
+                        ref_vel[2],
+                    ]
+                target = force_list[k]
+                control(
+                    target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE
                 )
-                abnormal = bool(det.abnormal)
-                score = float(det.abnormal_score)
-            _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score, height)
-            if i >= watch_from:
-                driver.after_step(i, target, sample[2])
-            if i % 100 == 0:
-                fmax = float(np.abs(state[:3]).max())
-                max_force = max(max_force, fmax)
-                margin = float(min((qpos - JOINT_LOWER).min(), (JOINT_UPPER - qpos).min()))
-                min_margin = min(min_margin, margin)
-                if (
-                    not math.isfinite(fmax)
-                    or fmax > MAX_TOOL_FORCE
-                    or float(np.abs(qvel).max()) > MAX_JOINT_SPEED
-                    or margin < 0.005
-                ):
-                    raise SimulationError(
-                        f"scenario {spec.name} seed {spec.seed}: unstable at t={t:.3f} s "
-                        f"(max |force| {fmax:.1f} N, max joint speed "
-                        f"{float(np.abs(qvel).max()):.2f} rad/s, joint-limit margin "
-                        f"{margin:.4f} rad)"
+                step2(m, d)
+                if mode_code != ADAPTIVE:
+                    k += 1
+                sample = ctl.sample
+                height = sample[14] - ref_pos[2]
+                if detector is not None:
+                    det = detector.update(
+                        i * 1_000_000,
+                        ctl.velocity_tool,
+                        ctl.force_tool,
+                        np.array([target]),
+                        [height] if aux_names else None,
                     )
+                    abnormal = bool(det.abnormal)
+                    score = float(det.abnormal_score)
+                _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score, height)
+                if i >= watch_from:
+                    driver.after_step(i, target, sample[2])
+                if i % 100 == 0:
+                    fmax = float(np.abs(state[:3]).max())
+                    max_force = max(max_force, fmax)
+                    margin = float(min((qpos - JOINT_LOWER).min(), (JOINT_UPPER - qpos).min()))
+                    min_margin = min(min_margin, margin)
+                    if (
+                        not math.isfinite(fmax)
+                        or fmax > MAX_TOOL_FORCE
+                        or float(np.abs(qvel).max()) > MAX_JOINT_SPEED
+                        or margin < 0.005
+                    ):
+                        raise SimulationError(
+                            f"scenario {spec.name} seed {spec.seed}: unstable at t={t:.3f} s "
+                            f"(max |force| {fmax:.1f} N, max joint speed "
+                            f"{float(np.abs(qvel).max()):.2f} rad/s, joint-limit margin "
+                            f"{margin:.4f} rad)"
+                        )
+        finally:
+            if gc_was_enabled:
+                gc.enable()
         return self._episode(rec, driver.events(), max_force, min_margin)
 
     def _episode(
