@@ -158,6 +158,93 @@ class ReferenceController:
     and rotation matrix as 24 floats) and `mu` the fitted friction coefficient.
     """
 
+    # Slots: at 1 kHz the attribute and method look-ups of a plain instance of this many
+    # attributes (a dict without shared keys) cost a few % of the step. "__dict__" keeps
+    # instances open to other attributes (the benches wrap `step` on the instance).
+    __slots__ = (
+        "_J",
+        "__dict__",
+        "_a_ft",
+        "_a_n",
+        "_a_yield",
+        "_attached",
+        "_bias",
+        "_contact_threshold",
+        "_cos_max_tilt",
+        "_ctrl",
+        "_damping_floor",
+        "_dc_rot",
+        "_dc_trans",
+        "_deadband",
+        "_dev",
+        "_f_err_prev",
+        "_f_int",
+        "_ff_gain",
+        "_fm",
+        "_fm_mv",
+        "_ft",
+        "_ft_to_tool",
+        "_guard_zones",
+        "_hold_err2",
+        "_int_decay",
+        "_jac",
+        "_jac_t",
+        "_jacp",
+        "_jacr",
+        "_kc_rot",
+        "_kc_trans",
+        "_max_force2",
+        "_max_offset",
+        "_max_rot_velocity",
+        "_max_spring_force",
+        "_max_spring_torque",
+        "_max_torque2",
+        "_n_hat",
+        "_offset",
+        "_p_rls",
+        "_posture",
+        "_q_sp",
+        "_qpos",
+        "_quat_d",
+        "_quat_meas",
+        "_qvel",
+        "_qvel_all",
+        "_r_int",
+        "_ret_rot_step",
+        "_rot_attached",
+        "_rot_ki",
+        "_rot_kp",
+        "_state_mv",
+        "_steps",
+        "_t_int",
+        "_tau",
+        "_tau_arm",
+        "_tool_com_z",
+        "_tool_mass",
+        "_torque_loop",
+        "_twist",
+        "_weight_z",
+        "_wrench",
+        "_x",
+        "_xmat",
+        "_z_start",
+        "adaptive_speed",
+        "braked_steps",
+        "clipped_steps",
+        "config",
+        "d",
+        "force_tool",
+        "guarded_steps",
+        "m",
+        "mu",
+        "q_posture",
+        "sample",
+        "site_id",
+        "state",
+        "torque_tool",
+        "velocity_tool",
+    )
+
     def __init__(
         self, model: mujoco.MjModel, data: mujoco.MjData, config: ControllerConfig | None = None
     ) -> None:
@@ -361,10 +448,9 @@ class ReferenceController:
         z0, z1, z2 = r02, r12, r22  # tool axis (world)
         p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
 
-        v_f = self._force_velocity(
+        v_f, o0, o1, o2 = self._force_loop(
             target_force, target_rate, f_n, p0 - x0, p1 - x1, p2 - x2, z0, z1, z2, sigma, adaptive
         )
-        o0, o1, o2 = self._integrate_force_offset(v_f, z0, z1, z2)
 
         if f_n > self._contact_threshold and sigma > 0.0:
             # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
@@ -449,7 +535,7 @@ class ReferenceController:
         self._wrench = wrench
         return wrench
 
-    def _force_velocity(
+    def _force_loop(
         self,
         target_force: float,
         target_rate: float,
@@ -462,13 +548,14 @@ class ReferenceController:
         z2: float,
         sigma: float,
         adaptive: bool,
-    ) -> float:
-        """V_f [m/s] along the tool axis z (3,): PID on the normal force error target_force -
-        f_n [N] plus the feed-forward of target_rate [N/s]; (ex, ey, ez) [m] is ref_pos - x.
+    ) -> tuple[float, float, float, float]:
+        """V_f [m/s] along the tool axis z (3,) and the force offset (3,) [m] (world) of the
+        reference it integrates into (+= V_f dt z, bounded in norm by max_force_offset).
 
-        Pressing deeper is held while the tool is far from its reference across the surface
-        (it was pushed or pulled away: it would only slam in on return) or returning off
-        contact."""
+        V_f: PID on the normal force error target_force - f_n [N] plus the feed-forward of
+        target_rate [N/s]; (ex, ey, ez) [m] is ref_pos - x. Pressing deeper is held while the
+        tool is far from its reference across the surface (it was pushed or pulled away: it
+        would only slam in on return) or returning off contact."""
         cfg = self.config
         err = target_force - f_n
         en = ex * z0 + ey * z1 + ez * z2
@@ -500,13 +587,6 @@ class ReferenceController:
             v_f = -lim
         if v_f > lim:
             v_f = lim
-        return v_f
-
-    def _integrate_force_offset(
-        self, v_f: float, z0: float, z1: float, z2: float
-    ) -> tuple[float, float, float]:
-        """The force offset (3,) [m] of the reference, world: += V_f dt along the tool axis z,
-        bounded in norm by max_force_offset."""
         o0, o1, o2 = self._offset
         o0 += v_f * _DT * z0
         o1 += v_f * _DT * z1
@@ -515,9 +595,8 @@ class ReferenceController:
         if n_off > self._max_offset:
             k = self._max_offset / n_off
             o0, o1, o2 = o0 * k, o1 * k, o2 * k
-        offset = (o0, o1, o2)
-        self._offset = offset
-        return offset
+        self._offset = (o0, o1, o2)
+        return v_f, o0, o1, o2
 
     def _update_contact_normal(
         self, rot: list[float], wrench: tuple[float, ...], v0: float, v1: float, v2: float

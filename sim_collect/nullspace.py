@@ -27,7 +27,8 @@ class PostureProjector:
     def __init__(self, n_joints: int, damping_lambda: float, kp: float, kd: float) -> None:
         self._lam = damping_lambda * np.eye(6)
         self._eye = np.eye(n_joints)
-        self._kp, self._kd = kp, kd
+        # 0-d arrays: a Python float operand costs a scalar conversion per ufunc call.
+        self._kp, self._kd = np.array(kp), np.array(kd)
         self._a = np.zeros((6, 6))
         self._j = np.zeros((6, n_joints))  # J, contiguous (the caller's is a slice of (6, nv))
         self._null = np.zeros((n_joints, n_joints))
