@@ -467,7 +467,11 @@ class ReferenceController:
             d0, d1, d2 = self._yield_setpoint(x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2)
             vd0 = vd1 = vd2 = 0.0  # damped toward rest (see _impedance_wrench)
         else:
-            d0, d1, d2, rv0, rv1, rv2 = self._return_setpoint(f_n, z0, z1, z2)
+            if self._attached:
+                d0, d1, d2 = self._dev
+                rv0 = rv1 = rv2 = 0.0
+            else:
+                d0, d1, d2, rv0, rv1, rv2 = self._return_setpoint(f_n, z0, z1, z2)
             if not self._rot_attached:
                 self._return_rotation_setpoint(quat)
             # v_d = V_VMP + V_f (along the tool axis) + the set-point's return velocity.
@@ -477,14 +481,12 @@ class ReferenceController:
         if not self._rot_attached:
             quat = self._q_sp
 
-        eo0, eo1, eo2 = self._orientation_error(quat, rot)
         self._impedance_wrench(
             p0 + o0 + d0 - x0,
             p1 + o1 + d1 - x1,
             p2 + o2 + d2 - x2,
-            eo0,
-            eo1,
-            eo2,
+            quat,
+            rot,
             vd0,
             vd1,
             vd2,
@@ -756,10 +758,9 @@ class ReferenceController:
         """NORMAL / RECOVERY: the set-point deviation delta (3,) [m] shrunk toward 0 at most
         return_speed, or return_speed_contact in contact (f_n [N]) or within approach_distance
         of the nominal depth along the tool axis z (3,) (the tool must touch down gently), and
-        the return velocity (3,) [m/s] that adds to v_d; it reattaches on reaching 0."""
+        the return velocity (3,) [m/s] that adds to v_d; it reattaches on reaching 0. Only
+        called while detached."""
         d0, d1, d2 = self._dev
-        if self._attached:
-            return d0, d1, d2, 0.0, 0.0, 0.0
         cfg = self.config
         rv0 = rv1 = rv2 = 0.0
         above = -(d0 * z0 + d1 * z1 + d2 * z2)
@@ -787,36 +788,13 @@ class ReferenceController:
         self._q_sp = self._toward(qw, qx, qy, qz, 0.0, self._ret_rot_step)
         self._rot_attached = self._q_sp == quat
 
-    @staticmethod
-    def _orientation_error(quat: list[float], rot: list[float]) -> tuple[float, float, float]:
-        """e_rot (3,) [rad], world: the vee of the skew part of R_sp R^T, R_sp from the
-        orientation set-point quat (4,) (w, x, y, z), R from rot (9,) row-major."""
-        qw, qx, qy, qz = quat
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
-        # R_sp, row-major.
-        c00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        c01 = 2.0 * (qx * qy - qz * qw)
-        c02 = 2.0 * (qx * qz + qy * qw)
-        c10 = 2.0 * (qx * qy + qz * qw)
-        c11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        c12 = 2.0 * (qy * qz - qx * qw)
-        c20 = 2.0 * (qx * qz - qy * qw)
-        c21 = 2.0 * (qy * qz + qx * qw)
-        c22 = 1.0 - 2.0 * (qx * qx + qy * qy)
-        return (
-            0.5 * ((c20 * r10 + c21 * r11 + c22 * r12) - (c10 * r20 + c11 * r21 + c12 * r22)),
-            0.5 * ((c00 * r20 + c01 * r21 + c02 * r22) - (c20 * r00 + c21 * r01 + c22 * r02)),
-            0.5 * ((c10 * r00 + c11 * r01 + c12 * r02) - (c00 * r10 + c01 * r11 + c02 * r12)),
-        )
-
     def _impedance_wrench(
         self,
         ep0: float,
         ep1: float,
         ep2: float,
-        eo0: float,
-        eo1: float,
-        eo2: float,
+        quat: list[float],
+        rot: list[float],
         vd0: float,
         vd1: float,
         vd2: float,
@@ -834,14 +812,31 @@ class ReferenceController:
     ) -> None:
         """F_m = K_c e + D_c (v_d - v) (6,) [N, N*m], world, into the wrench buffer.
 
-        ep = x_sp - x (3,) [m] and eo (3,) [rad] are the position and orientation errors, v_d
-        (3,) [m/s] and w_d (3,) [rad/s] (V_r + V_t) the desired velocities, v, w the measured
-        ones. K_c = sigma (kc_trans, kc_rot), each error clipped so that the spring term stays
-        within max_spring_force / max_spring_torque (counted in clipped_steps); D_c = max(sigma,
-        damping_floor) (dc_trans, dc_rot). ADAPTIVE damps toward rest instead (v_d = 0: the held
-        reference velocity would drive the soft arm) and brakes the tool above
-        max_adaptive_speed: the safe-compliance departure from eq. 7.
+        ep = x_sp - x (3,) [m] is the position error; the orientation error e_rot (3,) [rad] is
+        the vee of the skew part of R_sp R^T, R_sp from the set-point quaternion quat (4,) (w, x,
+        y, z), R from rot (9,) row-major. v_d (3,) [m/s] and w_d (3,) [rad/s] (V_r + V_t) are
+        the desired velocities, v, w the measured ones. K_c = sigma (kc_trans, kc_rot), each
+        error clipped so that the spring term stays within max_spring_force / max_spring_torque
+        (counted in clipped_steps); D_c = max(sigma, damping_floor) (dc_trans, dc_rot). ADAPTIVE
+        damps toward rest instead (v_d = 0: the held reference velocity would drive the soft
+        arm) and brakes the tool above max_adaptive_speed: the safe-compliance departure from
+        eq. 7.
         """
+        qw, qx, qy, qz = quat
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+        # R_sp, row-major.
+        c00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        c01 = 2.0 * (qx * qy - qz * qw)
+        c02 = 2.0 * (qx * qz + qy * qw)
+        c10 = 2.0 * (qx * qy + qz * qw)
+        c11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        c12 = 2.0 * (qy * qz - qx * qw)
+        c20 = 2.0 * (qx * qz - qy * qw)
+        c21 = 2.0 * (qy * qz + qx * qw)
+        c22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        eo0 = 0.5 * ((c20 * r10 + c21 * r11 + c22 * r12) - (c10 * r20 + c11 * r21 + c12 * r22))
+        eo1 = 0.5 * ((c00 * r20 + c01 * r21 + c02 * r22) - (c20 * r00 + c21 * r01 + c22 * r02))
+        eo2 = 0.5 * ((c10 * r00 + c11 * r01 + c12 * r02) - (c00 * r10 + c01 * r11 + c02 * r12))
         kt, kr = sigma * self._kc_trans, sigma * self._kc_rot
         s_d = sigma if sigma >= self._damping_floor else self._damping_floor
         dtr, drr = s_d * self._dc_trans, s_d * self._dc_rot
@@ -900,18 +895,18 @@ class ReferenceController:
         self._jac_t.dot(self._fm, self._tau)
         np.add(self._tau_arm, self._bias, ctrl)
         posture.add_torque(ctrl, self._qpos, self._qvel)
-        self._limit_guard(soft)
-
-    def _limit_guard(self, soft: bool) -> None:
-        """Add the joint-limit guard torque (module docstring) to data.ctrl (N_JOINTS,) where a
-        joint is within limit_zone (soft: out of NORMAL) or normal_limit_zone of a limit."""
+        # The joint-limit guard, unless every joint is strictly inside bounds a hair
+        # (_GUARD_SLACK) inside its zone, so surely at least `zone` from both limits (the common
+        # case, tested in C-level comparisons). Joints nearer (or NaN) go on to the exact test.
         zone, inner_low, inner_high = self._guard_zones[soft]
-        # The common case, in C-level comparisons: every joint strictly inside bounds a hair
-        # (_GUARD_SLACK) inside the zone, so surely at least `zone` from both limits. Joints
-        # nearer (or NaN) go on to the exact test in array code.
         q_list = self._qpos.tolist()
-        if all(map(_lt, inner_low, q_list)) and all(map(_lt, q_list, inner_high)):
-            return
+        if not (all(map(_lt, inner_low, q_list)) and all(map(_lt, q_list, inner_high))):
+            self._limit_guard(zone)
+
+    def _limit_guard(self, zone: float) -> None:
+        """Add the joint-limit guard torque (module docstring) to data.ctrl (N_JOINTS,) where a
+        joint is within `zone` [rad] (limit_zone out of NORMAL, else normal_limit_zone) of a
+        limit."""
         cfg = self.config
         q = self._qpos
         low = q - JOINT_LOWER
