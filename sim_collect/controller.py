@@ -448,10 +448,12 @@ class ReferenceController:
         z0, z1, z2 = r02, r12, r22  # tool axis (world)
         p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
 
+        # V_f and the force offset o: the nominal set-point is x_n = ref_pos + o.
         v_f, o0, o1, o2 = self._force_loop(
             target_force, target_rate, f_n, p0 - x0, p1 - x1, p2 - x2, z0, z1, z2, sigma, adaptive
         )
 
+        # V_r (+ V_t) and the orientation reference R_d: in contact only.
         if f_n > self._contact_threshold and sigma > 0.0:
             # In ADAPTIVE the measured force is the disturbance's, not the surface's: hold the
             # friction fit and the normal estimate.
@@ -463,6 +465,7 @@ class ReferenceController:
             wr0 = wr1 = wr2 = 0.0
             quat = self._quat_d
 
+        # The set-point deviation delta of the mode transitions, and v_d.
         if adaptive:
             d0, d1, d2 = self._yield_setpoint(x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2)
             vd0 = vd1 = vd2 = 0.0  # damped toward rest (see _impedance_wrench)
@@ -481,6 +484,7 @@ class ReferenceController:
         if not self._rot_attached:
             quat = self._q_sp
 
+        # F_m with x_sp = x_n + delta, then the joint torques.
         self._impedance_wrench(
             p0 + o0 + d0 - x0,
             p1 + o1 + d1 - x1,

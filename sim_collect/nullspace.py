@@ -31,6 +31,7 @@ class PostureProjector:
         self._kp, self._kd = np.array(kp), np.array(kd)
         self._a = np.zeros((6, 6))
         self._j = np.zeros((6, n_joints))  # J, contiguous (the caller's is a slice of (6, nv))
+        self._j_t = self._j.T
         self._null = np.zeros((n_joints, n_joints))
         self.null_kp = np.zeros((n_joints, n_joints))
         self.null_kd = self._null if kd == 1.0 else np.zeros((n_joints, n_joints))
@@ -44,10 +45,10 @@ class PostureProjector:
         # keyword parsing are a measurable part of a 6x6 product (same BLAS calls, same results).
         # A contiguous copy of J: the products of a strided slice go through a copy each.
         np.copyto(self._j, J)
-        J = self._j
-        A = J.dot(J.T, self._a)
+        J, J_t = self._j, self._j_t
+        A = J.dot(J_t, self._a)
         np.add(A, self._lam, A)
-        null = J.T.dot(_solve(A, J), self._null)
+        null = J_t.dot(_solve(A, J), self._null)
         np.subtract(self._eye, null, null)
         np.multiply(null, self._kp, self.null_kp)
         if self.null_kd is not null:  # kd == 1 keeps N itself: 1.0 * x == x
