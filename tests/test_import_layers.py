@@ -24,7 +24,15 @@ LAYERS: tuple[tuple[tuple[str, ...], ...], ...] = (
     (("training",), ("sim_collect",)),
     (("export.builder",), ("export.calibration",)),
     (("sim_collect.closed_loop",),),
-    (("forcewatch.cli", "forcewatch.commands", "forcewatch.__main__"),),
+    (
+        (
+            "forcewatch.cli",
+            "forcewatch.commands",
+            "forcewatch.__main__",
+            "forcewatch.incremental",
+            "forcewatch.summary",
+        ),
+    ),
 )
 
 # The runtime a controller process links: none of these may be imported there, at any depth of

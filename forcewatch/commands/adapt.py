@@ -29,7 +29,7 @@ def check(
 ) -> None:
     """Fail unless every old member's files are byte-identical in the new mixture."""
     with user_errors():
-        from sim_collect.closed_loop.adapt import check_members_unchanged
+        from forcewatch.incremental import check_members_unchanged
 
         for c in check_members_unchanged(old, new):
             typer.echo(f"unchanged {c['member']}/{c['file']} sha256 {c['sha256']}")
@@ -49,7 +49,7 @@ def compare(
     """Compare bundles run in closed loop on the same episodes: recovery, stuck, latency."""
     with user_errors():
         from forcewatch.base.files import atomic_write_json
-        from sim_collect.closed_loop.adapt import compare as compare_runs
+        from forcewatch.incremental import compare as compare_runs
 
         if len(runs) < 2 or len(runs) % 2:
             raise typer.BadParameter(
@@ -73,7 +73,7 @@ def share(
     """Each member's likelihood share on the windows of each dataset split."""
     with user_errors():
         from forcewatch.base.files import atomic_write_json
-        from sim_collect.closed_loop.adapt import member_share, share_lines
+        from forcewatch.incremental import member_share, share_lines
 
         shares = []
         for spec in datasets:
@@ -95,7 +95,7 @@ def show(
     """Print a comparison (and member shares) side by side."""
     with user_errors():
         from export.runtime.bundle import read_json
-        from sim_collect.closed_loop.adapt import report_lines, share_lines
+        from forcewatch.incremental import report_lines, share_lines
 
         for line in report_lines(read_json(comparison, "adapt comparison")):
             typer.echo(line)

@@ -33,7 +33,7 @@ def report(
 ) -> None:
     """Calibration figures, demo outcomes and plot paths, plus the reports given."""
     with user_errors():
-        from sim_collect.closed_loop.report import SummaryInputs, summary_lines
+        from forcewatch.summary import SummaryInputs, summary_lines
 
         inputs = SummaryInputs(
             evaluate=tuple(evaluate or ()),

@@ -1,1 +1,1 @@
-"""Tests of the forcewatch command line, packaging and end-to-end walkthroughs."""
+"""Tests of forcewatch/: the command line, the incremental loop and summary, packaging."""

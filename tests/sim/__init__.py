@@ -1,1 +1,1 @@
-"""Tests of the simulator, reference controller, episodes and closed loop (sim_collect/)."""
+"""Tests of sim_collect/: the simulator, reference controller, episodes and closed-loop runs."""

@@ -23,10 +23,10 @@ from typer.testing import CliRunner
 
 from export.errors import ExportError
 from forcewatch.cli import build_app
+from forcewatch.incremental import check_members_unchanged
 from pipeline.episode import EpisodeLog, Event
 from pipeline.ingest import read_episode
 from pipeline.schema import Mode
-from sim_collect.closed_loop.adapt import check_members_unchanged
 from sim_collect.closed_loop.recording import EpisodeRecording
 from sim_collect.closed_loop.stuck import judge_stuck
 from tests.bundle_factory import BandScorer, calibrate_by_hand, make_mixture, make_module_bundle

@@ -83,7 +83,7 @@ def summary_lines(
         lines.append(f"evaluate {result['bundle']} on unseen episodes ({evaluated}):")
         lines += format_tables(result)
     if inputs.adapt is not None and inputs.adapt.is_file():
-        from sim_collect.closed_loop.adapt import report_lines, share_lines
+        from forcewatch.incremental import report_lines, share_lines
 
         lines += report_lines(json.loads(inputs.adapt.read_text()))
         lines.append(f"adapt comparison {inputs.adapt}")
