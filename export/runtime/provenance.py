@@ -74,7 +74,7 @@ def bundle_recipe(bundle: BundleInfo) -> Path | None:
     """The recipe calibration.json records (`method.recipe`), else the one the first member's
     dataset was built from (info.json `provenance.recipe`), each tried as given, then relative
     to the working folder and this repository; None when none is found."""
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]  # export/runtime/provenance.py
     recorded: list[str] = []
     if bundle.is_calibrated:
         method = json.loads(bundle.calibration_path.read_text()).get("method", {})

@@ -260,14 +260,23 @@ def run_demo(
     return summary
 
 
+def simulator_sources() -> list[Path]:
+    """The files that decide what the simulated controller does: sim_collect/*.py and the
+    runtime contract it follows (the Detection type and the gain law of eqs. 7/8); the
+    closed-loop bookkeeping in sim_collect/closed_loop/ is not among them."""
+    import sim_collect
+    from export.runtime import detection, gain_law
+
+    core = sorted(Path(sim_collect.__file__).parent.glob("*.py"))
+    return [*core, Path(detection.__file__), Path(gain_law.__file__)]
+
+
 def simulator_sha256() -> str:
-    """sha256 over the simulator's sources (sim_collect/*.py): which controller ran the demo."""
+    """sha256 over `simulator_sources()` (names and bytes): which controller ran the demo."""
     import hashlib
 
-    import sim_collect
-
     h = hashlib.sha256()
-    for path in sorted(Path(sim_collect.__file__).parent.glob("*.py")):
+    for path in simulator_sources():
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
 

@@ -94,3 +94,13 @@ def test_demo_cli_writes_plots_and_summary(band_bundle: Path, tmp_path: Path) ->
     assert entry["false_alarms"] == 0 and not entry["stuck"]
     assert entry["final_mode"] == Mode.NORMAL.name
     assert "final mode" in res.output
+
+
+def test_the_simulator_hash_covers_the_controller_contract_in_the_runtime() -> None:
+    """The gain law and Detection moved to export.runtime; the controller still follows them,
+    so a change there must change the hash `adapt compare` checks (same simulator or not)."""
+    from sim_collect.closed_loop.demo import simulator_sources
+
+    names = {p.name for p in simulator_sources()}
+    assert {"controller.py", "runner.py", "gain_law.py", "detection.py"} <= names
+    assert "demo.py" not in names  # closed-loop bookkeeping does not change the physics
