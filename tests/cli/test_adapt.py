@@ -200,6 +200,8 @@ def test_add_to_makes_a_two_member_bundle_with_member_1_unchanged(
     assert res.exit_code == 0, res.output
     checked = check_members_unchanged(first, second / "mixture.json")
     assert {c["file"] for c in checked} == {"model.safetensors", "model.json"}
+    res = runner.invoke(app, ["adapt", "check", str(first), str(second / "mixture.json")])
+    assert res.exit_code == 0 and res.output.count("unchanged member_0/") == 2, res.output
     res = runner.invoke(
         app,
         [
@@ -225,6 +227,8 @@ def test_add_to_makes_a_two_member_bundle_with_member_1_unchanged(
     weights.write_bytes(bytes(data))
     with pytest.raises(ExportError, match=r"model\.safetensors: sha256 .* differs from"):
         check_members_unchanged(first, second / "mixture.json")
+    res = runner.invoke(app, ["adapt", "check", str(first), str(second / "mixture.json")])
+    assert res.exit_code == 1 and "error: " in res.output and "differs from" in res.output
 
 
 def test_demo_refuses_zero_episodes(tmp_path: Path) -> None:
@@ -234,3 +238,40 @@ def test_demo_refuses_zero_episodes(tmp_path: Path) -> None:
     assert res.exit_code == 1
     assert "error: demo: need at least one scenario and one episode (got 0)" in res.output
     assert not (tmp_path / "summary.json").exists()
+
+
+def test_the_adapt_and_report_verbs_compare_bundles_from_their_files(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    """`forcewatch adapt compare/show` and `forcewatch report` (what `make adapt` and `make
+    all` call) on the two demos of the fixture: same seeds, one column per bundle."""
+    root = recordings["never"].parent
+    app, runner = build_app(), CliRunner()
+    out = tmp_path / "comparison.json"
+    pairs = [str(root / "never"), str(root / "demo_never")]
+    pairs += [str(root / "narrow"), str(root / "demo_narrow")]
+    res = runner.invoke(
+        app,
+        [
+            "adapt",
+            "compare",
+            str(recordings["narrow"] / "manifest.json"),
+            *pairs,
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    comparison = json.loads(out.read_text())
+    assert comparison["same_episodes"] and len(comparison["bundles"]) == 2
+    never, narrow = (c["closed_loop"] for c in comparison["bundles"])
+    assert (never["back_to_normal"], narrow["back_to_normal"]) == (1, 0)
+    res = runner.invoke(app, ["adapt", "show", str(out)])
+    assert res.exit_code == 0, res.output
+    assert res.output.startswith("adapt: member 2 trained on 1 stuck of 1 closed-loop episodes")
+    res = runner.invoke(app, ["adapt", "compare", str(out), pairs[0], "--out", str(out)])
+    assert res.exit_code == 2 and "needs BUNDLE DEMO_DIR pairs, got 1 path(s)" in res.output
+    # The bundles were calibrated by hand (no figures): report says so in one line.
+    res = runner.invoke(app, ["report", str(root / "narrow"), str(root / "demo_narrow")])
+    assert res.exit_code == 0, res.output
+    assert "calibration.json holds no calibration figures" in res.output
