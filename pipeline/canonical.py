@@ -80,7 +80,6 @@ class CanonicalWriter:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._atomic = AtomicFile(self.path)
-        self._tmp = self._atomic.tmp
         self._writer: Any = None
         self.rows = 0
 
@@ -89,7 +88,7 @@ class CanonicalWriter:
         _, pq = _arrow()
         table = _table(block, f"{self.path} rows {self.rows}..")
         if self._writer is None:
-            self._writer = pq.ParquetWriter(str(self._tmp), table.schema)
+            self._writer = pq.ParquetWriter(str(self._atomic.tmp), table.schema)
         self._writer.write_table(table)
         self.rows += len(block)
 
