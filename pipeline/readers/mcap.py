@@ -1,6 +1,7 @@
-"""MCAP reader: ros2msg (mcap_ros2), ros1msg (mcap_ros1) and JSON channels, streamed in file order.
+"""MCAP reader: ros2msg (rosbags, else mcap_ros2: `ros2_cdr`), ros1msg (mcap_ros1) and JSON
+channels, streamed in file order.
 
-Messages are read chunk by chunk with mcap's own record classes (one chunk in memory at a time),
+Messages are read chunk by chunk (one chunk in memory at a time; `_chunk_messages`),
 since mcap 1.6.0's SeekingReader in file order decompresses the whole file first. Files without
 a summary, or whose summary lacks schema/channel records (where the SeekingReader raises
 KeyError, DESIGN.md pitfalls, or a summary of schemas only lists no topics), or whose summary
@@ -26,14 +27,13 @@ from typing import IO, Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
-from mcap.exceptions import InvalidMagic, McapError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Metadata, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
-from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from zstandard import ZstdError
 
 from pipeline.errors import ReaderError
@@ -52,6 +52,7 @@ from pipeline.readers.guards import (
     topic_not_found,
     truncated,
 )
+from pipeline.readers.ros2_cdr import Ros2CdrDecoderFactory
 
 _READ_ERRORS = (
     McapError,
@@ -66,6 +67,9 @@ _READ_ERRORS = (
 
 
 _DATA_END_OPCODE = int(Opcode.DATA_END)
+_MESSAGE_OPCODE = int(Opcode.MESSAGE)
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 CONTENT_TYPE_KEY = "content_type"
 JSON_CONTENT_TYPE = "application/json"
 STRING_TYPE = "std_msgs/msg/String"
@@ -95,7 +99,7 @@ class _JsonDecoderFactory(DecoderFactory):
 
 
 def _decoder_factories() -> list[DecoderFactory]:
-    return [Ros2DecoderFactory(), Ros1DecoderFactory(), _JsonDecoderFactory()]
+    return [Ros2CdrDecoderFactory(), Ros1DecoderFactory(), _JsonDecoderFactory()]
 
 
 @dataclass
@@ -268,9 +272,7 @@ class McapLogReader:
                 chunk = Chunk.read(ReadDataStream(stream))
                 if chunk.uncompressed_crc == 0 and not self._data_crc_checked:
                     self._check_data_crc(stream)  # a chunk without a CRC of its own
-                for record in breakup_chunk(chunk, validate_crc=True):
-                    if isinstance(record, McapMessage) and record.channel_id in ids:
-                        yield record
+                yield from _chunk_messages(chunk, ids)
 
     def _check_data_crc(self, stream: IO[bytes]) -> None:
         """Check the data-section CRC once (the seeking path meets a chunk written without a
@@ -358,6 +360,42 @@ class McapLogReader:
     def metadata(self) -> dict[str, dict[str, str]]:
         """MCAP metadata records by name."""
         return {name: dict(values) for name, values in self._index.metadata.items()}
+
+
+def _chunk_messages(chunk: Chunk, ids: set[int]) -> Iterator[McapMessage]:
+    """Message records of the channels `ids` in one chunk, in chunk order.
+
+    mcap's `breakup_chunk` builds a record object for every record in the chunk, through a
+    Python stream with 4-5 calls per field; that was 40 % of reading a 12 s episode, once per
+    topic (0.42 s against 0.07 s here per topic of 12 000 messages; MCAP rows of
+    `tests/bench/bench_readers.py`: 15 k msg/s bare, 37 k msg/s ours with `ros2_cdr`). Here the
+    library decompresses the chunk and checks its CRC, and only the record heads are unpacked,
+    so records of other channels are skipped without being built.
+    """
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(size) if size else b""
+    pos = 0
+    while pos < size:
+        if pos + _RECORD_HEAD.size > size:
+            raise EndOfFile()
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        body = pos + _RECORD_HEAD.size
+        pos = body + length
+        if pos > size:
+            raise EndOfFile()
+        if opcode != _MESSAGE_OPCODE:
+            continue
+        if length < _MESSAGE_HEAD.size:
+            raise McapError(f"message record of {length} bytes in a chunk")
+        channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+        if channel_id in ids:
+            yield McapMessage(
+                channel_id=channel_id,
+                sequence=sequence,
+                log_time=log_time,
+                publish_time=publish_time,
+                data=data[body + _MESSAGE_HEAD.size : pos],
+            )
 
 
 def _summary_crc_ok(stream: IO[bytes]) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import re
 import sqlite3
+import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import pytest
 import yaml
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.writer import CompressionType, IndexType, Writer
+from mcap_ros2._dynamic import generate_dynamic
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2 import Writer as Rosbag2Writer
 from rosbags.serde import SerdeError
@@ -88,22 +90,51 @@ def test_service_event_topic_in_a_bare_mcap_is_one_line(tmp_path: Path) -> None:
     )
 
 
-def test_schema_the_ros2_parser_rejects_is_one_line(tmp_path: Path) -> None:
-    path = tmp_path / "odd.mcap"
+def _one_schema_mcap(path: Path, name: str, text: bytes, data: bytes) -> Path:
+    """An MCAP of one cdr message on /odd with a ros2msg schema `name` of `text`."""
     with path.open("wb") as stream:
         writer = Writer(stream)
         writer.start(profile="ros2", library="test")
-        schema = writer.register_schema("lab_msgs/msg/Odd_Name", "ros2msg", b"float64 x\n")
+        schema = writer.register_schema(name, "ros2msg", text)
         channel = writer.register_channel("/odd", "cdr", schema)
-        writer.add_message(channel, log_time=1, data=b"\x00\x01\x00\x00" + bytes(8), publish_time=1)
+        writer.add_message(channel, log_time=1, data=data, publish_time=1)
         writer.finish()  # type: ignore[no-untyped-call]
+    return path
+
+
+def test_schema_the_ros2_parsers_reject_is_one_line(tmp_path: Path) -> None:
+    """A field without a name: rosbags' and mcap_ros2's parsers both refuse it."""
+    path = _one_schema_mcap(tmp_path / "odd.mcap", "lab_msgs/msg/Odd", b"float64\n", bytes(12))
     with pytest.raises(ReaderError) as exc:
         list(open_log(path).read_fields("/odd", ["x"], stamp="log"))
-    assert str(exc.value).startswith(
-        "cannot decode topic /odd in odd.mcap: bad schema lab_msgs/msg/Odd_Name ('Odd_Name' is "
-        "an invalid message name."
+    assert (
+        str(exc.value)
+        == "cannot decode topic /odd in odd.mcap: bad schema lab_msgs/msg/Odd (float64)"
     )
     assert "\n" not in str(exc.value)
+
+
+def test_a_schema_only_mcap_ros2_rejects_is_read_with_rosbags(tmp_path: Path) -> None:
+    """mcap_ros2 refuses the type name Odd_Name; rosbags' parser reads it (ros2_cdr)."""
+    data = b"\x00\x01\x00\x00" + struct.pack("<d", 2.5)
+    path = _one_schema_mcap(tmp_path / "odd.mcap", "lab_msgs/msg/Odd_Name", b"float64 x\n", data)
+    with pytest.raises(Exception, match="invalid message name"):  # the bare library
+        generate_dynamic("lab_msgs/msg/Odd_Name", "float64 x\n")
+    (chunk,) = open_log(path).read_fields("/odd", ["x"], stamp="log")
+    assert chunk.values.tolist() == [[2.5]]
+
+
+def test_trailing_bytes_rosbags_refuses_are_read_with_mcap_ros2(tmp_path: Path) -> None:
+    """A message with 8 bytes after its last field: rosbags' size check refuses it, mcap_ros2
+    reads it, and so does the reader (it falls back for that channel)."""
+    data = b"\x00\x01\x00\x00" + struct.pack("<d", 1.5) + bytes(8)
+    path = _one_schema_mcap(tmp_path / "pad.mcap", "lab_msgs/msg/P", b"float64 x\n", data)
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg("float64 x\n", "lab_msgs/msg/P"))
+    with pytest.raises(SerdeError, match="size mismatch"):  # the bare library
+        store.deserialize_cdr(data, "lab_msgs/msg/P")
+    (chunk,) = open_log(path).read_fields("/odd", ["x"], stamp="log")
+    assert chunk.values.tolist() == [[1.5]]
 
 
 # -- 4b: damaged .db3 in the middle of a read ----------------------------------------------------
@@ -236,6 +267,24 @@ def test_flipped_bit_in_a_checksummed_mcap_is_an_error(
         rf"{record}, expected: \d+, calculated: \d+\)",
         str(exc.value),
     )
+
+
+def test_a_message_record_running_past_its_chunk_is_an_error(tmp_path: Path) -> None:
+    """An uncompressed chunk without CRCs whose last message claims 64 more bytes than the
+    chunk holds: the bare chunk parser hands on the short message; the reader refuses it."""
+    path = _json_mcap(tmp_path / "long.mcap", compression=CompressionType.NONE, enable_crcs=False)
+    data = bytearray(path.read_bytes())
+    text = json.dumps({"f": VALUES[-1]}).encode()
+    at = data.index(text) - 22 - 8  # channel id, sequence, two stamps; then the length
+    (length,) = struct.unpack_from("<Q", data, at)
+    struct.pack_into("<Q", data, at, length + 64)
+    path.write_bytes(bytes(data))
+    with path.open("rb") as stream:
+        bare = [m.data for _, _, m in SeekingReader(stream).iter_messages()]
+    assert len(bare) == N and bare[-1].startswith(text)  # the next records read as its data
+    with pytest.raises(ReaderError) as exc:
+        _values(path)
+    assert str(exc.value) == f"truncated or damaged file: {path} (EndOfFile)"
 
 
 def test_damaged_summary_is_ignored_and_the_data_scanned(tmp_path: Path) -> None:
