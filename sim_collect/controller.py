@@ -33,6 +33,15 @@ soft mode never slams the tool back onto its path:
   desired velocity includes that return velocity. While delta != 0 and out of contact the force
   loop may ease but not press deeper (pressing into the air would only wind up the offset). In
   ADAPTIVE the friction fit and the normal estimate hold (the force is the disturbance's).
+- RECOVERY pace (`recovery_pace`, a departure from the paper, whose primitive resumes at full
+  pace): the movement primitive advances at sigma times its pace, its velocity and the target
+  force's rate scaled by sigma (`sim_collect.runner`), so the path speeds up with the gains.
+  Why: at full pace a soft arm lags its moving set-point, and as the gains grow the spring
+  pulls it after the path; the catch-up (up to 0.3 m/s along the path, the tool bouncing
+  4-8 mm over the surface and touching down at 0.1 m/s) re-raised the flag. Measured in closed
+  loop on seeds 500-539 (bundle sim2 of `make all`): back in NORMAL in time 21 -> 24 of 32
+  events, ADAPTIVE entries per event 1.88 -> 1.72. Open-loop episodes (training data) never
+  leave NORMAL and are unchanged.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
@@ -141,6 +150,8 @@ class ControllerConfig:
     hard_limit_kp: float = 2000.0  # N*m/rad
     max_adaptive_speed: float = 0.25  # m/s: ADAPTIVE brakes the tool above this speed
     speed_brake: float = 400.0  # N*s/m: brake gain on the speed above max_adaptive_speed
+    # RECOVERY runs the movement primitive at sigma times its pace (see the module docstring).
+    recovery_pace: bool = True
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:

@@ -63,6 +63,7 @@ AUX_SIGNALS: tuple[str, ...] = ("height_over_path",)
 _PACK_ROW = struct.Struct(f"{_ROW}d").pack_into
 _ROW_BYTES = 8 * _ROW
 ADAPTIVE = float(Mode.ADAPTIVE)
+RECOVERY = float(Mode.RECOVERY)
 MAX_JOINT_SPEED = 8.0  # rad/s: beyond this the episode counts as unstable
 MAX_TOOL_FORCE = 400.0  # N: a contact explosion
 START_HEIGHT = 0.008  # m above the surface where the sponge starts
@@ -135,6 +136,8 @@ class EpisodeSim:
         drive_w = 2.0 * math.pi / surf.drive_period
         driver = self.disturbances
         k = 0  # pattern step: held while ADAPTIVE
+        phase = 0.0  # pattern phase [steps]: advances at sigma in RECOVERY when paced
+        paced = spec.controller.recovery_pace
         abnormal: bool | None = None
         score = math.nan
         max_force = 0.0
@@ -176,12 +179,18 @@ class EpisodeSim:
                         ref_vel[2],
                     ]
                 target = force_list[k]
-                control(
-                    target, rate_list[k], ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE
-                )
+                rate = rate_list[k]
+                if paced and mode_code == RECOVERY:  # the primitive runs at sigma times its pace
+                    ref_vel = [sigma * ref_vel[0], sigma * ref_vel[1], sigma * ref_vel[2]]
+                    rate = sigma * rate
+                control(target, rate, ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
                 step2(m, d)
-                if mode_code != ADAPTIVE:
+                if paced and mode_code == RECOVERY:
+                    phase += sigma
+                    k = min(int(phase), n)
+                elif mode_code != ADAPTIVE:
                     k += 1
+                    phase = float(k)
                 sample = ctl.sample
                 height = sample[14] - ref_pos[2]
                 if detector is not None:

@@ -17,7 +17,15 @@ reads two statistics of an unloaded sample and fires when either reaches its thr
   starts; the run length, which must wait out the 1-2 cm step downs, about 175 ms.
 *Explained* unloaded samples (the gate, `gate` names a channel, e.g. `height_over_path`, the
 tool's height above its reference path [m]): an unloaded sample while the tool rides at least
-`gate_m` above its usual height counts for neither statistic and ends the unloaded run. The
+`gate_m` above its usual height counts for neither statistic and ends the unloaded run; after
+arm_s of such samples in a row the tool is taken to be airborne and the rule disarms (armed
+again once loaded for arm_s, as at the start). Why: a tool lifted off (carried up by an
+obstacle while the soft arm yields) comes back down through the gate before it loads, 10-20 ms
+of unloaded, unexplained samples, and an armed rule took that touch-down for a contact loss
+(closed loop, blocking seed 501 with bundle 3: an ADAPTIVE re-entry 1.2 s after the tray
+left). Why not on the first explained sample: a table that falls away under a tool riding on
+a raised step's top is explained for its first ~100 ms, until the tool has followed it below
+the gate (contact-loss seeds 613 and 633 were missed when any explained sample disarmed). The
 usual height `gate_offset` is calibrated: the median of the gate channel over the loaded samples
 of the normal calibration episodes (the sponge pressed in: about -4.5 mm in the simulated cell).
 Coming off a step or an obstacle the tool was riding on unloads it exactly like a falling table
@@ -298,9 +306,11 @@ def _stream(
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
     ex = explained(gate, rule)
     if ex is not None:  # an explained unloaded sample is neither unloaded nor loaded
+        ex = ex & unloaded
         unloaded = unloaded & ~ex
     n = unloaded.shape[0]
     run_u, run_l = _run_lengths(unloaded), _run_lengths(loaded)
+    run_x = None if ex is None else _run_lengths(ex)
     drop_all = np.where(unloaded, drop_fraction(force_z, command_z, rule), 0.0)
     idx = np.arange(n, dtype=np.int64)
     stat = np.zeros(n, dtype=np.float64)
@@ -313,9 +323,22 @@ def _stream(
         if armed.size == 0:
             break
         a = start + int(armed[0]) + 1  # first sample judged armed
+        if a >= n:
+            break
         stat[a:] = run_u[a:] / rule.feed_rate_hz
         drop[a:] = drop_all[a:]
         fired = np.flatnonzero((stat[a:] >= rule.threshold) | (drop[a:] >= rule.drop_threshold))
+        lifted = (
+            np.flatnonzero(run_x[a:] >= rule.arm)
+            if run_x is not None
+            else np.zeros(0, dtype=np.int64)
+        )
+        if lifted.size and (fired.size == 0 or lifted[0] < fired[0]):
+            e = a + int(lifted[0])  # airborne for arm_s: disarmed until loaded for arm_s again
+            stat[e:] = 0.0
+            drop[e:] = 0.0
+            start = e + 1
+            continue
         if fired.size == 0:
             break
         f = a + int(fired[0])
@@ -341,6 +364,7 @@ class ContactLoss:
         self._armed = False
         self._loaded = 0
         self._unloaded = 0
+        self._lifted = 0  # explained samples in a row
         self._hold = 0
         self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
         self.statistic = 0.0  # [s] the current unloaded run while armed
@@ -368,6 +392,11 @@ class ContactLoss:
         ):
             unloaded = False  # explained: counts for neither run
             force_z = -math.inf  # ... nor as loaded
+            self._lifted += 1
+            if self._lifted >= rule.arm:  # airborne: disarmed until loaded for arm_s again
+                self._armed = False
+        else:
+            self._lifted = 0
         if self._hold > 0:
             self._hold -= 1
             self.statistic = 0.0

@@ -431,3 +431,44 @@ def test_runtime_reads_the_gate_from_aux(tmp_path: Path) -> None:
     rt.reset()
     det = rt.update(0, np.zeros(6), force[0])
     assert det.abnormal and "aux" in rt.last_fault
+
+
+def test_airborne_for_arm_s_disarms_the_rule_so_the_touch_down_is_no_contact_loss() -> None:
+    """Loaded 0.5 s (armed), carried 20 mm up for 0.4 s (explained: airborne once arm_s
+    long), 30 ms back at the usual height before the sponge loads (the touch-down), loaded
+    0.5 s, then a real 0.1 s loss."""
+    parts = [(500, 10.0, -0.004), (400, 0.0, 0.02), (30, 0.0, -0.004), (500, 10.0, -0.004)]
+    parts.append((100, 0.0, -0.006))
+    fz = np.concatenate([np.full(n, f) for n, f, _ in parts])
+    height = np.concatenate([np.full(n, h) for n, _, h in parts])
+    rule = ContactLossRule(
+        0.02, gate="height_over_path", gate_m=0.005, gate_offset=-0.004, arm_s=0.3
+    )
+    stat, flag = contact_loss_stream(fz, None, rule, height)
+    touch_down = slice(900, 930)
+    assert not flag[:1430].any() and stat[touch_down].max() == 0.0
+    assert np.flatnonzero(flag)[0] == 1430 + 19  # the loss: 20 ms unloaded while armed
+    # Carried up for less than arm_s (0.2 s), the rule stays armed: the touch-down fires it.
+    short = np.concatenate([height[:700], height[900:]])
+    _, short_flag = contact_loss_stream(np.concatenate([fz[:700], fz[900:]]), None, rule, short)
+    assert np.flatnonzero(short_flag)[0] == 700 + 19
+    cl = ContactLoss(rule)
+    got = [cl.update(float(fz[i]), None, float(height[i])) for i in range(fz.shape[0])]
+    assert np.array_equal(np.array(got), flag)
+
+
+def test_a_table_falling_away_under_a_raised_step_top_is_caught() -> None:
+    """Wiping on a step's top, 16 mm above the path: the table falls away and the tool,
+    unloaded, is explained for 0.1 s until it has followed it below the gate; the rule,
+    still armed, fires 20 ms later."""
+    parts = [(500, 10.0, 0.016), (100, 0.0, 0.016), (100, 0.0, -0.01)]
+    fz = np.concatenate([np.full(n, f) for n, f, _ in parts])
+    height = np.concatenate([np.full(n, h) for n, _, h in parts])
+    rule = ContactLossRule(
+        0.02, gate="height_over_path", gate_m=0.005, gate_offset=-0.004, arm_s=0.3
+    )
+    _, flag = contact_loss_stream(fz, None, rule, height)
+    assert np.flatnonzero(flag)[0] == 600 + 19
+    cl = ContactLoss(rule)
+    got = [cl.update(float(fz[i]), None, float(height[i])) for i in range(fz.shape[0])]
+    assert np.array_equal(np.array(got), flag)

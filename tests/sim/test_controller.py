@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -15,7 +17,8 @@ from pipeline.schema import Mode
 from sim_collect.controller import ReferenceController
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
-from sim_collect.runner import run_episode
+from sim_collect.runner import EpisodeSim, run_episode
+from sim_collect.scenarios import make_scenario
 from sim_collect.scene import build_model
 from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
 
@@ -160,3 +163,64 @@ def test_a_pull_on_the_stiff_arm_does_not_drive_the_elbow_past_its_limit() -> No
     assert 0.005 < stability["min_joint_limit_margin_rad"] < 0.02
     assert stability["limit_guard_steps"] > 0
     assert [e.kind for e in ep.events] == ["dragging"]
+
+
+class WindowDetector:
+    """Abnormal from on_s to off_s [s]: drives ADAPTIVE, then RECOVERY, on a fixed schedule."""
+
+    aux_names: tuple[str, ...] = ()
+
+    def __init__(self, on_s: float, off_s: float) -> None:
+        self.on_ns, self.off_ns = round(on_s * 1e9), round(off_s * 1e9)
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def update(
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
+    ) -> Detection:
+        abnormal = self.on_ns <= t_ns < self.off_ns
+        return Detection(0.0, float(abnormal), abnormal)
+
+
+def test_recovery_runs_the_primitive_at_sigma_times_its_pace() -> None:
+    spec = make_scenario("flat", 5, 7.0)
+    unpaced = replace(spec, controller=replace(spec.controller, recovery_pace=False))
+    assert spec.controller.recovery_pace
+    paced = EpisodeSim(spec).run(WindowDetector(2.0, 2.3))
+    full = EpisodeSim(unpaced).run(WindowDetector(2.0, 2.3))
+    open_loop = EpisodeSim(spec).run()
+    mode, sigma = paced.columns["mode"], paced.columns["stiffness_scale"]
+    a = int(np.flatnonzero(mode == Mode.ADAPTIVE)[0])
+    r = int(np.flatnonzero(mode == Mode.RECOVERY)[0])
+    back = r + int(np.flatnonzero(mode[r:] == Mode.NORMAL)[0])
+    for name in ("force.z", "pos.x", "target_force.z"):  # the same up to RECOVERY
+        np.testing.assert_array_equal(paced.columns[name][:r], full.columns[name][:r])
+    # In RECOVERY the pattern step is int(a + the sum of sigma so far): the commanded target
+    # is the open-loop track's at that step (ADAPTIVE held it at a).
+    phase = np.cumsum(np.concatenate([[float(a)], sigma[r : back - 1]]))
+    steps = phase.astype(np.int64)
+    np.testing.assert_array_equal(
+        paced.columns["target_force.z"][r:back], open_loop.columns["target_force.z"][steps]
+    )
+    # Unpaced, the step runs on at one per sample from a.
+    np.testing.assert_array_equal(
+        full.columns["target_force.z"][r : r + 500],
+        open_loop.columns["target_force.z"][a : a + 500],
+    )
+
+    # Early in RECOVERY the paced tool moves slower than the unpaced one.
+    def speed(ep: Any) -> float:
+        v = np.stack([ep.columns[f"lin_vel.{c}"] for c in "xyz"], axis=1)
+        return float(np.linalg.norm(v[r : r + 500], axis=1).mean())
+
+    assert speed(paced) < 0.6 * speed(full)
+    # Open loop never leaves NORMAL: the pace changes nothing there.
+    open_unpaced = EpisodeSim(unpaced).run()
+    for name in ("force.x", "force.z", "pos.y"):
+        np.testing.assert_array_equal(open_loop.columns[name], open_unpaced.columns[name])
