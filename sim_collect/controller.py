@@ -38,10 +38,12 @@ soft mode never slams the tool back onto its path:
   force's rate scaled by sigma (`sim_collect.runner`), so the path speeds up with the gains.
   Why: at full pace a soft arm lags its moving set-point, and as the gains grow the spring
   pulls it after the path; the catch-up (up to 0.3 m/s along the path, the tool bouncing
-  4-8 mm over the surface and touching down at 0.1 m/s) re-raised the flag. Measured in closed
-  loop on seeds 500-539 (bundle sim2 of `make all`): back in NORMAL in time 21 -> 24 of 32
-  events, ADAPTIVE entries per event 1.88 -> 1.72. Open-loop episodes (training data) never
-  leave NORMAL and are unchanged.
+  4-8 mm over the surface and touching down at 0.1 m/s) re-raised the flag. Closed loop with
+  bundle sim2 of `make all` (14 s episodes, event at 3 s): on the seeds it was chosen on
+  (500-539) back in NORMAL in time 21 -> 24 of 32 events and ADAPTIVE entries per event
+  1.88 -> 1.72; with the contact-loss rule's lift-off disarm as well, on unseen seeds
+  (200-219, 700-739) back in time 37 -> 37 of 45 and entries 1.78 -> 1.62. Open-loop episodes
+  (training data) never leave NORMAL and are unchanged.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
