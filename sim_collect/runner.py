@@ -167,6 +167,9 @@ class EpisodeSim:
                     mode_code = float(sched.mode)
                 ref_pos = pos_list[k]
                 ref_vel = vel_list[k]
+                pace = paced and mode_code == RECOVERY
+                if pace:  # the primitive runs at sigma times its pace (not the surface's drive)
+                    ref_vel = [sigma * ref_vel[0], sigma * ref_vel[1], sigma * ref_vel[2]]
                 if moving:
                     ref_pos = [
                         ref_pos[0],
@@ -179,13 +182,10 @@ class EpisodeSim:
                         ref_vel[2],
                     ]
                 target = force_list[k]
-                rate = rate_list[k]
-                if paced and mode_code == RECOVERY:  # the primitive runs at sigma times its pace
-                    ref_vel = [sigma * ref_vel[0], sigma * ref_vel[1], sigma * ref_vel[2]]
-                    rate = sigma * rate
+                rate = sigma * rate_list[k] if pace else rate_list[k]
                 control(target, rate, ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
                 step2(m, d)
-                if paced and mode_code == RECOVERY:
+                if pace:
                     phase += sigma
                     k = min(int(phase), n)
                 elif mode_code != ADAPTIVE:
