@@ -273,6 +273,7 @@ class RayExecutor:
         self._ray = ray = _import_ray()
         self.max_retries = max_retries
         self._started = False
+        self._closed = False
         self._head: LocalRayHead | None = None
         if not ray.is_initialized():
             address = os.environ.get("RAY_ADDRESS") or None
@@ -311,6 +312,8 @@ class RayExecutor:
     ) -> None:
         """See Executor.map_unordered; every item is one Ray task, finished ones come first."""
         ray = self._ray
+        if self._closed:
+            raise ExecutorError("the Ray executor is closed (its tasks were stopped)")
         pending: dict[Any, int] = {
             self._task.options(name=label(item)).remote(fn, setup, item): i
             for i, item in enumerate(items)
@@ -322,10 +325,24 @@ class RayExecutor:
                     index = pending.pop(ref)
                     on_done(index, self._get(ref, label(items[index])))
         finally:
-            if pending:  # stopped early (an error, Ctrl-C): stop the other tasks and wait
-                for ref in pending:
-                    ray.cancel(ref, force=True)
-                ray.wait(list(pending), num_returns=len(pending), timeout=10.0)
+            if pending:  # stopped early (an error, Ctrl-C): stop the other tasks
+                self._stop_tasks(list(pending))
+
+    def _stop_tasks(self, refs: list[Any]) -> None:
+        """Stop running tasks before the caller cleans up what they write.
+
+        On a local instance of our own, the instance goes: its workers die with it. There,
+        `ray.cancel` of a task whose reply is in flight sometimes crashed the driver (Ray 2.58,
+        `task_manager.cc: Check failed: it != submissible_tasks_.end() Tried to complete task
+        that was not pending`, a cancel/reply race; ray-project/ray#54846), about 1 Ctrl-C in 3
+        on 2 cores. On a shared cluster the instance stays, so the tasks are cancelled.
+        """
+        if self._head is not None:
+            self.close()
+            return
+        for ref in refs:
+            self._ray.cancel(ref, force=True)
+        self._ray.wait(refs, num_returns=len(refs), timeout=10.0)
 
     def _get(self, ref: Any, name: str) -> Any:
         """A task's result; its own exception re-raised, Ray's failures as one ExecutorError."""
@@ -346,6 +363,7 @@ class RayExecutor:
 
     def close(self) -> None:
         """Shut down the Ray instance if this executor started it."""
+        self._closed = True
         if self._started:
             self._ray.shutdown()
             self._started = False

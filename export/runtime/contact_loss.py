@@ -323,8 +323,6 @@ def _stream(
         if armed.size == 0:
             break
         a = start + int(armed[0]) + 1  # first sample judged armed
-        if a >= n:
-            break
         stat[a:] = run_u[a:] / rule.feed_rate_hz
         drop[a:] = drop_all[a:]
         fired = np.flatnonzero((stat[a:] >= rule.threshold) | (drop[a:] >= rule.drop_threshold))

@@ -12,6 +12,7 @@ reader accepted before, it still accepts, with the same values.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import lru_cache, partial
 from typing import Any
 
 from mcap.decoder import DecoderFactory
@@ -20,6 +21,7 @@ from mcap_ros2.decoder import DecoderFactory as McapRos2DecoderFactory
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.msg import normalize_msgtype
+from rosbags.typesys.store import Typestore
 
 _CDR = "cdr"
 _ROS2MSG = "ros2msg"
@@ -36,14 +38,10 @@ class Ros2CdrDecoderFactory(DecoderFactory):
     ) -> Callable[[bytes], Any] | None:
         if message_encoding != _CDR or schema is None or schema.encoding != _ROS2MSG:
             return None
-        store = get_typestore(Stores.EMPTY)  # one per schema: no clash between schemas
-        typename = normalize_msgtype(schema.name)
-        try:
-            store.register(get_types_from_msg(schema.data.decode(), schema.name))
-            store.get_msgdef(typename)  # resolves nested types: KeyError for a missing one
-        except Exception:  # rosbags refuses the schema: mcap_ros2 parses (or refuses) it
+        deserialize = _rosbags_deserializer(schema.name, schema.data)
+        if deserialize is None:  # rosbags refuses the schema: mcap_ros2 parses (or refuses) it
             return self._fallback.decoder_for(message_encoding, schema)
-        return _Decoder(store.deserialize_cdr, typename, lambda: self._mcap_decoder(schema))
+        return _Decoder(deserialize, lambda: self._mcap_decoder(schema))
 
     def _mcap_decoder(self, schema: Schema) -> Callable[[bytes], Any]:
         decode = self._fallback.decoder_for(_CDR, schema)
@@ -52,17 +50,35 @@ class Ros2CdrDecoderFactory(DecoderFactory):
         return decode
 
 
+@lru_cache(maxsize=64)
+def _rosbags_deserializer(name: str, text: bytes) -> Callable[[bytes], Any] | None:
+    """rosbags' deserialiser of the ros2msg schema `name` with definition `text`; None when
+    rosbags refuses it. Cached: the reader asks once per topic read and file, and parsing a
+    schema and generating its deserialiser cost about 27 ms (a sim episode has 6 reads)."""
+    store = get_typestore(Stores.EMPTY)  # one per schema: no clash between schemas
+    typename = normalize_msgtype(name)
+    try:
+        store.register(get_types_from_msg(text.decode(), name))
+        store.get_msgdef(typename)  # resolves nested types: KeyError for a missing one
+    except Exception:
+        return None
+    return partial(_deserialize_as, store, typename)
+
+
+def _deserialize_as(store: Typestore, typename: str, data: bytes) -> Any:
+    return store.deserialize_cdr(data, typename)
+
+
 class _Decoder:
-    """rosbags' deserialiser of one type; mcap_ros2's once rosbags refuses a message."""
+    """rosbags' deserialiser of one type; mcap_ros2's once rosbags refuses a message (this
+    state is per reader and channel, so it is not cached with the deserialiser)."""
 
     def __init__(
         self,
-        deserialize: Callable[[bytes, str], Any],
-        typename: str,
+        deserialize: Callable[[bytes], Any],
         fallback: Callable[[], Callable[[bytes], Any]],
     ) -> None:
         self._deserialize = deserialize
-        self._typename = typename
         self._make_fallback = fallback
         self._fallback: Callable[[bytes], Any] | None = None
 
@@ -70,7 +86,7 @@ class _Decoder:
         if self._fallback is not None:
             return self._fallback(data)
         try:
-            return self._deserialize(data, self._typename)
+            return self._deserialize(data)
         except SerdeError:
             self._fallback = self._make_fallback()
             return self._fallback(data)
