@@ -148,8 +148,10 @@ SCORE_STEPS ?= 1
 # margin 0.1 chosen on the tuning seeds 4 050 037- (0.25 caught 4 of 6 contact losses there).
 # --contact-loss-drop gated on height_over_path: the fast trigger on a table that falls away, not
 # on coming off the step's threshold (gate measured on 4 100 037-, figures in the issue-9 note).
+# --reset-on-clear: A restarts at 0 when the flag clears (no flicker while A decays through the
+# threshold; outside-event alarms 9 -> 1 on the test suite, figures in the issue-9/10 note).
 CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1 \
-	--contact-loss-drop --contact-loss-gate height_over_path
+	--contact-loss-drop --contact-loss-gate height_over_path --reset-on-clear
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)

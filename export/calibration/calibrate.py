@@ -47,6 +47,8 @@ class CalibrationSettings:
     margin: float = 0.25
     floor_ticks: float = 3.0
     cap_factor: float = 2.0
+    # A restarts at 0 when the flag clears (export.runtime.threshold, reset_at = threshold).
+    reset_on_clear: bool = False
     grace_s: float = 0.5
     stale_periods: int = 5
     reflex: bool = (
@@ -245,7 +247,12 @@ def choose_calibration(
     q, alpha_guaranteed = conformal_quantile(maxima, alpha)
     floor = settings.floor_ticks * spread * dt
     threshold = max(q * (1.0 + settings.margin), floor)
-    rule = IntegrationRule(ref, dt, settings.cap_factor * threshold)
+    rule = IntegrationRule(
+        ref,
+        dt,
+        settings.cap_factor * threshold,
+        threshold if settings.reset_on_clear else math.inf,
+    )
     return Calibration(
         rule=rule,
         threshold=threshold,
@@ -265,6 +272,7 @@ def choose_calibration(
             "floor_ticks": settings.floor_ticks,
             "floor": floor,
             "cap_factor": settings.cap_factor,
+            "reset_on_clear": settings.reset_on_clear,
             "n_normal_episodes": len(normal),
             "mean_episode_s": float(hours.mean() * 3600.0),
             "alpha_episode_target": alpha,

@@ -4,11 +4,20 @@ Integration rule (one step per model tick, dt = 1 / dataset rate [s]; scores in 
 
     A_0 = 0
     A_k = min(A_cap, max(0, A_{k-1} + (score_reference - score_k) * dt))
+    A_k = 0                      if A_{k-1} >= reset_at > A_k   (the flag clears)
     abnormal_k = A_k >= threshold
 
 A grows while the window's log-likelihood is below the reference and climbs back down at the
 rate of the surplus when scores are normal again; the cap bounds how long recovery takes after a
 long event. A is in nat*s. The robot of the paper thresholds an integral of the same kind.
+
+`reset_at` (calibrate's `--reset-on-clear`: the threshold; inf: off, the paper's rule and that
+of a calibration.json without the key) restarts the integral when the flag clears. Why: after a
+long event A decays from the cap through the threshold while the scores are still marginal (the
+arm settling after a collision, a step edge), and without the reset A hovered at the threshold
+and the flag flickered on and off: 9 rising edges outside events on make all's unseen test
+suite (seeds 4 000 037-4 000 201), 1 with the reset, detection and latencies unchanged. A new
+alarm after the clear needs a whole threshold of shortfall again, as the first one did.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from export.runtime.reflex import ReflexRule
 CALIBRATION_FORMAT_VERSION = 1
 RULE_TEXT = (
     "A_k = min(A_cap, max(0, A_{k-1} + (score_reference - score_k) * dt)); "
+    "A_k = 0 when A_{k-1} >= reset_at > A_k; "
     "abnormal when A_k >= threshold; A_0 = 0; dt = 1 / rate_hz"
 )
 FAILSAFE_TEXT = (
@@ -46,6 +56,7 @@ class IntegrationRule:
     score_reference: float
     dt_s: float
     cap: float
+    reset_at: float = math.inf  # nat*s: A falling below it from at or above it restarts at 0
 
     def to_json(self) -> dict[str, Any]:
         """JSON form with the formula spelled out."""
@@ -54,6 +65,7 @@ class IntegrationRule:
             "score_reference": self.score_reference,
             "dt_s": self.dt_s,
             "cap": self.cap,
+            "reset_at": self.reset_at if math.isfinite(self.reset_at) else None,
             "units": "nat*s",
             "failsafe": FAILSAFE_TEXT,
         }
@@ -73,17 +85,21 @@ class AbnormalIntegrator:
     def step(self, score: float) -> float:
         """Advance A by one tick with a finite score [nat]; return the new A [nat*s]."""
         r = self.rule
-        self.value = min(r.cap, max(0.0, self.value + (r.score_reference - score) * r.dt_s))
-        return self.value
+        a = min(r.cap, max(0.0, self.value + (r.score_reference - score) * r.dt_s))
+        if self.value >= r.reset_at > a:
+            a = 0.0
+        self.value = a
+        return a
 
 
 def integrate(scores: NDArray[np.float64], rule: IntegrationRule) -> NDArray[np.float64]:
     """A (K,) for a tick-rate score stream (K,); non-finite scores leave A unchanged."""
     out = np.empty(scores.shape[0], dtype=np.float64)
-    a, ref, dt, cap = 0.0, rule.score_reference, rule.dt_s, rule.cap
+    a, ref, dt, cap, reset = 0.0, rule.score_reference, rule.dt_s, rule.cap, rule.reset_at
     for k, s in enumerate(scores.tolist()):
         if math.isfinite(s):
-            a = min(cap, max(0.0, a + (ref - s) * dt))
+            new = min(cap, max(0.0, a + (ref - s) * dt))
+            a = 0.0 if a >= reset > new else new
         out[k] = a
     return out
 
@@ -142,7 +158,10 @@ class Calibration:
             rule = data["integration_rule"]
             cal = Calibration(
                 rule=IntegrationRule(
-                    float(data["score_reference"]), float(rule["dt_s"]), float(rule["cap"])
+                    float(data["score_reference"]),
+                    float(rule["dt_s"]),
+                    float(rule["cap"]),
+                    math.inf if rule.get("reset_at") is None else float(rule["reset_at"]),
                 ),
                 threshold=float(data["threshold"]),
                 stale_periods=int(data.get("stale_periods", 5)),
@@ -169,6 +188,11 @@ class Calibration:
         if not (cal.rule.dt_s > 0 and cal.rule.cap >= cal.threshold):
             raise CalibrationError(
                 f"{source}: integration_rule needs dt_s > 0 and cap >= threshold"
+            )
+        if not cal.rule.reset_at > 0:
+            raise CalibrationError(
+                f"{source}: integration_rule reset_at must be > 0 (or null), got "
+                f"{cal.rule.reset_at}"
             )
         return cal
 

@@ -76,6 +76,13 @@ def calibrate(
             "the flag outlasts a disturbance."
         ),
     ] = 2.0,
+    reset_on_clear: Annotated[
+        bool,
+        typer.Option(
+            help="Restart the abnormal score A at 0 when the flag clears, so a flag that "
+            "clears does not flicker on and off while A hovers at the threshold."
+        ),
+    ] = False,
     contact_loss: Annotated[
         bool,
         typer.Option(
@@ -154,6 +161,7 @@ def calibrate(
             reflex=reflex,
             reflex_margin=reflex_margin,
             cap_factor=cap_factor,
+            reset_on_clear=reset_on_clear,
             contact_loss=ContactLossRule(
                 unload_fraction=contact_loss_fraction,
                 arm_s=contact_loss_arm_s,

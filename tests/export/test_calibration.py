@@ -318,11 +318,14 @@ def test_cli_calibrate_on_synthetic_logs(oracle_bundle: Path, tmp_path: Path) ->
             "--recipe",
             str(REPO / "datasets" / "sim.yaml"),
             "--allow-few-normal",  # 4 normal episodes: the bound is 1/5 per episode, warned
+            "--reset-on-clear",
         ],
     )
     assert res.exit_code == 0, res.output
     assert "warning: 4 normal episodes (0.4 min of normal work) bound false alarms" in res.output
     cal = json.loads((bundle / CALIBRATION_FILE).read_text())
+    assert cal["integration_rule"]["reset_at"] == cal["threshold"]  # the flag's clear restarts A
+    assert cal["method"]["reset_on_clear"] is True
     fig = cal["figures"]
     assert cal["method"]["n_normal_episodes"] == 4 and fig["n_events"] == 2
     assert fig["misses"] == 0, fig["events"]

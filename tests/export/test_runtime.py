@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.errors import BundleError, TamperedBundleError
+from export.errors import BundleError, CalibrationError, TamperedBundleError
 from export.runtime.bundle import (
     BUNDLE_FILE,
     CALIBRATION_FILE,
@@ -21,7 +21,7 @@ from export.runtime.bundle import (
 )
 from export.runtime.detection import Detector
 from export.runtime.detector import DetectorRuntime, decimate
-from export.runtime.threshold import AbnormalIntegrator, IntegrationRule, integrate
+from export.runtime.threshold import AbnormalIntegrator, Calibration, IntegrationRule, integrate
 from tests.bundle_factory import (
     NanAboveScorer,
     calibrate_by_hand,
@@ -107,6 +107,44 @@ def test_integration_rule_rises_on_shortfall_and_climbs_back() -> None:
     assert a[-1] == 0.0
     stream = AbnormalIntegrator(rule)
     assert [stream.step(float(s)) for s in scores] == pytest.approx(a.tolist())
+
+
+def test_reset_at_restarts_the_integral_when_the_flag_clears() -> None:
+    """With reset_at = threshold the flag clears on the same tick as without it, A is then 0,
+    and a marginal shortfall that re-crossed the threshold before does not."""
+    threshold = 0.8
+    plain = IntegrationRule(score_reference=-10.0, dt_s=0.01, cap=1.0)
+    reset = IntegrationRule(score_reference=-10.0, dt_s=0.01, cap=1.0, reset_at=threshold)
+    # An event (capped), a decay through the threshold, then marginal shortfall (5 nat, 10 ticks).
+    scores = np.array([-60.0] * 10 + [0.0] * 3 + [-15.0] * 10 + [0.0] * 100)
+    a_plain, a_reset = integrate(scores, plain), integrate(scores, reset)
+    on_plain, on_reset = a_plain >= threshold, a_reset >= threshold
+    clear = int(np.flatnonzero(on_plain[:-1] & ~on_plain[1:])[0]) + 1
+    assert on_reset[:clear].tolist() == on_plain[:clear].tolist() and not on_reset[clear]
+    assert a_reset[clear] == 0.0 and a_plain[clear] == pytest.approx(0.7)
+    assert _rises(on_plain) == 2 and _rises(on_reset) == 1  # the marginal re-cross is gone
+    assert a_reset.max(initial=0.0) == pytest.approx(1.0)
+    stream = AbnormalIntegrator(reset)
+    assert [stream.step(float(s)) for s in scores] == pytest.approx(a_reset.tolist())
+
+
+def _rises(on: np.ndarray) -> int:
+    """Rising edges of a flag series (K,), one at the start when it begins on."""
+    return int(np.count_nonzero(on[1:] & ~on[:-1])) + int(on[0])
+
+
+def test_reset_at_round_trips_in_calibration_json() -> None:
+    rule = IntegrationRule(score_reference=-10.0, dt_s=0.01, cap=2.0, reset_at=1.0)
+    cal = Calibration(rule=rule, threshold=1.0)
+    assert cal.to_json()["integration_rule"]["reset_at"] == 1.0
+    assert Calibration.from_json(cal.to_json(), "c.json").rule == rule
+    old = cal.to_json()
+    del old["integration_rule"]["reset_at"]  # a calibration.json from before the key
+    assert Calibration.from_json(old, "c.json").rule.reset_at == math.inf
+    bad = cal.to_json()
+    bad["integration_rule"]["reset_at"] = -1.0
+    with pytest.raises(CalibrationError, match=r"c\.json: integration_rule reset_at must be > 0"):
+        Calibration.from_json(bad, "c.json")
 
 
 def test_flag_follows_threshold_and_clears_after_event(bundle: Path) -> None:
