@@ -205,6 +205,7 @@ class LocalRayHead:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
+                preexec_fn=_stop_with_parent(os.getpid()),
             )
         deadline = time.monotonic() + RAY_HEAD_START_S
         while True:
@@ -231,6 +232,31 @@ class LocalRayHead:
             os.killpg(self._process.pid, signal.SIGKILL)
         self._process.wait()
         shutil.rmtree(self.temp_dir, ignore_errors=True)
+
+
+def _stop_with_parent(parent: int) -> Callable[[], None] | None:
+    """A preexec_fn (Linux) that has the kernel send SIGTERM to the child when the driver
+    process `parent` dies, and exits at once when it already has.
+
+    Why: a driver that dies without running `LocalRayHead.stop` (SIGKILL, an abort in Ray's
+    core worker) left its local Ray instance running, in a session of its own, for good: six
+    such heads were found after the Ctrl-C test's Ray crash. `ray start --block` stops its
+    services on SIGTERM. The signal follows the thread that started the head, so an executor
+    made in a short-lived thread would lose its head with that thread; the CLI makes it in the
+    main thread.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+
+    def stop_with_parent() -> None:
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:  # the driver died before prctl took effect
+            os._exit(1)
+
+    return stop_with_parent
 
 
 def _check_reachable(address: str) -> None:

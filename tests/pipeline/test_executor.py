@@ -289,6 +289,25 @@ def test_ray_collect_ctrl_c_keeps_finished_episodes(tmp_path: Path) -> None:
     assert not list(Path(tempfile.gettempdir()).glob(f"fw-ray-{proc.pid}-*"))
 
 
+def test_ray_head_stops_when_the_driver_is_killed(tmp_path: Path) -> None:
+    """A driver killed outright (SIGKILL: no Ctrl-C handling, no LocalRayHead.stop) takes its
+    local Ray instance down with it (PR_SET_PDEATHSIG on `ray start`); before, the head and its
+    services ran on, in a session of their own, after the driver was gone."""
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
+    from tests.cli.test_interrupt import _start, _wait_for
+
+    args = ["collect", "--scenario", "flat", "--episodes", "40", "--duration", "1", "--jobs", "2"]
+    proc = _start([*args, "--out", str(tmp_path / "episodes"), "--executor", "ray"], tmp_path)
+    _wait_for(proc, lambda: len(list(tmp_path.glob(".episodes.tmp-*/*.mcap"))) >= 2)
+    assert _ray_head_processes(proc.pid), "no local Ray head found while collecting"
+    proc.kill()  # the driver only: its head is in a session of its own
+    proc.communicate(timeout=30)
+    deadline = time.monotonic() + 30.0
+    while _ray_head_processes(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _ray_head_processes(proc.pid), "the local Ray head outlived its killed driver"
+
+
 def _plain(value: Any) -> Any:
     """Dataclasses, dicts and lists with every array as (dtype, shape, bytes), for ==."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
