@@ -15,9 +15,12 @@ long event. A is in nat*s. The robot of the paper thresholds an integral of the 
 of a calibration.json without the key) restarts the integral when the flag clears. Why: after a
 long event A decays from the cap through the threshold while the scores are still marginal (the
 arm settling after a collision, a step edge), and without the reset A hovered at the threshold
-and the flag flickered on and off: 9 rising edges outside events on make all's unseen test
-suite (seeds 4 000 037-4 000 201), 1 with the reset, detection and latencies unchanged. A new
-alarm after the clear needs a whole threshold of shortfall again, as the first one did.
+and the flag flickered on and off: 9 rising edges outside events on make all's test suite
+(seeds 4 000 037-4 000 201, where the flicker was found), 1 with the reset; on a fresh suite
+(4 600 037-) the learned score's 1 (+2 before a release) went to 0; in the closed loop (2
+members, seeds 9 000 000-9 000 199) ADAPTIVE entries per event 1.86 -> 1.70 and back in NORMAL
+in time 45 -> 47 of 53; detection and latencies unchanged everywhere. A new alarm after the
+clear needs a whole threshold of shortfall again, as the first one did.
 """
 
 from __future__ import annotations
