@@ -247,12 +247,15 @@ def _stop_with_parent(parent: int) -> Callable[[], None] | None:
     """
     if not sys.platform.startswith("linux"):
         return None
+    import ctypes
+
+    # Looked up here, in the driver: the child between fork and exec only makes the call (an
+    # import there could wait for good on a lock another driver thread held at the fork).
+    prctl = ctypes.CDLL(None).prctl
+    pr_set_pdeathsig = 1
 
     def stop_with_parent() -> None:
-        import ctypes
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
         if os.getppid() != parent:  # the driver died before prctl took effect
             os._exit(1)
 
