@@ -182,7 +182,7 @@ class Surface:
         elif self.kind in ("concave", "convex"):
             geoms.extend(_arc(self.kind, self.radius))
         body_pos = f"{CENTER_X} {CENTER_Y} {TOP_Z}"
-        joint = ""
+        joint, gravcomp = "", ""
         if self.drive_axis == "y":
             joint = (
                 '<joint name="table_slide" type="slide" axis="0 1 0" range="-0.2 0.2" '
@@ -193,9 +193,15 @@ class Surface:
                 '<joint name="table_slide" type="slide" axis="0 0 1" range="-0.15 0.02" '
                 'damping="50"/>'
             )
+            # The lift's servo carries the table's weight (gravity feed-forward): without it
+            # the 8 kg table sagged 2.0 mm on its 40 kN/m servo, so every drop-slide episode
+            # wiped 2 mm below the nominal surface the reference path follows (and below the
+            # fixed tables calibration sees), and coming off a step read as an unexplained
+            # contact loss (fresh contact_loss seed 4 600 069: 12 alarms before the drop).
+            gravcomp = ' gravcomp="1"'
         inertial = '<inertial pos="0 0 -0.02" mass="8" diaginertia="0.4 0.3 0.6"/>' if joint else ""
         body = "\n".join(g.format(fr=fr, col=col, rgba=rgba) for g in geoms)
-        return f'<body name="surface" pos="{body_pos}">{joint}{inertial}\n{body}\n</body>'
+        return f'<body name="surface" pos="{body_pos}"{gravcomp}>{joint}{inertial}\n{body}\n</body>'
 
 
 def _box(

@@ -56,6 +56,7 @@ from export.runtime.contact_loss import (
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    gate_floor_level,
     gate_offset,
     unloaded_loaded,
 )
@@ -405,10 +406,11 @@ def episode_contact_statistics(
     return np.where(before, 0.0, run), np.where(before, 0.0, drop)
 
 
-def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
-    """The rule's gate_offset on normal episodes: the median of its gate channel over their
-    loaded samples from each bundle's first tick (`export.runtime.contact_loss.gate_offset`)."""
-    gates, loaded = [], []
+def _gate_samples(
+    episodes: Sequence[EpisodeScores], rule: ContactLossRule
+) -> tuple[list[FloatArray], list[NDArray[np.bool_]], list[NDArray[np.bool_]]]:
+    """Per episode: (gate channel (N,), loaded (N,), from the bundle's first tick (N,))."""
+    gates, loaded, counted = [], [], []
     for ep in episodes:
         tr = _contact_trace(ep)
         g = tr.gate(rule, ep.name)
@@ -416,8 +418,23 @@ def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule
         first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
         _, mask = unloaded_loaded(tr.force_z, tr.command_z, rule)
         gates.append(g)
-        loaded.append(mask & (tr.tick_s >= first))
-    return gate_offset(gates, loaded)
+        loaded.append(mask)
+        counted.append(tr.tick_s >= first)
+    return gates, loaded, counted
+
+
+def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
+    """The rule's gate_offset on normal episodes: the median of its gate channel over their
+    loaded samples from each bundle's first tick (`export.runtime.contact_loss.gate_offset`)."""
+    gates, loaded, counted = _gate_samples(episodes, rule)
+    return gate_offset(gates, [m & c for m, c in zip(loaded, counted, strict=True)])
+
+
+def episode_gate_floor(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
+    """The rule's gate_floor on normal episodes: the median of the floor over their loaded
+    samples from each bundle's first tick (`export.runtime.contact_loss.gate_floor_level`)."""
+    gates, loaded, counted = _gate_samples(episodes, rule)
+    return gate_floor_level(gates, loaded, counted, rule)
 
 
 def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bool_]:

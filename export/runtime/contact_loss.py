@@ -34,6 +34,16 @@ Why a calibrated constant and not a running average of the episode's own heights
 average (an EMA over loaded samples, tried first) takes a plateau the tool dwells on, or starts
 on, for the usual height, and then coming off it is not explained (a closed-loop step episode,
 seed 7 100 001, alarmed so).
+*The floor* (`gate_floor_s`, None: off): the usual height follows a surface that has gone
+*down*, never up. The floor is the lowest gate value over the loaded samples of the last
+gate_floor_s; while it is below its calibrated level `gate_floor` (the median floor over the
+normal episodes' loaded samples) the usual height is lowered by the difference. Why: after the
+table has dropped (or on a table set lower than the path was planned for) the tool wipes 2-3 cm
+below its path, every unloading when it comes off a step there was unexplained, and the rule
+fired on each step down (fresh contact_loss seeds 4 700 146 and 4 700 179: 11 alarms after the
+drop had ended, all of the unseen suite's outside-event alarms). Down only, because coming off a
+plateau is told from a fall by being above the usual height: a floor that rose onto a plateau
+would lose that.
 On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
 been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
 loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
@@ -100,6 +110,8 @@ class ContactLossRule:
     gate: str | None = None
     gate_m: float = 0.005
     gate_offset: float = 0.0
+    gate_floor_s: float | None = None
+    gate_floor: float = 0.0
 
     @property
     def arm(self) -> int:
@@ -115,6 +127,13 @@ class ContactLossRule:
     def drop_window(self) -> int:
         """Samples back the drop is measured over."""
         return max(1, round(self.drop_window_s * self.feed_rate_hz))
+
+    @property
+    def floor_window(self) -> int | None:
+        """Samples (the current one included) the gate's floor is the minimum over (None: off)."""
+        if self.gate_floor_s is None:
+            return None
+        return max(1, round(self.gate_floor_s * self.feed_rate_hz))
 
     def with_threshold(
         self, threshold: float, drop_threshold: float | None = None
@@ -146,12 +165,15 @@ class ContactLossRule:
             "gate": self.gate,
             "gate_m": self.gate_m,
             "gate_offset": self.gate_offset,
+            "gate_floor_s": self.gate_floor_s,
+            "gate_floor": self.gate_floor,
             "units": "s",
             "rule": "after arm_s loaded, on for hold_s once F_z < unload_fraction * command "
             "(else < unload_n) for threshold s, or once such a sample has lost drop_threshold "
             "* max(command, drop_floor_n) within drop_window_s; unloaded samples while the gate "
-            "channel exceeds gate_offset by gate_m count for neither; then disarmed until "
-            "loaded arm_s again",
+            "channel exceeds gate_offset by gate_m count for neither (gate_offset lowered by "
+            "as much as the least loaded gate value of the last gate_floor_s is below "
+            "gate_floor); then disarmed until loaded arm_s again",
         }
 
     @staticmethod
@@ -190,13 +212,26 @@ class ContactLossRule:
                 gate=gate,
                 gate_m=float(data.get("gate_m", 0.005)),
                 gate_offset=float(data.get("gate_offset", 0.0)),
+                # ... nor before the floor did (null: off).
+                gate_floor_s=None
+                if data.get("gate_floor_s") is None
+                else float(data["gate_floor_s"]),
+                gate_floor=float(data.get("gate_floor", 0.0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: contact_loss: bad or missing {exc}") from exc
         names = ("threshold", "unload_fraction", "unload_n", "arm_s", "hold_s", "feed_rate_hz")
-        if not math.isfinite(rule.gate_offset):
+        for name in ("gate_offset", "gate_floor"):
+            if not math.isfinite(getattr(rule, name)):
+                raise CalibrationError(
+                    f"{source}: contact_loss: {name} must be finite, got {getattr(rule, name)}"
+                )
+        if rule.gate_floor_s is not None and not (
+            math.isfinite(rule.gate_floor_s) and rule.gate_floor_s > 0
+        ):
             raise CalibrationError(
-                f"{source}: contact_loss: gate_offset must be finite, got {rule.gate_offset}"
+                f"{source}: contact_loss: gate_floor_s must be positive and finite or null, "
+                f"got {rule.gate_floor_s}"
             )
         for name in (*names, "drop_window_s", "drop_floor_n", "gate_m"):
             value = getattr(rule, name)
@@ -248,18 +283,74 @@ def _run_lengths(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return idx - last_false
 
 
-def explained(gate: FloatArray | None, rule: ContactLossRule) -> NDArray[np.bool_] | None:
-    """(N,) samples whose gate channel gate (N,) is at least gate_m above gate_offset; None
-    without a gate channel or rule gate."""
+def trailing_min(x: FloatArray, window: int) -> FloatArray:
+    """(N,) min(x[max(0, i - window + 1) .. i]) of x (N,), in O(N) (van Herk / Gil-Werman:
+    prefix and suffix minima of blocks of `window` samples)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[0]
+    out = np.minimum.accumulate(x)
+    if n <= window:
+        return out
+    blocks = np.concatenate([x, np.full(-n % window, np.inf)]).reshape(-1, window)
+    prefix = np.minimum.accumulate(blocks, axis=1).reshape(-1)[:n]
+    suffix = np.minimum.accumulate(blocks[:, ::-1], axis=1)[:, ::-1].reshape(-1)[:n]
+    # The window [i - window + 1, i] spans the end of one block and the start of the next.
+    out[window:] = np.minimum(suffix[1 : n - window + 1], prefix[window:])
+    return out
+
+
+def gate_floor_series(
+    gate: FloatArray, loaded: NDArray[np.bool_], rule: ContactLossRule
+) -> FloatArray:
+    """(N,) the floor: the least gate value (N,) over the loaded (N,) samples among the last
+    floor_window samples (inf where there is none); all inf when the floor is off."""
+    g = np.asarray(gate, dtype=np.float64)
+    w = rule.floor_window
+    if w is None:
+        return np.full(g.shape[0], np.inf)
+    return trailing_min(np.where(loaded, g, np.inf), w)
+
+
+def explained(
+    gate: FloatArray | None, rule: ContactLossRule, loaded: NDArray[np.bool_] | None = None
+) -> NDArray[np.bool_] | None:
+    """(N,) samples whose gate channel gate (N,) is at least gate_m above the usual height:
+    gate_offset, lowered by the floor's shortfall below gate_floor when the rule has a floor
+    (which reads the loaded (N,) samples; none loaded when None); None without a gate channel
+    or rule gate."""
     if gate is None or rule.gate is None:
         return None
-    return np.asarray(np.asarray(gate, dtype=np.float64) - rule.gate_offset >= rule.gate_m)
+    g = np.asarray(gate, dtype=np.float64)
+    usual: FloatArray | float = rule.gate_offset
+    if rule.floor_window is not None:
+        mask = np.zeros(g.shape[0], dtype=bool) if loaded is None else loaded
+        floor = gate_floor_series(g, mask, rule)
+        usual = rule.gate_offset + np.minimum(0.0, floor - rule.gate_floor)
+    return np.asarray(g - usual >= rule.gate_m)
 
 
 def gate_offset(gates: Sequence[FloatArray], loaded: Sequence[NDArray[np.bool_]]) -> float:
     """The usual height: the median of the gate channels gates (N_i,) over their loaded samples
     loaded (N_i,) of the normal episodes; CalibrationError when no sample is loaded."""
     values = [np.asarray(g, dtype=np.float64)[m] for g, m in zip(gates, loaded, strict=True)]
+    pooled = np.concatenate(values) if values else np.zeros(0)
+    if pooled.size == 0:
+        raise CalibrationError("the contact-loss gate needs loaded samples in the normal episodes")
+    return float(np.median(pooled))
+
+
+def gate_floor_level(
+    gates: Sequence[FloatArray],
+    loaded: Sequence[NDArray[np.bool_]],
+    counted: Sequence[NDArray[np.bool_]],
+    rule: ContactLossRule,
+) -> float:
+    """The floor's usual level `gate_floor`: the median of the floor (`gate_floor_series`, from
+    the gate channels gates (N_i,) and loaded (N_i,)) over the loaded samples of counted
+    (N_i,) of the normal episodes; CalibrationError when there are none."""
+    values = [
+        gate_floor_series(g, m, rule)[m & c] for g, m, c in zip(gates, loaded, counted, strict=True)
+    ]
     pooled = np.concatenate(values) if values else np.zeros(0)
     if pooled.size == 0:
         raise CalibrationError("the contact-loss gate needs loaded samples in the normal episodes")
@@ -304,7 +395,7 @@ def _stream(
 ) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
     """(run statistic (N,) [s], flag (N,), drop statistic (N,)) of the batch rule."""
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
-    ex = explained(gate, rule)
+    ex = explained(gate, rule, loaded)
     if ex is not None:  # an explained unloaded sample is neither unloaded nor loaded
         ex = ex & unloaded
         unloaded = unloaded & ~ex
@@ -365,6 +456,10 @@ class ContactLoss:
         self._lifted = 0  # explained samples in a row
         self._hold = 0
         self._recent: deque[float] = deque(maxlen=self.rule.drop_window + 1)
+        # The floor: (sample index, gate) of loaded samples, gate increasing, the last
+        # floor_window samples only (a monotonic queue: the minimum is its head).
+        self._tick = 0
+        self._floor: deque[tuple[int, float]] = deque()
         self.statistic = 0.0  # [s] the current unloaded run while armed
         self.drop = 0.0  # the drop of the current sample while armed and unloaded (0: off)
 
@@ -382,12 +477,20 @@ class ContactLoss:
         else:
             unloaded = force_z < rule.unload_fraction * command_z
             scale = max(command_z, rule.drop_floor_n)
-        if (
-            unloaded
-            and gate is not None
-            and rule.gate is not None
-            and gate - rule.gate_offset >= rule.gate_m
-        ):
+        usual = rule.gate_offset
+        window = rule.floor_window
+        if window is not None and gate is not None:
+            floor = self._floor
+            while floor and floor[0][0] <= self._tick - window:
+                floor.popleft()
+            if not unloaded and force_z >= rule.unload_n:  # loaded
+                while floor and floor[-1][1] >= gate:
+                    floor.pop()
+                floor.append((self._tick, gate))
+            if floor:
+                usual += min(0.0, floor[0][1] - rule.gate_floor)
+        self._tick += 1
+        if unloaded and gate is not None and rule.gate is not None and gate - usual >= rule.gate_m:
             unloaded = False  # explained: counts for neither run
             force_z = -math.inf  # ... nor as loaded
             self._lifted += 1

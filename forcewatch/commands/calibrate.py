@@ -129,6 +129,14 @@ def calibrate(
             "episodes' loaded samples) that explains \\[m]."
         ),
     ] = 0.005,
+    contact_loss_floor_s: Annotated[
+        float,
+        typer.Option(
+            help="Follow a surface that has gone down: the gate's usual height is lowered by "
+            "as much as the least loaded gate value of this trailing window is below its "
+            "usual level (a dropped table, a table lower than the path); 0 turns it off \\[s]."
+        ),
+    ] = 2.0,
     allow_few_normal: Annotated[
         bool,
         typer.Option(
@@ -148,6 +156,11 @@ def calibrate(
             raise CalibrationError("--contact-loss-drop needs --contact-loss")
         if contact_loss_gate is not None and not contact_loss:
             raise CalibrationError("--contact-loss-gate needs --contact-loss")
+        if not (math.isfinite(contact_loss_floor_s) and contact_loss_floor_s >= 0):
+            raise CalibrationError(
+                f"--contact-loss-floor-s must be 0 (off) or a positive number of seconds, "
+                f"got {contact_loss_floor_s}"
+            )
         for spec in [*normal, *(events or [])]:
             resolve_episodes(spec)  # a bad path fails before the recipe is looked for
         recipe = recipe_for(bundle, recipe)
@@ -167,6 +180,9 @@ def calibrate(
                 arm_s=contact_loss_arm_s,
                 gate=contact_loss_gate,
                 gate_m=contact_loss_gate_m,
+                gate_floor_s=contact_loss_floor_s
+                if contact_loss_gate is not None and contact_loss_floor_s > 0
+                else None,
             )
             if contact_loss
             else None,
@@ -245,6 +261,11 @@ def calibrate(
                 if cl.gate
                 else ""
             )
+            if cl.gate and cl.gate_floor_s is not None:
+                gate += (
+                    f" (lowered while its {cl.gate_floor_s:g} s loaded floor is below "
+                    f"{cl.gate_floor:.4g})"
+                )
             typer.echo(
                 f"contact loss: {below} for >= {cl.threshold * 1000:.0f} ms{drop}{gate}, once "
                 f"loaded {cl.arm_s * 1000:.0f} ms, held {cl.hold_s * 1000:.0f} ms (OR'ed)"

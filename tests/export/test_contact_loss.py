@@ -21,7 +21,10 @@ from export.runtime.contact_loss import (
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    gate_floor_level,
+    gate_floor_series,
     gate_offset,
+    trailing_min,
     unloaded_loaded,
 )
 from export.runtime.detector import DetectorRuntime
@@ -267,6 +270,21 @@ def test_cli_calibrate_contact_loss_and_evaluate(tmp_path: Path) -> None:
     (event,) = data["detectors"]["bundle"]["events"]
     assert event["detected"] and event["latency_ms"] <= 80.0
     assert data["thresholds"]["contact_loss"]["threshold"] == pytest.approx(0.075)
+    # Gated: the usual height and the floor's level come from the loaded normal samples (the
+    # synthetic tool rides at -4 mm), the floor's window from --contact-loss-floor-s (2 s).
+    gated = [*args, "--contact-loss", "--contact-loss-gate", "height_over_path"]
+    res = CliRunner().invoke(build_app(), gated)
+    assert res.exit_code == 0, res.output
+    saved = json.loads((bundle / "calibration.json").read_text())["contact_loss"]
+    assert saved["gate_offset"] == pytest.approx(-0.004) and saved["gate_floor_s"] == 2.0
+    assert saved["gate_floor"] == pytest.approx(-0.004)
+    res = CliRunner().invoke(build_app(), [*gated, "--contact-loss-floor-s", "0"])
+    assert res.exit_code == 0, res.output
+    off = json.loads((bundle / "calibration.json").read_text())["contact_loss"]
+    assert off["gate_floor_s"] is None
+    res = CliRunner().invoke(build_app(), [*gated, "--contact-loss-floor-s", "-1"])
+    assert res.exit_code != 0
+    assert res.output.strip().startswith("error: --contact-loss-floor-s must be 0 (off)")
 
 
 def _unloading(fall_ms: int, n: int = 3000, start: int = 1500) -> np.ndarray:
@@ -472,3 +490,89 @@ def test_a_table_falling_away_under_a_raised_step_top_is_caught() -> None:
     cl = ContactLoss(rule)
     got = [cl.update(float(fz[i]), None, float(height[i])) for i in range(fz.shape[0])]
     assert np.array_equal(np.array(got), flag)
+
+
+def _dropped_table_then_step() -> tuple[np.ndarray, np.ndarray]:
+    """F_z (N,) [N] and height over path (N,) [m] at 1 kHz: loaded 1 s at the usual -4 mm; the
+    table drops 26 mm (the tool unloaded 60 ms while it falls); loaded 1 s on the lowered table
+    (-30 mm); 0.3 s on a 12 mm step there; coming off it, 40 ms unloaded while the tool sinks
+    from -18 to -30 mm (slowly: its path is now 26 mm above it); loaded 1 s; a real loss on the
+    lowered table (100 ms unloaded at -31 mm)."""
+    parts = [
+        (1000, 10.0, np.full(1000, -0.004)),
+        (60, 0.2, np.linspace(-0.004, -0.03, 60)),
+        (1000, 10.0, np.full(1000, -0.03)),
+        (300, 10.0, np.full(300, -0.018)),
+        (40, 0.2, np.linspace(-0.018, -0.03, 40)),
+        (1000, 10.0, np.full(1000, -0.03)),
+        (100, 0.2, np.full(100, -0.031)),
+    ]
+    fz = np.concatenate([np.full(n, f) for n, f, _ in parts])
+    height = np.concatenate([h for _, _, h in parts])
+    return fz, height
+
+
+def test_the_gate_follows_a_table_that_has_dropped() -> None:
+    fz, height = _dropped_table_then_step()
+    cmd = np.full_like(fz, 10.0)
+    fixed = ContactLossRule(
+        0.02, command="target_force.z", gate="height_over_path", gate_m=0.005, gate_offset=-0.004
+    )
+    floored = replace(fixed, gate_floor_s=2.0, gate_floor=-0.004)
+    _, flag = contact_loss_stream(fz, cmd, fixed, height)
+    _, fflag = contact_loss_stream(fz, cmd, floored, height)
+    rises = np.flatnonzero(np.diff(fflag.astype(int)) == 1) + 1
+    # Both catch the drop on the same sample and the real loss on the lowered table ...
+    assert flag[1019] and np.array_equal(fflag[:2060], flag[:2060])
+    assert list(rises) == [1019, 3400 + 19]
+    # ... but only the floored gate explains coming off the step there (23 of its 40 ms are
+    # 5 mm or more above the lowered table; the 17 ms after them are too short to fire).
+    assert flag[2360:2400].any() and not fflag[2060:3400].any()
+    cl = ContactLoss(floored)
+    got = [cl.update(float(fz[i]), 10.0, float(height[i])) for i in range(fz.shape[0])]
+    assert np.array_equal(np.array(got), fflag)
+    # The floor is the least loaded height of the last 2 s: the lowered table from its first
+    # loaded sample, the usual level again 2 s after the tool was last loaded low.
+    _, loaded = unloaded_loaded(fz, cmd, floored)
+    floor = gate_floor_series(height, loaded, floored)
+    assert floor[1059] == -0.004 and floor[1060] == -0.03  # the falling samples are unloaded
+    assert gate_floor_level([height[:1000]], [loaded[:1000]], [loaded[:1000]], floored) == -0.004
+
+
+def test_the_floor_never_raises_the_usual_height() -> None:
+    """3 s on a step's top (longer than the floor's window), then coming off it: explained,
+    with the floor as without it, since a floor above its level changes nothing."""
+    parts = [(3000, 10.0, np.full(3000, 0.012)), (60, 0.2, np.linspace(0.012, -0.004, 60))]
+    parts.append((500, 10.0, np.full(500, -0.004)))
+    fz = np.concatenate([np.full(n, f) for n, f, _ in parts])
+    height = np.concatenate([h for _, _, h in parts])
+    fixed = ContactLossRule(0.02, gate="height_over_path", gate_m=0.005, gate_offset=-0.004)
+    floored = replace(fixed, gate_floor_s=2.0, gate_floor=-0.004)
+    _, flag = contact_loss_stream(fz, None, fixed, height)
+    _, fflag = contact_loss_stream(fz, None, floored, height)
+    assert not flag.any() and not fflag.any()
+    # The same without the step: the come-down fires, floor or not.
+    _, low = contact_loss_stream(fz, None, floored, height - 0.016)
+    assert low.any()
+
+
+def test_trailing_min_is_the_windowed_minimum() -> None:
+    rng = np.random.default_rng(3)
+    for n, w in [(1, 4), (5, 4), (8, 4), (9, 4), (1000, 7), (997, 50), (50, 1)]:
+        x = rng.normal(size=n)
+        expected = np.array([x[max(0, i - w + 1) : i + 1].min() for i in range(n)])
+        assert np.array_equal(trailing_min(x, w), expected), (n, w)
+
+
+def test_the_floor_round_trips_and_bad_values_are_one_error() -> None:
+    rule = ContactLossRule(
+        0.02, gate="height_over_path", gate_offset=-0.004, gate_floor_s=2.0, gate_floor=-0.005
+    )
+    assert ContactLossRule.from_json(rule.to_json(), "x") == rule
+    assert rule.floor_window == 2000
+    old = {k: v for k, v in rule.to_json().items() if not k.startswith("gate_floor")}
+    assert ContactLossRule.from_json(old, "old.json").gate_floor_s is None
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: gate_floor_s must"):
+        ContactLossRule.from_json({**rule.to_json(), "gate_floor_s": -1.0}, "c.json")
+    with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: gate_floor must"):
+        ContactLossRule.from_json({**rule.to_json(), "gate_floor": float("nan")}, "c.json")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 
 from sim_collect.errors import SceneError
+from sim_collect.runner import EpisodeSim
+from sim_collect.scenarios import make_scenario
 from sim_collect.scene import (
     JOINT_LOWER,
     JOINT_UPPER,
@@ -82,3 +85,19 @@ def test_normals_are_unit_and_follow_the_slope() -> None:
     n = np.array(s.normal(CENTER_X, 0.0))
     assert np.linalg.norm(n) == pytest.approx(1.0)
     assert math.degrees(math.acos(n[2])) == pytest.approx(15.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["flat", "step"])
+def test_drop_table_sits_at_its_nominal_height_while_wiped(kind: str) -> None:
+    # The drop slide's servo carries the table's weight: a table that sagged on it (2.0 mm
+    # under its 8 kg before) put every contact_loss episode below the path the reference
+    # follows, and coming off a step read as a contact loss there only.
+    spec = make_scenario("contact_loss", 3, 3.0, surface=kind)
+    sim = EpisodeSim(dataclasses.replace(spec, disturbances=()))
+    episode = sim.run(None)
+    jid = mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_JOINT, "table_slide")
+    sag = float(sim.data.qpos[sim.model.jnt_qposadr[jid]])
+    load = float(np.median(episode.columns["force.z"][-1000:]))
+    assert load > 5.0  # the sponge presses on the table
+    # 40 kN/m under the wiping force only: at most 15 N / 40 kN/m = 0.4 mm.
+    assert -0.0005 < sag <= 0.0, sag
