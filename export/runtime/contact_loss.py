@@ -40,10 +40,11 @@ gate_floor_s; while it is below its calibrated level `gate_floor` (the median fl
 normal episodes' loaded samples) the usual height is lowered by the difference. Why: after the
 table has dropped (or on a table set lower than the path was planned for) the tool wipes 2-3 cm
 below its path, every unloading when it comes off a step there was unexplained, and the rule
-fired on each step down (fresh contact_loss seeds 4 700 146 and 4 700 179: 11 alarms after the
-drop had ended, all of the unseen suite's outside-event alarms). Down only, because coming off a
-plateau is told from a fall by being above the usual height: a floor that rose onto a plateau
-would lose that.
+fired on each step down (contact_loss seeds 4 700 146 and 4 700 179, where it was found: 11
+alarms after the drop had ended, all of that suite's outside-event alarms, 2 with the floor; on
+60 unseen contact_loss episodes, seeds 8 100 000-8 100 059: 16 -> 1, detection 59 -> 60 of 60,
+latencies unchanged). Down only, because coming off a plateau is told from a fall by being
+above the usual height: a floor that rose onto a plateau would lose that.
 On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
 been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
 loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
