@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,12 @@ from numpy.typing import NDArray
 
 from export.errors import CalibrationError
 from export.runtime.bundle import CALIBRATION_FILE, load_bundle, register_file
-from export.runtime.contact_loss import MIN_DROP, MIN_THRESHOLD_S, ContactLossRule
+from export.runtime.contact_loss import (
+    MIN_DROP,
+    MIN_EXPLAINED_DROP,
+    MIN_THRESHOLD_S,
+    ContactLossRule,
+)
 from export.runtime.detector import DetectorRuntime
 from export.runtime.reflex import ReflexRule
 from export.runtime.threshold import Calibration, IntegrationRule, integrate
@@ -62,6 +67,8 @@ class CalibrationSettings:
     # Calibrate the rule's drop trigger too (its drop_threshold), with this relative margin.
     contact_loss_drop: bool = False
     contact_loss_drop_margin: float = 0.25
+    # ... and its explained drop (explained_drop_threshold, gated rules), with the same margin.
+    contact_loss_explained_drop: bool = False
     feed_rate_hz: float = 1000.0
 
     def __post_init__(self) -> None:
@@ -384,6 +391,7 @@ def calibrate_scored(
     reflex_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_drop_normal: Sequence[NDArray[np.float64]] | None = None,
+    contact_xdrop_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
@@ -399,7 +407,10 @@ def calibrate_scored(
     the same way, times 1 + contact_loss_margin. contact_drop_normal: with
     settings.contact_loss_drop, the never-firing drop statistic (N_i,) of every normal episode
     (`export.runtime.contact_loss.contact_loss_statistics`), for the drop threshold, times
-    1 + contact_loss_drop_margin. `figures` are the learned score's alone;
+    1 + contact_loss_drop_margin; contact_xdrop_normal, with
+    settings.contact_loss_explained_drop, the explained drop (N_i,) the same way, for the
+    explained drop threshold (never below MIN_EXPLAINED_DROP). `figures` are the learned
+    score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
     if events and not any(ep.events for ep in events):
@@ -441,6 +452,21 @@ def calibrate_scored(
             )
             extra["contact_loss_drop_q"] = q_drop
             extra["contact_loss_normal_max_drop"] = [float(m) for m in drops]
+        if settings.contact_loss_explained_drop:
+            if not (contact_xdrop_normal and settings.contact_loss_drop and contact_loss.gate):
+                raise CalibrationError(
+                    "the contact-loss explained drop needs the drop trigger, a gate and the "
+                    "normal episodes' explained-drop statistic"
+                )
+            q_x, xdrops = _maxima_quantile(contact_xdrop_normal, chosen)
+            contact_loss = replace(
+                contact_loss,
+                explained_drop_threshold=max(
+                    q_x * (1.0 + settings.contact_loss_drop_margin), MIN_EXPLAINED_DROP
+                ),
+            )
+            extra["contact_loss_explained_drop_q"] = q_x
+            extra["contact_loss_normal_max_explained_drop"] = [float(m) for m in xdrops]
     cal = Calibration(
         rule=chosen.rule,
         threshold=chosen.threshold,

@@ -370,7 +370,7 @@ def calibrate_bundle(
     if overlap:
         provenance["training_overlap"] = sorted({o.path for o in overlap})
     reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
-    contact_normal = contact_drop_normal = None
+    contact_normal = contact_drop_normal = contact_xdrop_normal = None
     if settings.contact_loss is not None:
         from export.calibration.evaluate import (
             episode_contact_statistics,
@@ -392,8 +392,9 @@ def calibrate_bundle(
                 template = replace(template, gate_floor=floor)
         settings = replace(settings, contact_loss=template)
         statistics = [episode_contact_statistics(results[p], template) for p in normal_free]
-        contact_normal = [run for run, _ in statistics]
-        contact_drop_normal = [drop for _, drop in statistics]
+        contact_normal = [run for run, _, _ in statistics]
+        contact_drop_normal = [drop for _, drop, _ in statistics]
+        contact_xdrop_normal = [xdrop for _, _, xdrop in statistics]
     cal = calibrate_scored(
         root,
         info.rate_hz,
@@ -404,6 +405,7 @@ def calibrate_bundle(
         reflex_normal,
         contact_normal,
         contact_drop_normal,
+        contact_xdrop_normal,
     )
     plots: list[Path] = []
     if reports_dir is not None:

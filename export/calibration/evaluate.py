@@ -56,6 +56,7 @@ from export.runtime.contact_loss import (
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    explained_drops,
     gate_floor_level,
     gate_offset,
     unloaded_loaded,
@@ -395,15 +396,21 @@ def _contact_trace(ep: EpisodeScores) -> ContactTrace:
 
 def episode_contact_statistics(
     ep: EpisodeScores, rule: ContactLossRule
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The never-firing contact-loss statistics on the feed's samples, (unloaded run [s] (N,),
-    drop (N,)), 0 before the bundle's first tick (the runtime arms the rule then): what
-    calibration takes maxima of."""
+    drop (N,), explained drop (N,)), 0 before the bundle's first tick (the runtime arms the
+    rule then): what calibration takes maxima of."""
     tr = _contact_trace(ep)
-    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule, tr.gate(rule, ep.name))
+    gate = tr.gate(rule, ep.name)
+    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule, gate)
+    xdrop = explained_drops(tr.force_z, tr.command_z, rule, gate)
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
-    return np.where(before, 0.0, run), np.where(before, 0.0, drop)
+    return (
+        np.where(before, 0.0, run),
+        np.where(before, 0.0, drop),
+        np.where(before, 0.0, xdrop),
+    )
 
 
 def _gate_samples(

@@ -45,6 +45,19 @@ alarms after the drop had ended, all of that suite's outside-event alarms, 2 wit
 60 unseen contact_loss episodes, seeds 8 100 000-8 100 059: 16 -> 1, detection 59 -> 60 of 60,
 latencies unchanged). Down only, because coming off a plateau is told from a fall by being
 above the usual height: a floor that rose onto a plateau would lose that.
+*The explained drop* (`explained_drop_threshold`, inf: off): an explained unloaded sample
+still fires the armed rule when it has lost that much of the command within the drop window.
+Why: a table that falls away under a tool riding on a step's top is explained until the tool
+has sunk below the gate, so those contact losses were caught only after 94-189 ms (10 of the 16
+step-surface contact_loss episodes of seeds 8 100 000-8 100 059, 3 of 3 on 4 700 037-); their
+explained samples lose 0.51-0.76 of the command within 20 ms, while coming off a step on the 22
+normal step episodes of the calibration suite loses at most 0.33. Calibrated like the drop
+threshold, on the normals' explained samples, and never below MIN_EXPLAINED_DROP. Opt-in
+(`calibrate --contact-loss-explained-drop`, not in make all): on 60 unseen contact_loss
+episodes (seeds 8 200 000-8 200 059) it took contact losses within 70 ms from 51 to 59, and
+added 3 outside-event alarms in one step episode, where coming off the step at the sine's low
+command (5 N, the drop's floor) lost 0.44 in 20 ms, above the calibrated 0.41: the margin
+between the two is thin.
 On firing the flag stays on for `hold_s`, then clears and the rule disarms until the tool has
 been loaded for arm_s again. Why hold-and-disarm rather than "on while unloaded": in the closed
 loop the controller goes compliant on the alarm and may lift off, and a flag that stayed on
@@ -85,6 +98,9 @@ FloatArray = NDArray[np.float64]
 MIN_THRESHOLD_S = 0.02
 # Nor the drop threshold below this fraction of the command, for the same reason.
 MIN_DROP = 0.1
+# Nor the explained drop's below this: without step episodes among the normals (q = 0) an
+# explained drop of 0.1 would fire on every step down the gate is there to explain.
+MIN_EXPLAINED_DROP = 0.4
 
 
 @dataclass(frozen=True)
@@ -113,6 +129,7 @@ class ContactLossRule:
     gate_offset: float = 0.0
     gate_floor_s: float | None = None
     gate_floor: float = 0.0
+    explained_drop_threshold: float = math.inf
 
     @property
     def arm(self) -> int:
@@ -146,7 +163,9 @@ class ContactLossRule:
 
     def never_firing(self) -> ContactLossRule:
         """Both thresholds inf: the rule whose statistics calibration takes maxima of."""
-        return replace(self, threshold=math.inf, drop_threshold=math.inf)
+        return replace(
+            self, threshold=math.inf, drop_threshold=math.inf, explained_drop_threshold=math.inf
+        )
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (calibration.json `contact_loss`)."""
@@ -168,13 +187,17 @@ class ContactLossRule:
             "gate_offset": self.gate_offset,
             "gate_floor_s": self.gate_floor_s,
             "gate_floor": self.gate_floor,
+            "explained_drop_threshold": self.explained_drop_threshold
+            if math.isfinite(self.explained_drop_threshold)
+            else None,
             "units": "s",
             "rule": "after arm_s loaded, on for hold_s once F_z < unload_fraction * command "
             "(else < unload_n) for threshold s, or once such a sample has lost drop_threshold "
             "* max(command, drop_floor_n) within drop_window_s; unloaded samples while the gate "
             "channel exceeds gate_offset by gate_m count for neither (gate_offset lowered by "
             "as much as the least loaded gate value of the last gate_floor_s is below "
-            "gate_floor); then disarmed until loaded arm_s again",
+            "gate_floor), unless such a sample lost explained_drop_threshold * max(command, "
+            "drop_floor_n) within drop_window_s; then disarmed until loaded arm_s again",
         }
 
     @staticmethod
@@ -218,6 +241,10 @@ class ContactLossRule:
                 if data.get("gate_floor_s") is None
                 else float(data["gate_floor_s"]),
                 gate_floor=float(data.get("gate_floor", 0.0)),
+                # ... nor before the explained drop did (null: off).
+                explained_drop_threshold=math.inf
+                if data.get("explained_drop_threshold") is None
+                else float(data["explained_drop_threshold"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: contact_loss: bad or missing {exc}") from exc
@@ -240,11 +267,11 @@ class ContactLossRule:
                 raise CalibrationError(
                     f"{source}: contact_loss: {name} must be positive and finite, got {value}"
                 )
-        if not rule.drop_threshold > 0:
-            raise CalibrationError(
-                f"{source}: contact_loss: drop_threshold must be positive, "
-                f"got {rule.drop_threshold}"
-            )
+        for name in ("drop_threshold", "explained_drop_threshold"):
+            if not getattr(rule, name) > 0:
+                raise CalibrationError(
+                    f"{source}: contact_loss: {name} must be positive, got {getattr(rule, name)}"
+                )
         return rule
 
 
@@ -371,7 +398,7 @@ def contact_loss_stream(
     With both thresholds inf (`never_firing`) the rule never fires and the statistic is the one
     to calibrate on (`contact_loss_statistics` gives the drop's too).
     """
-    stat, flag, _ = _stream(force_z, command_z, rule, gate)
+    stat, flag, _, _ = _stream(force_z, command_z, rule, gate)
     return stat, flag
 
 
@@ -384,8 +411,19 @@ def contact_loss_statistics(
     """(unloaded run [s] (N,), drop (N,)) of the never-firing rule, 0 until it first arms and
     the drop 0 on loaded (and explained) samples: what calibration takes per-episode maxima
     of."""
-    stat, _, drop = _stream(force_z, command_z, rule.never_firing(), gate)
+    stat, _, drop, _ = _stream(force_z, command_z, rule.never_firing(), gate)
     return stat, drop
+
+
+def explained_drops(
+    force_z: FloatArray,
+    command_z: FloatArray | None,
+    rule: ContactLossRule,
+    gate: FloatArray | None = None,
+) -> FloatArray:
+    """(N,) the drop of the never-firing rule on its explained unloaded samples while armed (0
+    elsewhere): what calibration takes per-episode maxima of for explained_drop_threshold."""
+    return _stream(force_z, command_z, rule.never_firing(), gate)[3]
 
 
 def _stream(
@@ -393,8 +431,9 @@ def _stream(
     command_z: FloatArray | None,
     rule: ContactLossRule,
     gate: FloatArray | None,
-) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
-    """(run statistic (N,) [s], flag (N,), drop statistic (N,)) of the batch rule."""
+) -> tuple[FloatArray, NDArray[np.bool_], FloatArray, FloatArray]:
+    """(run statistic (N,) [s], flag (N,), drop statistic (N,), explained drop (N,)) of the
+    batch rule."""
     unloaded, loaded = unloaded_loaded(force_z, command_z, rule)
     ex = explained(gate, rule, loaded)
     if ex is not None:  # an explained unloaded sample is neither unloaded nor loaded
@@ -403,10 +442,13 @@ def _stream(
     n = unloaded.shape[0]
     run_u, run_l = _run_lengths(unloaded), _run_lengths(loaded)
     run_x = None if ex is None else _run_lengths(ex)
-    drop_all = np.where(unloaded, drop_fraction(force_z, command_z, rule), 0.0)
+    fraction = drop_fraction(force_z, command_z, rule)
+    drop_all = np.where(unloaded, fraction, 0.0)
+    xdrop_all = np.zeros(n) if ex is None else np.where(ex, fraction, 0.0)
     idx = np.arange(n, dtype=np.int64)
     stat = np.zeros(n, dtype=np.float64)
     drop = np.zeros(n, dtype=np.float64)
+    xdrop = np.zeros(n, dtype=np.float64)
     flag = np.zeros(n, dtype=bool)
     start = 0  # disarmed, nothing loaded counted before `start`
     while start < n:
@@ -417,7 +459,12 @@ def _stream(
         a = start + int(armed[0]) + 1  # first sample judged armed
         stat[a:] = run_u[a:] / rule.feed_rate_hz
         drop[a:] = drop_all[a:]
-        fired = np.flatnonzero((stat[a:] >= rule.threshold) | (drop[a:] >= rule.drop_threshold))
+        xdrop[a:] = xdrop_all[a:]
+        fired = np.flatnonzero(
+            (stat[a:] >= rule.threshold)
+            | (drop[a:] >= rule.drop_threshold)
+            | (xdrop[a:] >= rule.explained_drop_threshold)
+        )
         lifted = (
             np.flatnonzero(run_x[a:] >= rule.arm)
             if run_x is not None
@@ -427,6 +474,7 @@ def _stream(
             e = a + int(lifted[0])  # airborne for arm_s: disarmed until loaded for arm_s again
             stat[e:] = 0.0
             drop[e:] = 0.0
+            xdrop[e:] = 0.0
             start = e + 1
             continue
         if fired.size == 0:
@@ -434,9 +482,10 @@ def _stream(
         f = a + int(fired[0])
         stat[f + 1 :] = 0.0
         drop[f + 1 :] = 0.0
+        xdrop[f + 1 :] = 0.0
         flag[f : f + rule.hold] = True
         start = f + rule.hold
-    return stat, flag, drop
+    return stat, flag, drop, xdrop
 
 
 class ContactLoss:
@@ -446,7 +495,9 @@ class ContactLoss:
     def __init__(self, rule: ContactLossRule) -> None:
         self.rule = rule
         # Without a drop trigger (the default) no window of past forces is kept per sample.
-        self._drop_on = math.isfinite(rule.drop_threshold)
+        self._drop_on = math.isfinite(rule.drop_threshold) or math.isfinite(
+            rule.explained_drop_threshold
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -463,6 +514,7 @@ class ContactLoss:
         self._floor: deque[tuple[int, float]] = deque()
         self.statistic = 0.0  # [s] the current unloaded run while armed
         self.drop = 0.0  # the drop of the current sample while armed and unloaded (0: off)
+        self.explained_drop = 0.0  # ... while armed and explained
 
     def update(
         self, force_z: float, command_z: float | None = None, gate: float | None = None
@@ -491,7 +543,11 @@ class ContactLoss:
             if floor:
                 usual += min(0.0, floor[0][1] - rule.gate_floor)
         self._tick += 1
-        if unloaded and gate is not None and rule.gate is not None and gate - usual >= rule.gate_m:
+        raw = force_z
+        explained = (
+            unloaded and gate is not None and rule.gate is not None and gate - usual >= rule.gate_m
+        )
+        if explained:
             unloaded = False  # explained: counts for neither run
             force_z = -math.inf  # ... nor as loaded
             self._lifted += 1
@@ -503,8 +559,12 @@ class ContactLoss:
             self._hold -= 1
             self.statistic = 0.0
             self.drop = 0.0
+            self.explained_drop = 0.0
             return True
         self.drop = 0.0
+        self.explained_drop = 0.0
+        if explained and self._armed and self._drop_on:
+            self.explained_drop = (max(self._recent) - raw) / scale
         if unloaded:
             self._loaded = 0
             self._unloaded = self._unloaded + 1 if self._armed else 0
@@ -516,7 +576,11 @@ class ContactLoss:
             if self._loaded >= rule.arm:
                 self._armed = True
         self.statistic = self._unloaded / rule.feed_rate_hz
-        if self.statistic >= rule.threshold or self.drop >= rule.drop_threshold:
+        if (
+            self.statistic >= rule.threshold
+            or self.drop >= rule.drop_threshold
+            or self.explained_drop >= rule.explained_drop_threshold
+        ):
             self._armed = False
             self._loaded = 0
             self._unloaded = 0

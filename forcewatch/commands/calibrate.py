@@ -111,6 +111,15 @@ def calibrate(
             "20 ms as a fraction of the command, calibrated the same way (needs --contact-loss)."
         ),
     ] = False,
+    contact_loss_explained_drop: Annotated[
+        bool,
+        typer.Option(
+            help="Let the drop trigger fire on explained samples too once they lose more than "
+            "the normal episodes' explained samples ever do (a table falling away under a tool "
+            "on a step's top), calibrated the same way (needs --contact-loss-drop and "
+            "--contact-loss-gate)."
+        ),
+    ] = False,
     contact_loss_drop_margin: Annotated[
         float, typer.Option(help="Relative margin on the drop trigger's conformal quantile.")
     ] = 0.25,
@@ -156,6 +165,10 @@ def calibrate(
             raise CalibrationError("--contact-loss-drop needs --contact-loss")
         if contact_loss_gate is not None and not contact_loss:
             raise CalibrationError("--contact-loss-gate needs --contact-loss")
+        if contact_loss_explained_drop and not (contact_loss_drop and contact_loss_gate):
+            raise CalibrationError(
+                "--contact-loss-explained-drop needs --contact-loss-drop and --contact-loss-gate"
+            )
         if not (math.isfinite(contact_loss_floor_s) and contact_loss_floor_s >= 0):
             raise CalibrationError(
                 f"--contact-loss-floor-s must be 0 (off) or a positive number of seconds, "
@@ -189,6 +202,7 @@ def calibrate(
             contact_loss_margin=contact_loss_margin,
             contact_loss_drop=contact_loss_drop,
             contact_loss_drop_margin=contact_loss_drop_margin,
+            contact_loss_explained_drop=contact_loss_explained_drop,
         )
         from pipeline.executor import executor_scope
 
@@ -261,6 +275,11 @@ def calibrate(
                 if cl.gate
                 else ""
             )
+            if cl.gate and math.isfinite(cl.explained_drop_threshold):
+                gate += (
+                    f" unless it lost >= {cl.explained_drop_threshold:.2f} x the command in "
+                    f"{cl.drop_window_s * 1000:.0f} ms"
+                )
             if cl.gate and cl.gate_floor_s is not None:
                 gate += (
                     f" (lowered while its {cl.gate_floor_s:g} s loaded floor is below "

@@ -17,10 +17,12 @@ from export.calibration.calibrate import CalibrationSettings, ScoredEpisode, cal
 from export.calibration.evaluate import ContactTrace, EpisodeScores, judge
 from export.errors import BundleError, CalibrationError
 from export.runtime.contact_loss import (
+    MIN_EXPLAINED_DROP,
     ContactLoss,
     ContactLossRule,
     contact_loss_statistics,
     contact_loss_stream,
+    explained_drops,
     gate_floor_level,
     gate_floor_series,
     gate_offset,
@@ -285,6 +287,17 @@ def test_cli_calibrate_contact_loss_and_evaluate(tmp_path: Path) -> None:
     res = CliRunner().invoke(build_app(), [*gated, "--contact-loss-floor-s", "-1"])
     assert res.exit_code != 0
     assert res.output.strip().startswith("error: --contact-loss-floor-s must be 0 (off)")
+    # The explained drop: no explained samples among these normals, so its floor, 0.4.
+    res = CliRunner().invoke(
+        build_app(), [*gated, "--contact-loss-drop", "--contact-loss-explained-drop"]
+    )
+    assert res.exit_code == 0, res.output
+    saved = json.loads((bundle / "calibration.json").read_text())["contact_loss"]
+    assert saved["explained_drop_threshold"] == MIN_EXPLAINED_DROP
+    res = CliRunner().invoke(build_app(), [*gated, "--contact-loss-explained-drop"])
+    assert res.exit_code != 0 and res.output.strip() == (
+        "error: --contact-loss-explained-drop needs --contact-loss-drop and --contact-loss-gate"
+    )
 
 
 def _unloading(fall_ms: int, n: int = 3000, start: int = 1500) -> np.ndarray:
@@ -358,6 +371,24 @@ def test_drop_json_and_calibration(tmp_path: Path) -> None:
     assert cal.method["contact_loss_drop_margin"] == 0.5
     with pytest.raises(CalibrationError, match="drop statistic"):
         calibrate_scored(bundle, 100.0, normal, [event], settings, None, None, runs)
+    # The explained drop, gated: the same conformal quantile and margin, never below 0.4.
+    gated = replace(
+        settings,
+        contact_loss=ContactLossRule(gate="height_over_path"),
+        contact_loss_explained_drop=True,
+    )
+    for top in (0.4, 0.2):  # the quantile (19th of 20 maxima) times 1.5: 0.58, 0.29 -> 0.4
+        xdrops = [np.array([0.0, d]) for d in np.linspace(0.1, top, 20)]
+        cal = calibrate_scored(
+            bundle, 100.0, normal, [event], gated, None, None, runs, drops, xdrops
+        )
+        assert cal.contact_loss is not None
+        q = np.linspace(0.1, top, 20)[18]
+        expected = q * 1.5 if top == 0.4 else MIN_EXPLAINED_DROP
+        assert cal.contact_loss.explained_drop_threshold == pytest.approx(expected)
+    ungated = replace(gated, contact_loss=ContactLossRule())
+    with pytest.raises(CalibrationError, match="explained drop needs the drop trigger, a gate"):
+        calibrate_scored(bundle, 100.0, normal, [event], ungated, None, None, runs, drops, xdrops)
 
 
 def _step_and_drop(n: int = 4000) -> tuple[np.ndarray, np.ndarray]:
@@ -576,3 +607,56 @@ def test_the_floor_round_trips_and_bad_values_are_one_error() -> None:
         ContactLossRule.from_json({**rule.to_json(), "gate_floor_s": -1.0}, "c.json")
     with pytest.raises(CalibrationError, match=r"^c\.json: contact_loss: gate_floor must"):
         ContactLossRule.from_json({**rule.to_json(), "gate_floor": float("nan")}, "c.json")
+
+
+def _raised_top_then(fall_ms: int) -> tuple[np.ndarray, np.ndarray]:
+    """F_z (N,) [N] and height (N,) [m]: loaded 0.5 s on a step's top 16 mm above the path,
+    then unloading over fall_ms samples (linearly, 10 N -> 0.2 N; fall_ms 1: from 10 N to
+    0.2 N in one sample) while still on top until sample 600, then
+    below the path (a table falling away, fall_ms 1; coming off the step slowly, fall_ms 60)."""
+    fz = np.concatenate([np.full(500, 10.0), np.linspace(10.0, 0.2, fall_ms), np.full(300, 0.2)])
+    height = np.concatenate([np.full(600, 0.016), np.full(fz.shape[0] - 600, -0.01)])
+    return fz, height
+
+
+def test_an_explained_fast_drop_fires_a_gradual_one_does_not() -> None:
+    rule = ContactLossRule(
+        0.02,
+        command="target_force.z",
+        drop_threshold=0.5,
+        gate="height_over_path",
+        gate_m=0.005,
+        gate_offset=-0.004,
+    )
+    fast = replace(rule, explained_drop_threshold=0.41)
+    fz, height = _raised_top_then(1)
+    cmd = np.full_like(fz, 10.0)
+    _, late = contact_loss_stream(fz, cmd, rule, height)
+    _, early = contact_loss_stream(fz, cmd, fast, height)
+    # Without it the rule waits until the tool has sunk below the gate (20 ms after 600).
+    # With it, on the first unloaded sample (501), which lost 0.98 of the command at once.
+    assert np.flatnonzero(late)[0] == 619 and np.flatnonzero(early)[0] == 501
+    assert explained_drops(fz, cmd, rule, height)[501] == pytest.approx(0.98)
+    # Coming off the top losing 0.16 of the command per 10 ms (0.33 in the 20 ms window):
+    # explained throughout, below the threshold, so the flag is the same as without it.
+    slow_fz, slow_h = _raised_top_then(60)
+    slow_cmd = np.full_like(slow_fz, 10.0)
+    _, plain = contact_loss_stream(slow_fz, slow_cmd, rule, slow_h)
+    _, with_x = contact_loss_stream(slow_fz, slow_cmd, fast, slow_h)
+    assert np.array_equal(plain, with_x)
+    assert 0.3 < explained_drops(slow_fz, slow_cmd, rule, slow_h).max() < 0.41
+    for f, h in ((fz, height), (slow_fz, slow_h)):
+        _, batch = contact_loss_stream(f, np.full_like(f, 10.0), fast, h)
+        cl = ContactLoss(fast)
+        got = [cl.update(float(f[i]), 10.0, float(h[i])) for i in range(f.shape[0])]
+        assert np.array_equal(np.array(got), batch)
+
+
+def test_the_explained_drop_round_trips_and_is_calibrated_with_a_floor(tmp_path: Path) -> None:
+    rule = ContactLossRule(0.02, drop_threshold=0.2, gate="height_over_path")
+    fast = replace(rule, explained_drop_threshold=0.45)
+    assert ContactLossRule.from_json(fast.to_json(), "x") == fast
+    assert ContactLossRule.from_json(rule.to_json(), "x").explained_drop_threshold == math.inf
+    with pytest.raises(CalibrationError, match=r"^c\.json: .*explained_drop_threshold must be"):
+        ContactLossRule.from_json({**fast.to_json(), "explained_drop_threshold": 0.0}, "c.json")
+    assert rule.never_firing() == replace(fast.never_firing(), explained_drop_threshold=math.inf)
