@@ -111,7 +111,9 @@ class ContactLossRule:
     velocity-only bundle, the absolute unload_n); drop_threshold: the drop [fraction of
     max(command_z, drop_floor_n)] over drop_window_s [s] that fires on an unloaded sample
     (inf: the drop trigger is off); gate: the channel whose excess over gate_offset of at least
-    gate_m [its unit, m for height_over_path] explains an unloaded sample (None: no gate)."""
+    gate_m [its unit, m for height_over_path] explains an unloaded sample (None: no gate);
+    gate_floor_s [s], gate_floor [the gate's unit]: the floor's window (None: off) and its usual
+    level; explained_drop_threshold: the drop that fires on an explained sample (inf: off)."""
 
     threshold: float = math.inf
     unload_fraction: float = 0.3
@@ -162,7 +164,7 @@ class ContactLossRule:
         return replace(self, threshold=threshold, drop_threshold=drop_threshold)
 
     def never_firing(self) -> ContactLossRule:
-        """Both thresholds inf: the rule whose statistics calibration takes maxima of."""
+        """Every threshold inf: the rule whose statistics calibration takes maxima of."""
         return replace(
             self, threshold=math.inf, drop_threshold=math.inf, explained_drop_threshold=math.inf
         )
