@@ -372,11 +372,7 @@ def calibrate_bundle(
     reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
     contact_normal = contact_drop_normal = contact_xdrop_normal = None
     if settings.contact_loss is not None:
-        from export.calibration.evaluate import (
-            episode_contact_statistics,
-            episode_gate_floor,
-            episode_gate_offset,
-        )
+        from export.calibration.evaluate import episode_contact_statistics, episode_gate_levels
         from export.runtime.contact_loss import COMMAND_Z
 
         # The rule reads the commanded force exactly when the runtime is fed it.
@@ -385,10 +381,9 @@ def calibrate_bundle(
             settings.contact_loss, command=command, feed_rate_hz=settings.feed_rate_hz
         )
         if template.gate is not None:
-            offset = episode_gate_offset([results[p] for p in normal_free], template)
+            offset, floor = episode_gate_levels([results[p] for p in normal_free], template)
             template = replace(template, gate_offset=offset)
-            if template.gate_floor_s is not None:
-                floor = episode_gate_floor([results[p] for p in normal_free], template)
+            if floor is not None:
                 template = replace(template, gate_floor=floor)
         settings = replace(settings, contact_loss=template)
         statistics = [episode_contact_statistics(results[p], template) for p in normal_free]

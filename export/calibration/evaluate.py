@@ -54,11 +54,10 @@ from export.runtime.contact_loss import (
     FORCE_Z,
     GATE_CHANNELS,
     ContactLossRule,
-    contact_loss_statistics,
     contact_loss_stream,
-    explained_drops,
     gate_floor_level,
     gate_offset,
+    never_firing_statistics,
     unloaded_loaded,
 )
 from export.runtime.detector import DetectorRuntime
@@ -402,8 +401,7 @@ def episode_contact_statistics(
     rule then): what calibration takes maxima of."""
     tr = _contact_trace(ep)
     gate = tr.gate(rule, ep.name)
-    run, drop = contact_loss_statistics(tr.force_z, tr.command_z, rule, gate)
-    xdrop = explained_drops(tr.force_z, tr.command_z, rule, gate)
+    run, drop, xdrop = never_firing_statistics(tr.force_z, tr.command_z, rule, gate)
     first = float(ep.bundle.tick_s[0]) if ep.bundle.tick_s.size else math.inf
     before = tr.tick_s < first
     return (
@@ -430,18 +428,17 @@ def _gate_samples(
     return gates, loaded, counted
 
 
-def episode_gate_offset(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
-    """The rule's gate_offset on normal episodes: the median of its gate channel over their
-    loaded samples from each bundle's first tick (`export.runtime.contact_loss.gate_offset`)."""
+def episode_gate_levels(
+    episodes: Sequence[EpisodeScores], rule: ContactLossRule
+) -> tuple[float, float | None]:
+    """The rule's (gate_offset, gate_floor) on normal episodes, from their loaded samples from
+    each bundle's first tick (`export.runtime.contact_loss.gate_offset`, `gate_floor_level`);
+    gate_floor None when the rule has no floor."""
     gates, loaded, counted = _gate_samples(episodes, rule)
-    return gate_offset(gates, [m & c for m, c in zip(loaded, counted, strict=True)])
-
-
-def episode_gate_floor(episodes: Sequence[EpisodeScores], rule: ContactLossRule) -> float:
-    """The rule's gate_floor on normal episodes: the median of the floor over their loaded
-    samples from each bundle's first tick (`export.runtime.contact_loss.gate_floor_level`)."""
-    gates, loaded, counted = _gate_samples(episodes, rule)
-    return gate_floor_level(gates, loaded, counted, rule)
+    offset = gate_offset(gates, [m & c for m, c in zip(loaded, counted, strict=True)])
+    if rule.floor_window is None:
+        return offset, None
+    return offset, gate_floor_level(gates, loaded, counted, rule)
 
 
 def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bool_]:

@@ -342,19 +342,17 @@ def gate_floor_series(
 
 
 def explained(
-    gate: FloatArray | None, rule: ContactLossRule, loaded: NDArray[np.bool_] | None = None
+    gate: FloatArray | None, rule: ContactLossRule, loaded: NDArray[np.bool_]
 ) -> NDArray[np.bool_] | None:
     """(N,) samples whose gate channel gate (N,) is at least gate_m above the usual height:
     gate_offset, lowered by the floor's shortfall below gate_floor when the rule has a floor
-    (which reads the loaded (N,) samples; none loaded when None); None without a gate channel
-    or rule gate."""
+    (which reads the loaded (N,) samples); None without a gate channel or rule gate."""
     if gate is None or rule.gate is None:
         return None
     g = np.asarray(gate, dtype=np.float64)
     usual: FloatArray | float = rule.gate_offset
     if rule.floor_window is not None:
-        mask = np.zeros(g.shape[0], dtype=bool) if loaded is None else loaded
-        floor = gate_floor_series(g, mask, rule)
+        floor = gate_floor_series(g, loaded, rule)
         usual = rule.gate_offset + np.minimum(0.0, floor - rule.gate_floor)
     return np.asarray(g - usual >= rule.gate_m)
 
@@ -413,7 +411,7 @@ def contact_loss_statistics(
     """(unloaded run [s] (N,), drop (N,)) of the never-firing rule, 0 until it first arms and
     the drop 0 on loaded (and explained) samples: what calibration takes per-episode maxima
     of."""
-    stat, _, drop, _ = _stream(force_z, command_z, rule.never_firing(), gate)
+    stat, drop, _ = never_firing_statistics(force_z, command_z, rule, gate)
     return stat, drop
 
 
@@ -425,7 +423,19 @@ def explained_drops(
 ) -> FloatArray:
     """(N,) the drop of the never-firing rule on its explained unloaded samples while armed (0
     elsewhere): what calibration takes per-episode maxima of for explained_drop_threshold."""
-    return _stream(force_z, command_z, rule.never_firing(), gate)[3]
+    return never_firing_statistics(force_z, command_z, rule, gate)[2]
+
+
+def never_firing_statistics(
+    force_z: FloatArray,
+    command_z: FloatArray | None,
+    rule: ContactLossRule,
+    gate: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(unloaded run [s] (N,), drop (N,), explained drop (N,)) of the never-firing rule in one
+    pass: `contact_loss_statistics` and `explained_drops` together."""
+    stat, _, drop, xdrop = _stream(force_z, command_z, rule.never_firing(), gate)
+    return stat, drop, xdrop
 
 
 def _stream(
@@ -500,6 +510,7 @@ class ContactLoss:
         self._drop_on = math.isfinite(rule.drop_threshold) or math.isfinite(
             rule.explained_drop_threshold
         )
+        self._floor_window = rule.floor_window  # per sample, so not recomputed there
         self.reset()
 
     def reset(self) -> None:
@@ -533,7 +544,7 @@ class ContactLoss:
             unloaded = force_z < rule.unload_fraction * command_z
             scale = max(command_z, rule.drop_floor_n)
         usual = rule.gate_offset
-        window = rule.floor_window
+        window = self._floor_window
         if window is not None and gate is not None:
             floor = self._floor
             while floor and floor[0][0] <= self._tick - window:
