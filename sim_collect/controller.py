@@ -44,6 +44,22 @@ soft mode never slams the tool back onto its path:
   1.88 -> 1.72; with the contact-loss rule's lift-off disarm as well, on unseen seeds
   (200-219, 700-739) back in time 37 -> 37 of 45 and entries 1.78 -> 1.62. Open-loop episodes
   (training data) never leave NORMAL and are unchanged.
+- Contact-loss pace (`contact_loss_pace`, also a departure): when the contact-loss rule alone
+  put the arm into ADAPTIVE (`Detection.trigger`), nothing pushes on the tool, so the primitive
+  runs on at full pace, in ADAPTIVE and the RECOVERY after it, until the tool has touched a
+  surface again for 20 ms or another rule flags (`sim_collect.runner`); in that ADAPTIVE the
+  set-point yields along the tool axis only (`follow_path`), so it stays on the path across
+  the surface. Why: holding the path kept a tool that wiped over a table's edge out there;
+  RECOVERY's force loop then pushed it down beside the table, and climbing the chamfer back
+  re-raised the learned flag every 1.5-2.5 s (table_edge, bundle sim2, closed-loop seeds
+  9 100 000-019: 19 of 20 events never back on the top in 14 s). Measured on seeds no choice
+  was made on (`tests/bench/bench_closed_loop.py --seeds 40 --seed 9300000`, 200 episodes of
+  10 s): table_edge events back on the top and in NORMAL in time 0/0 -> 7/7 (still 3.2 ADAPTIVE
+  entries per event: the chamfer), the other four scenarios unchanged except contact_loss,
+  whose tool finds the dropped table 0.2 s later (median 1.19 -> 1.39 s: the path runs on
+  while it searches). Yielding across the surface too kept the force loop from pressing down
+  until the set-point had come back, 0.6 s later over a dropped table; running on after the
+  touch-down dragged the soft tool after the path and lifted it off again.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
@@ -154,6 +170,9 @@ class ControllerConfig:
     speed_brake: float = 400.0  # N*s/m: brake gain on the speed above max_adaptive_speed
     # RECOVERY runs the movement primitive at sigma times its pace (see the module docstring).
     recovery_pace: bool = True
+    # ADAPTIVE entered on the contact-loss rule alone keeps the primitive at full pace, through
+    # the RECOVERY after it, until another rule flags (see the module docstring).
+    contact_loss_pace: bool = True
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:
@@ -421,16 +440,20 @@ class ReferenceController:
         sigma: float,
         noise: list[float] | None = None,
         adaptive: bool = False,
+        follow_path: bool = False,
     ) -> None:
         """One 1 ms control step; writes data.ctrl for the arm motors.
 
         target_force [N] and its rate [N/s] along the tool axis; ref_pos (3,) [m] and ref_vel (3,)
         [m/s] the VMP reference in the world frame; sigma the gain scale in [0, 1]; noise (6,)
         [N, N*m] added to the raw F/T reading (sensor noise); adaptive: the mode is ADAPTIVE (the
-        set-point yields). Small vectors are Python floats here: at 1 kHz numpy's per-call cost
-        would dominate. The matrix products stay numpy (BLAS) calls, into preallocated arrays,
-        so the numbers are the same as with plain numpy expressions; ndarray.dot rather than
-        np.dot / @ (the same products, without the ~0.7 us dispatch of the function forms).
+        set-point yields); follow_path: in ADAPTIVE the primitive runs on (a contact loss,
+        `contact_loss_pace`), so the set-point yields along the tool axis only and stays on the
+        path across the surface. Small vectors are Python floats here: at 1 kHz numpy's
+        per-call cost would dominate. The matrix products stay numpy (BLAS) calls, into
+        preallocated arrays, so the numbers are the same as with plain numpy expressions;
+        ndarray.dot rather than np.dot / @ (the same products, without the ~0.7 us dispatch of
+        the function forms).
 
         The parts, in order (module docstring): measured twist and filtered wrench, V_f and the
         force offset, V_r (+ V_t) and the orientation reference R_d, the set-point deviation of
@@ -480,7 +503,11 @@ class ReferenceController:
 
         # The set-point deviation delta of the mode transitions, and v_d.
         if adaptive:
-            d0, d1, d2 = self._yield_setpoint(x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2)
+            e0, e1, e2 = x0 - p0 - o0, x1 - p1 - o1, x2 - p2 - o2
+            if follow_path:
+                en = e0 * z0 + e1 * z1 + e2 * z2
+                e0, e1, e2 = en * z0, en * z1, en * z2
+            d0, d1, d2 = self._yield_setpoint(e0, e1, e2)
             vd0 = vd1 = vd2 = 0.0  # damped toward rest (see _impedance_wrench)
         else:
             if self._attached:

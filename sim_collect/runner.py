@@ -14,7 +14,11 @@ With a detector, `detector.update` gets every sample's tool velocity (6,), filte
 and, as `command`, the tick's commanded target force.z [N] as a (1,) array (and, as `aux`, the
 AUX_SIGNALS its `aux_names` asks for, when it has that attribute); its `abnormal` flag
 drives the mode machine of `export.runtime.gain_law` (ADAPTIVE while abnormal, RECOVERY until the
-gains are back, then NORMAL); without one the controller stays stiff.
+gains are back, then NORMAL); without one the controller stays stiff. ADAPTIVE holds the
+movement primitive and RECOVERY runs it at sigma times its pace (`recovery_pace`), except after
+an entry whose `Detection.trigger` is the contact-loss rule (`contact_loss_pace`, see
+`sim_collect.controller`): then it runs on at full pace until the tool touches a surface again
+(filtered F_z above `contact_threshold` for RETOUCH_STEPS samples), or another rule flags.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ _PACK_ROW = struct.Struct(f"{_ROW}d").pack_into
 _ROW_BYTES = 8 * _ROW
 ADAPTIVE = float(Mode.ADAPTIVE)
 RECOVERY = float(Mode.RECOVERY)
+RETOUCH_STEPS = 20  # samples (20 ms) in contact that end a contact loss's full pace
 MAX_JOINT_SPEED = 8.0  # rad/s: beyond this the episode counts as unstable
 MAX_TOOL_FORCE = 400.0  # N: a contact explosion
 START_HEIGHT = 0.008  # m above the surface where the sponge starts
@@ -138,7 +143,14 @@ class EpisodeSim:
         k = 0  # pattern step: held while ADAPTIVE
         phase = 0.0  # pattern phase [steps]: advances at sigma in RECOVERY when paced
         paced = spec.controller.recovery_pace
+        loss_pace = spec.controller.contact_loss_pace
+        # The primitive runs on through this ADAPTIVE spell and its RECOVERY (a contact loss)
+        # until the tool has touched a surface again for RETOUCH_STEPS samples.
+        keep_pace = False
+        touching = 0
+        f_touch = spec.controller.contact_threshold
         abnormal: bool | None = None
+        trigger = ""
         score = math.nan
         max_force = 0.0
         min_margin = math.inf
@@ -164,10 +176,21 @@ class EpisodeSim:
                 if detector is not None:
                     # The rest test only matters in ADAPTIVE, whose steps keep adaptive_speed fresh.
                     sigma = sched.update(t, abnormal, ctl.adaptive_speed)
-                    mode_code = float(sched.mode)
+                    code = float(sched.mode)
+                    if code == ADAPTIVE and mode_code != ADAPTIVE:
+                        # Lost the surface, nothing pushes: holding the path would keep the
+                        # tool where the surface went missing (past a table's edge).
+                        keep_pace = loss_pace and trigger == "contact_loss"
+                        touching = 0
+                    elif abnormal and trigger != "contact_loss":
+                        keep_pace = False  # something else flags: hold and pace as usual
+                    mode_code = code
                 ref_pos = pos_list[k]
                 ref_vel = vel_list[k]
-                pace = paced and mode_code == RECOVERY
+                if keep_pace:
+                    touching = touching + 1 if ctl.sample[2] > f_touch else 0
+                    keep_pace = touching < RETOUCH_STEPS
+                pace = paced and mode_code == RECOVERY and not keep_pace
                 if pace:  # the primitive runs at sigma times its pace (not the surface's drive)
                     ref_vel = [sigma * ref_vel[0], sigma * ref_vel[1], sigma * ref_vel[2]]
                 if moving:
@@ -183,12 +206,13 @@ class EpisodeSim:
                     ]
                 target = force_list[k]
                 rate = sigma * rate_list[k] if pace else rate_list[k]
-                control(target, rate, ref_pos, ref_vel, sigma, noise[i], mode_code == ADAPTIVE)
+                adaptive = mode_code == ADAPTIVE
+                control(target, rate, ref_pos, ref_vel, sigma, noise[i], adaptive, keep_pace)
                 step2(m, d)
                 if pace:
                     phase += sigma
                     k = min(int(phase), n)
-                elif mode_code != ADAPTIVE:
+                elif not adaptive or keep_pace:
                     k += 1
                     phase = float(k)
                 sample = ctl.sample
@@ -202,6 +226,7 @@ class EpisodeSim:
                         [height] if aux_names else None,
                     )
                     abnormal = bool(det.abnormal)
+                    trigger = det.trigger
                     score = float(det.abnormal_score)
                 _PACK_ROW(rec_mv, i * _ROW_BYTES, *sample, target, sigma, mode_code, score, height)
                 if i >= watch_from:

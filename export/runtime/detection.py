@@ -10,10 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+# What made a sample abnormal ("" when it is not): the integrated learned score, the
+# force-rate reflex, the contact-loss rule, or a fault (bad input, stale data, a failing graph).
+Trigger = Literal["", "learned", "reflex", "contact_loss", "fault"]
 
 
 @dataclass(frozen=True)
@@ -24,11 +28,15 @@ class Detection:
     abnormal_score: the integrated shortfall of the score (see export.runtime.detector); 0 when
     normal.
     abnormal: True when the controller must go soft (also on NaN input, errors, stale data).
+    trigger: which part made it abnormal (`Trigger`; "" when normal or not told). The
+    controller keeps its movement primitive running when the contact-loss rule alone put it
+    into ADAPTIVE (`ControllerConfig.contact_loss_pace`): nothing pushes on the tool then.
     """
 
     score: float
     abnormal_score: float
     abnormal: bool
+    trigger: Trigger = ""
 
 
 class Detector(Protocol):

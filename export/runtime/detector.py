@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from export.errors import BundleError
 from export.runtime.bundle import BundleInfo, load_bundle
 from export.runtime.contact_loss import ContactLoss
-from export.runtime.detection import Detection
+from export.runtime.detection import Detection, Trigger
 from export.runtime.reflex import ForceRateReflex
 from export.runtime.threshold import AbnormalIntegrator, Calibration
 
@@ -219,7 +219,7 @@ class DetectorRuntime:
     def _fault(self, reason: str) -> Detection:
         self.faults += 1
         self.last_fault = reason
-        return Detection(score=math.nan, abnormal_score=self._integrator.value, abnormal=True)
+        return Detection(math.nan, self._integrator.value, True, "fault")
 
     def update(
         self,
@@ -312,9 +312,11 @@ class DetectorRuntime:
             fired = self.contact_loss.update(f[self._fz_index], cz, gate)
             self.contact_loss_on = fired and self._filled >= self.L
         if self._refill_abnormal:
-            return Detection(math.nan, self._integrator.value, True)
+            return Detection(math.nan, self._integrator.value, True, "fault")
         if (self.reflex_on or self.contact_loss_on) and not self._last.abnormal:
-            return Detection(self._last.score, self._last.abnormal_score, True)
+            # A force spike says something pushes; the contact-loss rule alone says nothing does.
+            trigger: Trigger = "reflex" if self.reflex_on else "contact_loss"
+            return Detection(self._last.score, self._last.abnormal_score, True, trigger)
         return self._last
 
     def _push(
@@ -350,9 +352,8 @@ class DetectorRuntime:
             self._last = self._fault("non-finite score")
             return
         a = self._integrator.step(score)
-        self._last = Detection(
-            score=score, abnormal_score=a, abnormal=a >= self.calibration.threshold
-        )
+        abnormal = a >= self.calibration.threshold
+        self._last = Detection(score, a, abnormal, "learned" if abnormal else "")
 
     def score_windows(
         self,

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from export.runtime.detection import Detection
+from export.runtime.detection import Detection, Trigger
+from pipeline.episode import EpisodeLog
 from pipeline.schema import Mode
 from sim_collect.controller import ReferenceController
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
-from sim_collect.runner import EpisodeSim, run_episode
+from sim_collect.runner import RETOUCH_STEPS, EpisodeSim, run_episode
 from sim_collect.scenarios import make_scenario
 from sim_collect.scene import build_model
 from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
@@ -166,12 +167,17 @@ def test_a_pull_on_the_stiff_arm_does_not_drive_the_elbow_past_its_limit() -> No
 
 
 class WindowDetector:
-    """Abnormal from on_s to off_s [s]: drives ADAPTIVE, then RECOVERY, on a fixed schedule."""
+    """Abnormal from on_s to off_s [s]: drives ADAPTIVE, then RECOVERY, on a fixed schedule.
+    Its flags carry `trigger` ("" = not told), "learned" from switch_s [s] on when given."""
 
     aux_names: tuple[str, ...] = ()
 
-    def __init__(self, on_s: float, off_s: float) -> None:
+    def __init__(
+        self, on_s: float, off_s: float, trigger: Trigger = "", switch_s: float | None = None
+    ) -> None:
         self.on_ns, self.off_ns = round(on_s * 1e9), round(off_s * 1e9)
+        self.trigger = trigger
+        self.switch_ns = None if switch_s is None else round(switch_s * 1e9)
 
     def reset(self) -> None:
         """Nothing to forget."""
@@ -185,7 +191,10 @@ class WindowDetector:
         aux: Sequence[float] | None = None,
     ) -> Detection:
         abnormal = self.on_ns <= t_ns < self.off_ns
-        return Detection(0.0, float(abnormal), abnormal)
+        if not abnormal:
+            return Detection(0.0, 0.0, False)
+        switched = self.switch_ns is not None and t_ns >= self.switch_ns
+        return Detection(0.0, 1.0, True, "learned" if switched else self.trigger)
 
 
 def test_recovery_runs_the_primitive_at_sigma_times_its_pace() -> None:
@@ -224,3 +233,93 @@ def test_recovery_runs_the_primitive_at_sigma_times_its_pace() -> None:
     open_unpaced = EpisodeSim(unpaced).run()
     for name in ("force.x", "force.z", "pos.y"):
         np.testing.assert_array_equal(open_loop.columns[name], open_unpaced.columns[name])
+
+
+def _held_from(ep: Any, open_target: NDArray[np.float64]) -> int:
+    """First sample whose commanded target is no longer the open-loop track's (the pattern step
+    fell behind the sample index); checks that the step then holds until RECOVERY."""
+    target = ep.columns["target_force.z"]
+    j = int(np.flatnonzero(target != open_target)[0])
+    rec = int(np.flatnonzero(ep.columns["mode"] == Mode.RECOVERY)[0])
+    assert np.all(target[j - 1 : rec] == target[j - 1]), "held until RECOVERY"
+    return j
+
+
+def test_a_contact_loss_entry_runs_the_primitive_on_until_the_tool_touches() -> None:
+    """ADAPTIVE entered on the contact-loss rule alone holds the pattern step only once the
+    tool is in contact again; any other trigger holds it from the entry."""
+    spec = make_scenario("flat", 5, 4.0)
+    open_target = EpisodeSim(spec).run().columns["target_force.z"]
+    # The tool never left the table here: RETOUCH_STEPS samples in contact end the full pace.
+    loss = EpisodeSim(spec).run(WindowDetector(2.0, 2.3, "contact_loss"))
+    a = int(np.flatnonzero(loss.columns["mode"] == Mode.ADAPTIVE)[0])
+    assert a + RETOUCH_STEPS - 1 <= _held_from(loss, open_target) <= a + RETOUCH_STEPS + 1
+    for ep in (
+        EpisodeSim(spec).run(WindowDetector(2.0, 2.3, "learned")),
+        EpisodeSim(spec).run(WindowDetector(2.0, 2.3, "reflex")),
+        EpisodeSim(spec).run(WindowDetector(2.0, 2.3)),
+        EpisodeSim(replace(spec, controller=replace(spec.controller, contact_loss_pace=False))).run(
+            WindowDetector(2.0, 2.3, "contact_loss")
+        ),
+    ):
+        assert a <= _held_from(ep, open_target) <= a + 2
+
+
+class LossFlag:
+    """A contact-loss flag of 0.25 s (the rule's usual on-time) from the first sample after
+    2 s whose F_z is under 1 N; "learned" from learned_after_s [s] into it when given."""
+
+    aux_names: tuple[str, ...] = ()
+
+    def __init__(self, learned_after_s: float | None = None) -> None:
+        self.learned_ns = None if learned_after_s is None else round(learned_after_s * 1e9)
+
+    def reset(self) -> None:
+        """Not fired yet."""
+        self.on_ns: int | None = None
+
+    def update(
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
+    ) -> Detection:
+        if self.on_ns is None and t_ns > 2_000_000_000 and force_tool[2] < 1.0:
+            self.on_ns = t_ns
+        since = math.inf if self.on_ns is None else t_ns - self.on_ns
+        if not since < 250_000_000:
+            return Detection(0.0, 0.0, False)
+        learned = self.learned_ns is not None and since >= self.learned_ns
+        return Detection(0.0, 1.0, True, "learned" if learned else "contact_loss")
+
+
+def test_past_a_table_edge_the_primitive_runs_on_and_brings_the_tool_back_sooner() -> None:
+    """Wiping over the edge: the contact-loss flag no longer keeps the tool out there (seed 2
+    with a sine target: back on the top 2.6 s after the loss on pace, 3.8 s with the path held
+    and paced)."""
+    # A sine target, so that the commanded force tells the pattern step.
+    spec = make_scenario("table_edge", 2, 9.0, target="sine")
+    open_target = EpisodeSim(spec).run().columns["target_force.z"]
+
+    def run(pace: bool, flag: LossFlag) -> EpisodeLog:
+        s = replace(spec, controller=replace(spec.controller, contact_loss_pace=pace))
+        return EpisodeSim(s).run(flag)
+
+    def back_after_s(ep: EpisodeLog) -> float:
+        (event,) = ep.events
+        assert event.released_ns is not None, "contact back on the top"
+        return (event.released_ns - event.start_ns) / 1e9
+
+    on_pace = run(True, LossFlag())
+    mode = on_pace.columns["mode"]
+    a = int(np.flatnonzero(mode == Mode.ADAPTIVE)[0])
+    r = int(np.flatnonzero(mode == Mode.RECOVERY)[0])
+    # Off the table the step runs on through ADAPTIVE and into RECOVERY.
+    assert _held_from(on_pace, open_target) > r + 200 > a + 400
+    held = run(False, LossFlag())
+    assert back_after_s(on_pace) < back_after_s(held) - 1.0
+    # The learned score flagging 100 ms into the spell holds the step from then on.
+    mixed = run(True, LossFlag(learned_after_s=0.1))
+    assert a + 99 <= _held_from(mixed, open_target) <= a + 103
