@@ -18,6 +18,7 @@ from training.model import ForceMDN
 
 if TYPE_CHECKING:
     from export.runtime.contact_loss import ContactLossRule
+    from export.runtime.reflex import ReflexRule
 
 NORMALIZATION = {
     "input_mean": [0.05, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -197,9 +198,10 @@ def calibrate_by_hand(
     stale_periods: int = 5,
     reflex_threshold: float | None = None,
     contact_loss: ContactLossRule | None = None,
+    reflex: ReflexRule | None = None,
 ) -> None:
-    """Write a hand-set calibration.json (optionally with a force-rate reflex [N/s] and a
-    contact-loss rule)."""
+    """Write a hand-set calibration.json (optionally with a force-rate reflex [N/s], or a whole
+    reflex rule, and a contact-loss rule)."""
     import json
 
     from export.runtime.bundle import CALIBRATION_FILE, register_file
@@ -215,7 +217,7 @@ def calibrate_by_hand(
         beta=0.4,
         k_max=1.0,
         method={"name": "hand-set for a test"},
-        reflex=None if reflex_threshold is None else ReflexRule(reflex_threshold),
+        reflex=reflex if reflex_threshold is None else ReflexRule(reflex_threshold),
         contact_loss=contact_loss,
     )
     cal.save(bundle / CALIBRATION_FILE)

@@ -91,6 +91,20 @@ def force_rate_stream(log: EpisodeLog, window_s: float = 0.01, persist_s: float 
     return Stream(tick_times(log), held_min(rate, max(1, round(persist_s / dt))))
 
 
+def friction_cone_stream(
+    log: EpisodeLog, persist_s: float = 0.02, min_force: float = 3.0
+) -> Stream:
+    """|F_xy| / F_z, 0 where F_z <= min_force [N], held over persist_s: the reflex's friction
+    cone in batch form (`export.runtime.reflex`, the same ratio and persistence)."""
+    dt = sample_period_s(log)
+    f = log.stack(list(FORCE))
+    fz = f[:, 2]
+    loaded = fz > min_force
+    ratio = np.zeros(fz.shape)
+    ratio[loaded] = np.hypot(f[loaded, 0], f[loaded, 1]) / fz[loaded]
+    return Stream(tick_times(log), held_min(ratio, max(1, round(persist_s / dt))))
+
+
 def residual_stream(
     log: EpisodeLog, smooth_s: float = 0.01, persist_s: float = 0.01
 ) -> Stream | None:

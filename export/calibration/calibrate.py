@@ -60,6 +60,9 @@ class CalibrationSettings:
         False  # calibrate a force-rate reflex OR'ed with the score (export.runtime.reflex)
     )
     reflex_margin: float = 0.25  # relative margin on the reflex's conformal quantile
+    # The reflex's friction cone too (needs reflex; export.runtime.reflex), with its margin.
+    reflex_cone: bool = False
+    reflex_cone_margin: float = 0.1
     # A contact-loss rule OR'ed with the score (export.runtime.contact_loss): its knobs, threshold
     # unset.
     contact_loss: ContactLossRule | None = None
@@ -270,6 +273,9 @@ def choose_calibration(
             "reference_quantile": settings.reference_quantile,
             "margin": settings.margin,
             "reflex_margin": settings.reflex_margin if settings.reflex else None,
+            "reflex_cone_margin": settings.reflex_cone_margin
+            if settings.reflex and settings.reflex_cone
+            else None,
             "contact_loss_margin": settings.contact_loss_margin
             if settings.contact_loss is not None
             else None,
@@ -392,6 +398,7 @@ def calibrate_scored(
     contact_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_drop_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_xdrop_normal: Sequence[NDArray[np.float64]] | None = None,
+    cone_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
@@ -409,8 +416,10 @@ def calibrate_scored(
     (`export.runtime.contact_loss.contact_loss_statistics`), for the drop threshold, times
     1 + contact_loss_drop_margin; contact_xdrop_normal, with
     settings.contact_loss_explained_drop, the explained drop (N_i,) the same way, for the
-    explained drop threshold (never below MIN_EXPLAINED_DROP). `figures` are the learned
-    score's alone;
+    explained drop threshold (never below MIN_EXPLAINED_DROP). cone_normal: with
+    settings.reflex_cone, the held friction-cone ratio (K_i,) of every normal episode
+    (`export.calibration.baselines.friction_cone_stream`), for the reflex's cone_threshold,
+    times 1 + reflex_cone_margin. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
     if events and not any(ep.events for ep in events):
@@ -427,6 +436,18 @@ def calibrate_scored(
             threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
             feed_rate_hz=settings.feed_rate_hz,
         )
+        if settings.reflex_cone:
+            if not cone_normal:
+                raise CalibrationError(
+                    "the friction cone needs the normal episodes' force.x/y/z (a lateral-force "
+                    "ratio statistic)"
+                )
+            q, _ = _maxima_quantile(cone_normal, chosen)
+            reflex = replace(
+                reflex, cone_threshold=max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+            )
+    elif settings.reflex_cone:
+        raise CalibrationError("the friction cone is part of the reflex: settings.reflex is off")
     contact_loss = None
     extra: dict[str, Any] = {}
     if settings.contact_loss is not None:

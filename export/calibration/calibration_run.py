@@ -370,6 +370,15 @@ def calibrate_bundle(
     if overlap:
         provenance["training_overlap"] = sorted({o.path for o in overlap})
     reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
+    cone_normal = None
+    if settings.reflex_cone:
+        lacking = [p for p in normal_free if "friction_cone" not in results[p].streams]
+        if lacking:
+            raise CalibrationError(
+                f"{lacking[0]}: the friction cone needs force.x, force.y and force.z "
+                "(--reflex-cone)"
+            )
+        cone_normal = [results[p].streams["friction_cone"].s for p in normal_free]
     contact_normal = contact_drop_normal = contact_xdrop_normal = None
     if settings.contact_loss is not None:
         from export.calibration.evaluate import episode_contact_statistics, episode_gate_levels
@@ -401,6 +410,7 @@ def calibrate_bundle(
         contact_normal,
         contact_drop_normal,
         contact_xdrop_normal,
+        cone_normal,
     )
     plots: list[Path] = []
     if reports_dir is not None:

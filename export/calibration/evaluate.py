@@ -38,11 +38,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from export.calibration.baselines import (
+    FORCE,
     IsolationForestBaseline,
     Stream,
     Threshold,
     calibrate_threshold,
     force_rate_stream,
+    friction_cone_stream,
     or_stream,
     residual_stream,
     window_features,
@@ -308,6 +310,10 @@ def _score_path(path: str) -> EpisodeScores:
     )
     reflex: ReflexRule = _WORKER["reflex"]
     base.streams = {"force_rate": force_rate_stream(log, reflex.lag_s, reflex.persist_s)}
+    if all(c in log.columns for c in FORCE):
+        base.streams["friction_cone"] = friction_cone_stream(
+            log, reflex.cone_persist_s, reflex.cone_min_force
+        )
     if FORCE_Z in log.columns:
         command = COMMAND_Z in runtime.bundle.command_names and COMMAND_Z in log.columns
         base.contact = ContactTrace(
@@ -471,6 +477,8 @@ def deployed_flag(
     flag[on] = learned[idx[on]]
     if reflex is not None:
         flag |= fr.s >= reflex.threshold
+        if reflex.cone_threshold is not None:
+            flag |= ep.streams["friction_cone"].s >= reflex.cone_threshold
     if contact_loss is not None:
         flag |= contact_loss_flag(ep, contact_loss)
     return fr.tick_s, flag
@@ -492,7 +500,13 @@ def judge(
     """
     method = calibration.method
     alpha = float(method.get("alpha_episode_target", 0.01))
-    keys = ("margin", "reflex_margin", "contact_loss_margin", "contact_loss_drop_margin")
+    keys = (
+        "margin",
+        "reflex_margin",
+        "reflex_cone_margin",
+        "contact_loss_margin",
+        "contact_loss_drop_margin",
+    )
     margins = [method.get(k) for k in keys]
     margin = min([float(m) for m in margins if m is not None] or [0.25])
     reports: dict[str, dict[str, Any]] = {}

@@ -40,6 +40,8 @@ from export.runtime.detection import Detection, Trigger
 from export.runtime.reflex import ForceRateReflex
 from export.runtime.threshold import AbnormalIntegrator, Calibration
 
+CONE_FORCES = ("force.x", "force.y", "force.z")  # the friction cone's channels, in this order
+
 WARMUP_RUNS = 3
 
 
@@ -138,6 +140,12 @@ class DetectorRuntime:
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
         self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
+        cone = calibration.reflex is not None and calibration.reflex.cone_threshold is not None
+        if cone and tuple(self.bundle.target_names) != CONE_FORCES:
+            raise BundleError(
+                f"{self.bundle.root}: the reflex's friction cone reads {list(CONE_FORCES)}, "
+                f"the bundle's force is {list(self.bundle.target_names)}"
+            )
         self.contact_loss: ContactLoss | None = None
         self._fz_index, self._cz_index = 0, -1
         self.command_names: tuple[str, ...] = self.bundle.command_names

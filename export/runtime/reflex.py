@@ -11,6 +11,19 @@ calibration episodes at the same per-episode false-alarm target (`export.calibra
 Why: a collision or a blocked path changes the force within a few milliseconds, well before a
 model at the dataset rate has a window that shows it; the learned score catches what the force
 rate cannot see (a slow pull, a lost contact, a force that is wrong for the motion).
+
+The friction cone (optional, `cone_threshold`): the reflex is also on while the tool's lateral
+force is more than friction can explain, |F_xy| / F_z >= cone_threshold (F_z > cone_min_force,
+else the ratio counts 0) for the last `cone_persist` samples. Wiping pushes sideways only
+through friction, |F_xy| ~ mu F_z with mu <= 0.65 on the simulator's surfaces; a person dragging
+the arm or an obstacle holding it adds a lateral force that no friction explains, while F_z
+stays. Calibrated like the rate, on the normals' held ratio (their maxima come from climbing a
+step's face: 1.67 held 20 ms on the calibration suite of `make all`, 0.63 on the flat table).
+Measured open loop on 330 episodes no choice was made on (seeds 4 700 037- and 4 800 037-, 30
+dragging, 30 blocking): dragging median 305 and 238 ms (the learned score: 471 and 412),
+blockings the force rate missed caught in 13-20 ms (blocking_s4700122 and s4700133), 0 normal
+episodes over the level. It is not `export.calibration.baselines.force_rate_stream`'s
+statistic; `friction_cone_stream` there is its batch form.
 """
 
 from __future__ import annotations
@@ -18,7 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -29,12 +42,17 @@ from export.errors import CalibrationError
 
 @dataclass(frozen=True)
 class ReflexRule:
-    """threshold [N/s]; lag_s, persist_s [s]; feed_rate_hz: the controller rate it runs at."""
+    """threshold [N/s]; lag_s, persist_s [s]; feed_rate_hz: the controller rate it runs at;
+    cone_threshold (|F_xy| / F_z, None = no friction cone), cone_persist_s [s], cone_min_force
+    [N] (module docstring)."""
 
     threshold: float
     lag_s: float = 0.01
     persist_s: float = 0.01
     feed_rate_hz: float = 1000.0
+    cone_threshold: float | None = None
+    cone_persist_s: float = 0.02
+    cone_min_force: float = 3.0
 
     @property
     def lag(self) -> int:
@@ -46,9 +64,14 @@ class ReflexRule:
         """Persistence in samples of the feed rate."""
         return max(1, round(self.persist_s * self.feed_rate_hz))
 
+    @property
+    def cone_persist(self) -> int:
+        """The friction cone's persistence in samples of the feed rate."""
+        return max(1, round(self.cone_persist_s * self.feed_rate_hz))
+
     def to_json(self) -> dict[str, Any]:
-        """JSON form (calibration.json `reflex`)."""
-        return {
+        """JSON form (calibration.json `reflex`; `cone` only with a friction cone)."""
+        out: dict[str, Any] = {
             "kind": "force_rate",
             "threshold": self.threshold,
             "lag_s": self.lag_s,
@@ -57,6 +80,16 @@ class ReflexRule:
             "units": "N/s",
             "rule": "abnormal while |F_k - F_{k-lag}| / (lag dt) >= threshold for persist samples",
         }
+        if self.cone_threshold is not None:
+            out["cone"] = {
+                "threshold": self.cone_threshold,
+                "persist_s": self.cone_persist_s,
+                "min_force": self.cone_min_force,
+                "units": "|F_xy| / F_z",
+                "rule": "also abnormal while |F_xy| / F_z >= threshold (F_z > min_force, else 0) "
+                "for persist samples",
+            }
+        return out
 
     @staticmethod
     def from_json(data: Any, source: str) -> ReflexRule:
@@ -74,6 +107,29 @@ class ReflexRule:
             raise CalibrationError(f"{source}: reflex: bad or missing {exc}") from exc
         if not (rule.threshold > 0 and rule.lag_s > 0 and rule.feed_rate_hz > 0):
             raise CalibrationError(f"{source}: reflex needs threshold, lag_s, feed_rate_hz > 0")
+        cone = data.get("cone")
+        if cone is None:
+            return rule
+        if not isinstance(cone, dict):
+            raise CalibrationError(f"{source}: reflex.cone must be an object")
+        try:
+            rule = replace(
+                rule,
+                cone_threshold=float(cone["threshold"]),
+                cone_persist_s=float(cone["persist_s"]),
+                cone_min_force=float(cone["min_force"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{source}: reflex.cone: bad or missing {exc}") from exc
+        if not (
+            rule.cone_threshold is not None
+            and rule.cone_threshold > 0
+            and rule.cone_persist_s > 0
+            and rule.cone_min_force > 0
+        ):
+            raise CalibrationError(
+                f"{source}: reflex.cone needs threshold, persist_s and min_force > 0"
+            )
         return rule
 
 
@@ -83,30 +139,42 @@ class ForceRateReflex:
     def __init__(self, rule: ReflexRule) -> None:
         self.rule = rule
         self._scale = 1.0 / (rule.lag / rule.feed_rate_hz)
+        self._cone = rule.cone_threshold
+        self._cone_persist = rule.cone_persist
         self.reset()
 
     def reset(self) -> None:
         """Forget the history (start of an episode, or after stale data)."""
         self._past: deque[list[float]] = deque(maxlen=self.rule.lag + 1)
         self._run = 0
+        self._cone_run = 0
+        self.cone_on = False
 
     def update(self, force: Sequence[float] | NDArray[np.float64]) -> bool:
-        """True while the force rate stayed above threshold for the last `persist` samples;
-        force (D,) [N].
+        """True while the force rate stayed above threshold for the last `persist` samples, or
+        (with a friction cone) |F_xy| / F_z for the last `cone_persist`; force (D,) [N], x, y,
+        z first. `cone_on` tells whether the cone is on.
 
         In Python floats, not numpy: a call per 1 kHz sample, where numpy's per-call overhead
         on 3-vectors cost about 25 us. The squares are summed in channel order, the same IEEE
-        sequence as the batch form's np.linalg.norm(axis=1) (`export.calibration.baselines`).
+        sequence as the batch form's np.linalg.norm(axis=1) (`export.calibration.baselines`);
+        the ratio is math.hypot(F_x, F_y) / F_z, as np.hypot there.
         """
         past = self._past
-        past.append(force.tolist() if isinstance(force, np.ndarray) else list(force))
+        f = force.tolist() if isinstance(force, np.ndarray) else list(force)
+        past.append(f)
+        if self._cone is not None:
+            fz = f[2]
+            ratio = math.hypot(f[0], f[1]) / fz if fz > self.rule.cone_min_force else 0.0
+            self._cone_run = self._cone_run + 1 if ratio >= self._cone else 0
+            self.cone_on = self._cone_run >= self._cone_persist
         if len(past) <= self.rule.lag:
             self._run = 0
-            return False
+            return self.cone_on
         sq = 0.0
         for new, old in zip(past[-1], past[0], strict=True):
             d = new - old
             sq += d * d
         rate = math.sqrt(sq) * self._scale
         self._run = self._run + 1 if rate >= self.rule.threshold else 0
-        return self._run >= self.rule.persist
+        return self._run >= self.rule.persist or self.cone_on

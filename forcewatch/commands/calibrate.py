@@ -69,6 +69,16 @@ def calibrate(
     reflex_margin: Annotated[
         float, typer.Option(help="Relative margin on the reflex's conformal quantile.")
     ] = 0.25,
+    reflex_cone: Annotated[
+        bool,
+        typer.Option(
+            help="With --reflex: the reflex also fires on a lateral force that friction cannot "
+            "explain, |F_xy| / F_z held 20 ms above the normals' level (needs force.x/y/z)."
+        ),
+    ] = False,
+    reflex_cone_margin: Annotated[
+        float, typer.Option(help="Relative margin on the friction cone's conformal quantile.")
+    ] = 0.1,
     cap_factor: Annotated[
         float,
         typer.Option(
@@ -161,6 +171,8 @@ def calibrate(
         from export.errors import CalibrationError
         from export.runtime.contact_loss import ContactLossRule
 
+        if reflex_cone and not reflex:
+            raise CalibrationError("--reflex-cone needs --reflex (the friction cone is part of it)")
         if contact_loss_drop and not contact_loss:
             raise CalibrationError("--contact-loss-drop needs --contact-loss")
         if contact_loss_gate is not None and not contact_loss:
@@ -186,6 +198,8 @@ def calibrate(
             reference_quantile=reference_quantile,
             reflex=reflex,
             reflex_margin=reflex_margin,
+            reflex_cone=reflex_cone,
+            reflex_cone_margin=reflex_cone_margin,
             cap_factor=cap_factor,
             reset_on_clear=reset_on_clear,
             contact_loss=ContactLossRule(
@@ -256,6 +270,12 @@ def calibrate(
                 f"reflex: force rate >= {cal.reflex.threshold:.0f} N/s for "
                 f"{cal.reflex.persist_s * 1000:.0f} ms (OR'ed; figures above are the score's)"
             )
+            if cal.reflex.cone_threshold is not None:
+                typer.echo(
+                    f"reflex friction cone: |F_xy| / F_z >= {cal.reflex.cone_threshold:.2f} for "
+                    f"{cal.reflex.cone_persist_s * 1000:.0f} ms (F_z > "
+                    f"{cal.reflex.cone_min_force:g} N)"
+                )
         cl = cal.contact_loss
         if cl is not None:
             below = (

@@ -316,3 +316,39 @@ def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
     assert deployed["detected"] and deployed["latency_ms"] <= 21.0
     assert learned["latency_ms"] is None or deployed["latency_ms"] <= learned["latency_ms"]
     assert dets["bundle"]["normal"]["false_alarms"] == 0
+
+
+def test_cli_calibrate_friction_cone_catches_a_sideways_push(
+    calibrated: tuple[Path, Path], tmp_path: Path
+) -> None:
+    src, root = calibrated
+    bundle = tmp_path / "b"
+    bundle.mkdir()
+    for f in src.iterdir():
+        (bundle / f.name).write_bytes(f.read_bytes())
+    cal = root / "calibration"
+    res = _calibrate(bundle, cal, tmp_path / "r", "--reflex-cone", "--jobs", "1")
+    assert res.exit_code == 1 and res.output.strip().count("\n") == 0
+    assert "error: --reflex-cone needs --reflex" in res.output
+    res = _calibrate(bundle, cal, tmp_path / "r", "--reflex", "--reflex-cone", "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    cone = json.loads((bundle / "calibration.json").read_text())["reflex"]["cone"]
+    # Friction on the synthetic table: |F_x| <= 0.3 F_z (+ noise): the level lies above it.
+    assert 0.3 < cone["threshold"] < 0.6 and cone["persist_s"] == 0.02
+    assert "reflex friction cone: |F_xy| / F_z >=" in res.output
+    held = tmp_path / "held"
+    held.mkdir()
+    # A person pushes the tool sideways from 3 s: F_x grows 100 N/s, F_z unchanged.
+    ep = _with_target(make_episode(302, 6.0, anomalies=[Anomaly("drift", 3.0, 0.5, 0.0)]))
+    i0 = int(np.searchsorted(ep.t_ns, ep.events[0].start_ns))
+    ep.columns["force.x"][i0 : i0 + 500] += np.linspace(0.0, 50.0, 500)
+    write_canonical(held / "push.parquet", ep)
+    out = tmp_path / "r.json"
+    recipe = str(REPO / "datasets" / "sim.yaml")
+    res = CliRunner().invoke(
+        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
+    )
+    assert res.exit_code == 0, res.output
+    (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
+    # The ratio passes the level once F_x has grown by about 2 N (20 ms), then holds 20 ms.
+    assert deployed["detected"] and deployed["latency_ms"] <= 60.0, deployed

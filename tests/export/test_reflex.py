@@ -1,14 +1,16 @@
-"""Force-rate reflex: streaming equals the batch statistic, the runtime ORs it, JSON round trip."""
+"""Force-rate reflex and its friction cone: streaming equals the batch statistic, the runtime ORs
+it, JSON round trip."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from export.calibration.baselines import force_rate_stream
-from export.errors import CalibrationError
+from export.calibration.baselines import force_rate_stream, friction_cone_stream
+from export.errors import BundleError, CalibrationError
 from export.runtime.detector import DetectorRuntime
 from export.runtime.reflex import ForceRateReflex, ReflexRule
 from export.runtime.threshold import Calibration
@@ -78,3 +80,79 @@ def test_runtime_ors_the_reflex_with_the_learned_flag(tmp_path: Path) -> None:
     assert not any(
         rt.update(int(log.t_ns[i]), np.zeros(6), force[i]).abnormal for i in range(len(log))
     )
+
+
+def _push_log(seed: int, n: int = 2000) -> EpisodeLog:
+    """1 kHz wiping force (F_z 10 N, friction F_x 3 N) with a sideways push (F_x ramps to
+    +25 N over 0.2 s from 0.8 s, held until 1.2 s) and a lift-off (F_z 1 N, F_x 5 N) from
+    1.5 s."""
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    f = rng.normal(0.0, 0.05, (n, 3))
+    f[:, 0] += 3.0
+    f[:, 2] += 10.0
+    f[800:1000, 0] += np.linspace(0.0, 22.0, 200)
+    f[1000:1200, 0] += 22.0
+    f[1500:, 2] = 1.0
+    f[1500:, 0] = 5.0
+    return EpisodeLog(t_ns, {"force.x": f[:, 0], "force.y": f[:, 1], "force.z": f[:, 2]})
+
+
+@pytest.mark.parametrize("cone", [0.5, 1.0, 2.0])
+def test_streaming_friction_cone_matches_the_batch_statistic(cone: float) -> None:
+    log = _push_log(5)
+    batch = friction_cone_stream(log, 0.02, 3.0).s >= cone
+    reflex = ForceRateReflex(ReflexRule(1e12, cone_threshold=cone))  # the rate never fires
+    force = log.stack(["force.x", "force.y", "force.z"])
+    stream = np.array([reflex.update(force[i]) for i in range(len(log))])
+    assert np.array_equal(stream, batch)
+    on = np.flatnonzero(stream)
+    # The push: F_x / F_z crosses `cone` on the ramp (0.11 N per ms) and holds 20 ms; the
+    # lift-off's 5 N at F_z = 1 N (under min_force 3 N) counts 0, friction (0.3) never fires.
+    crossing = 800 + int(np.ceil((cone * 10.0 - 3.0) / 0.11))
+    assert crossing + 17 <= on[0] <= crossing + 22, (on[0], crossing)
+    assert on[-1] < 1220 and not stream[:800].any() and not stream[1250:].any()
+
+
+def test_reflex_cone_json_round_trip_and_errors() -> None:
+    rule = ReflexRule(420.0, cone_threshold=1.8, cone_persist_s=0.03, cone_min_force=2.0)
+    data = rule.to_json()
+    assert data["cone"]["threshold"] == 1.8
+    assert ReflexRule.from_json(data, "x") == rule
+    assert rule.cone_persist == 30
+    assert "cone" not in ReflexRule(420.0).to_json()  # older files: no friction cone
+    assert ReflexRule.from_json(ReflexRule(420.0).to_json(), "x").cone_threshold is None
+    bad = {**data, "cone": {"threshold": 1.8, "persist_s": 0.03}}
+    with pytest.raises(
+        CalibrationError, match=r"c\.json: reflex\.cone: bad or missing 'min_force'"
+    ):
+        ReflexRule.from_json(bad, "c.json")
+    bad = {**data, "cone": {"threshold": -1.0, "persist_s": 0.03, "min_force": 2.0}}
+    with pytest.raises(CalibrationError, match=r"c\.json: reflex\.cone needs threshold"):
+        ReflexRule.from_json(bad, "c.json")
+
+
+def test_runtime_raises_the_friction_cone_as_the_reflex(tmp_path: Path) -> None:
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    calibrate_by_hand(
+        bundle, reference=-1e9, threshold=1.0, reflex=ReflexRule(1e12, cone_threshold=1.0)
+    )
+    rt = DetectorRuntime(bundle)
+    log = _push_log(6)
+    force = log.stack(["force.x", "force.y", "force.z"])
+    dets = [rt.update(int(log.t_ns[i]), np.zeros(6), force[i]) for i in range(len(log))]
+    on = np.flatnonzero([d.abnormal for d in dets])
+    assert on.size and 880 <= on[0] <= 886 and on[-1] < 1220  # crossing at 864 + 20 ms
+    assert {d.trigger for d in dets if d.abnormal} == {"reflex"}
+    # The cone reads force.x/y/z in that order: a bundle with other channels refuses it.
+    other = make_toy_bundle(tmp_path / "z", L=4)
+    manifest = json.loads((other / "bundle.json").read_text())
+    manifest["inputs"]["force"]["channels"].reverse()
+    (other / "bundle.json").write_text(json.dumps(manifest))
+    calibrate_by_hand(
+        other, reference=-1e9, threshold=1.0, reflex=ReflexRule(1e12, cone_threshold=1.0)
+    )
+    with pytest.raises(
+        BundleError, match=r"friction cone reads \['force.x', 'force.y', 'force.z'\]"
+    ):
+        DetectorRuntime(other)
