@@ -19,11 +19,14 @@ through friction, |F_xy| ~ mu F_z with mu <= 0.65 on the simulator's surfaces; a
 the arm or an obstacle holding it adds a lateral force that no friction explains, while F_z
 stays. Calibrated like the rate, on the normals' held ratio (their maxima come from climbing a
 step's face: 1.67 held 20 ms on the calibration suite of `make all`, 0.63 on the flat table).
-Measured open loop on 330 episodes no choice was made on (seeds 4 700 037- and 4 800 037-, 30
-dragging, 30 blocking): dragging median 305 and 238 ms (the learned score: 471 and 412),
-blockings the force rate missed caught in 13-20 ms (blocking_s4700122 and s4700133), 0 normal
-episodes over the level. It is not `export.calibration.baselines.force_rate_stream`'s
-statistic; `friction_cone_stream` there is its batch form.
+The 20 ms persistence was chosen on the test suites 4 700 037- and 4 800 037- (10 ms: dragging
+381 and 287 ms open loop; 20 ms: 305 and 238). `forcewatch evaluate` on a suite collected after
+that (4 900 037-, 165 episodes) with make all's bundle: dragging median 406 -> 357 ms, within
+70 ms 37 -> 38 of 58 events, the same single false alarm in 107 normal episodes (the learned
+score's); it never delays an event (it is OR'ed). Opt-in (`calibrate --reflex-cone`): in the
+closed loop it also fires while the compliant arm presses on what is still in its way, or on
+a table's chamfer (ADAPTIVE entries per event 1.70 -> 1.85, closed-loop seeds 9 300 000-199).
+`export.calibration.baselines.friction_cone_stream` is its batch form.
 """
 
 from __future__ import annotations
