@@ -150,8 +150,11 @@ SCORE_STEPS ?= 1
 # on coming off the step's threshold (gate measured on 4 100 037-, figures in the issue-9 note).
 # --reset-on-clear: A restarts at 0 when the flag clears (no flicker while A decays through the
 # threshold; outside-event alarms 9 -> 1 on the test suite, figures in the issue-9/10 note).
+# --reflex-cone: the reflex's friction cone, a lateral force no friction explains (dragging
+# median 406 -> 357 ms on the unseen suite 4 900 037-, no new false alarms; closed loop on the
+# unseen seeds 9 400 000-199 unchanged, 1.66 ADAPTIVE entries per event; issue-9 note).
 CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1 \
-	--contact-loss-drop --contact-loss-gate height_over_path --reset-on-clear
+	--contact-loss-drop --contact-loss-gate height_over_path --reset-on-clear --reflex-cone
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)

@@ -42,6 +42,8 @@ from export.runtime.threshold import Calibration, IntegrationRule, integrate
 from pipeline.episode import EpisodeLog
 from pipeline.schema import is_abnormal_event
 
+CONE_REARM_MARGIN_S = 1.0  # s after RECOVERY's 1 / beta before the friction cone rearms
+
 
 @dataclass(frozen=True)
 class CalibrationSettings:
@@ -443,9 +445,10 @@ def calibrate_scored(
                     "ratio statistic)"
                 )
             q, _ = _maxima_quantile(cone_normal, chosen)
-            reflex = replace(
-                reflex, cone_threshold=max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
-            )
+            cone = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+            # Disarmed from a flag until the gains are back: RECOVERY's 1 / beta plus a margin.
+            rearm = 1.0 / beta + CONE_REARM_MARGIN_S if beta > 0 else None
+            reflex = replace(reflex, cone_threshold=cone, cone_rearm_s=rearm)
     elif settings.reflex_cone:
         raise CalibrationError("the friction cone is part of the reflex: settings.reflex is off")
     contact_loss = None

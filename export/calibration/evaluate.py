@@ -477,11 +477,32 @@ def deployed_flag(
     flag[on] = learned[idx[on]]
     if reflex is not None:
         flag |= fr.s >= reflex.threshold
-        if reflex.cone_threshold is not None:
-            flag |= ep.streams["friction_cone"].s >= reflex.cone_threshold
     if contact_loss is not None:
         flag |= contact_loss_flag(ep, contact_loss)
+    if reflex is not None and reflex.cone_threshold is not None:
+        cone = ep.streams["friction_cone"].s >= reflex.cone_threshold
+        flag = with_cone(fr.tick_s, flag, cone, reflex.cone_rearm_s)
     return fr.tick_s, flag
+
+
+def with_cone(
+    t_s: FloatArray, flag: NDArray[np.bool_], cone: NDArray[np.bool_], rearm_s: float | None
+) -> NDArray[np.bool_]:
+    """flag OR the friction cone's flag (K,) at times t_s (K,) [s], as the runtime raises it: a
+    cone spell may begin only rearm_s after the last sample the result flags (None: always
+    armed) and goes on while the cone stays on."""
+    if rearm_s is None:
+        return flag | cone
+    out = flag.copy()
+    last, prev, spell = -math.inf, -2, False
+    for k in np.flatnonzero(flag | cone):  # only these samples can be flagged
+        t = float(t_s[k])
+        spell = bool(cone[k]) and ((spell and prev == k - 1) or t - last > rearm_s)
+        out[k] |= spell
+        if out[k]:
+            last = t
+        prev = k
+    return out
 
 
 def judge(

@@ -140,6 +140,8 @@ class DetectorRuntime:
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
         self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
+        rearm_s = None if calibration.reflex is None else calibration.reflex.cone_rearm_s
+        self._cone_rearm_ns = None if rearm_s is None else round(rearm_s * 1e9)
         cone = calibration.reflex is not None and calibration.reflex.cone_threshold is not None
         if cone and tuple(self.bundle.target_names) != CONE_FORCES:
             raise BundleError(
@@ -205,6 +207,7 @@ class DetectorRuntime:
             self.contact_loss.reset()
         self.reflex_on = False
         self.contact_loss_on = False
+        self._flag_ns: int | None = None  # stamp of the last sample flagged abnormal
         self._bin: int | None = None
         self._clear_sums()
         self._filled = 0
@@ -313,19 +316,25 @@ class DetectorRuntime:
         self._count += 1
         if self.reflex is not None:
             # Armed with the learned part: only once the window is full (the first L periods
-            # hold the approach and touch-down, which neither part is judged on).
-            self.reflex_on = self.reflex.update(f) and self._filled >= self.L
+            # hold the approach and touch-down, which neither part is judged on). The friction
+            # cone judges stiff wiping only: not until cone_rearm_s after the last flag.
+            rearm = self._cone_rearm_ns
+            stiff = rearm is None or self._flag_ns is None or t - self._flag_ns > rearm
+            self.reflex_on = self.reflex.update(f, stiff) and self._filled >= self.L
         if self.contact_loss is not None:
             cz = c[self._cz_index] if self._cz_index >= 0 else None
             fired = self.contact_loss.update(f[self._fz_index], cz, gate)
             self.contact_loss_on = fired and self._filled >= self.L
+        det = self._last
         if self._refill_abnormal:
-            return Detection(math.nan, self._integrator.value, True, "fault")
-        if (self.reflex_on or self.contact_loss_on) and not self._last.abnormal:
+            det = Detection(math.nan, self._integrator.value, True, "fault")
+        elif (self.reflex_on or self.contact_loss_on) and not det.abnormal:
             # A force spike says something pushes; the contact-loss rule alone says nothing does.
             trigger: Trigger = "reflex" if self.reflex_on else "contact_loss"
-            return Detection(self._last.score, self._last.abnormal_score, True, trigger)
-        return self._last
+            det = Detection(det.score, det.abnormal_score, True, trigger)
+        if det.abnormal:
+            self._flag_ns = t
+        return det
 
     def _push(
         self,

@@ -23,10 +23,13 @@ The 20 ms persistence was chosen on the test suites 4 700 037- and 4 800 037- (1
 381 and 287 ms open loop; 20 ms: 305 and 238). `forcewatch evaluate` on a suite collected after
 that (4 900 037-, 165 episodes) with make all's bundle: dragging median 406 -> 357 ms, within
 70 ms 37 -> 38 of 58 events, the same single false alarm in 107 normal episodes (the learned
-score's); it never delays an event (it is OR'ed). Opt-in (`calibrate --reflex-cone`): in the
-closed loop it also fires while the compliant arm presses on what is still in its way, or on
-a table's chamfer (ADAPTIVE entries per event 1.70 -> 1.85, closed-loop seeds 9 300 000-199).
-`export.calibration.baselines.friction_cone_stream` is its batch form.
+score's); it never delays an event (it is OR'ed). It judges stiff wiping only: a cone spell
+may begin only `cone_rearm_s` after the detector's last flag (calibrated 1 / beta + 1 s, the
+time the gains need to come back), since a recovering arm that presses sideways on what is
+still in its way, or on a table's chamfer, is what recovery looks like (always armed, the
+closed loop's ADAPTIVE entries per event rose 1.70 -> 1.85 on seeds 9 300 000-199).
+`export.calibration.baselines.friction_cone_stream` is its batch statistic and
+`export.calibration.evaluate.with_cone` its arming.
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ from export.errors import CalibrationError
 class ReflexRule:
     """threshold [N/s]; lag_s, persist_s [s]; feed_rate_hz: the controller rate it runs at;
     cone_threshold (|F_xy| / F_z, None = no friction cone), cone_persist_s [s], cone_min_force
-    [N] (module docstring)."""
+    [N], cone_rearm_s [s] (the cone is disarmed until this long after the detector's last flag;
+    None = always armed) (module docstring)."""
 
     threshold: float
     lag_s: float = 0.01
@@ -56,6 +60,7 @@ class ReflexRule:
     cone_threshold: float | None = None
     cone_persist_s: float = 0.02
     cone_min_force: float = 3.0
+    cone_rearm_s: float | None = None
 
     @property
     def lag(self) -> int:
@@ -88,6 +93,7 @@ class ReflexRule:
                 "threshold": self.cone_threshold,
                 "persist_s": self.cone_persist_s,
                 "min_force": self.cone_min_force,
+                "rearm_s": self.cone_rearm_s,
                 "units": "|F_xy| / F_z",
                 "rule": "also abnormal while |F_xy| / F_z >= threshold (F_z > min_force, else 0) "
                 "for persist samples",
@@ -121,6 +127,7 @@ class ReflexRule:
                 cone_threshold=float(cone["threshold"]),
                 cone_persist_s=float(cone["persist_s"]),
                 cone_min_force=float(cone["min_force"]),
+                cone_rearm_s=None if cone.get("rearm_s") is None else float(cone["rearm_s"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: reflex.cone: bad or missing {exc}") from exc
@@ -129,9 +136,11 @@ class ReflexRule:
             and rule.cone_threshold > 0
             and rule.cone_persist_s > 0
             and rule.cone_min_force > 0
+            and (rule.cone_rearm_s is None or rule.cone_rearm_s >= 0)
         ):
             raise CalibrationError(
-                f"{source}: reflex.cone needs threshold, persist_s and min_force > 0"
+                f"{source}: reflex.cone needs threshold, persist_s and min_force > 0 "
+                "(and rearm_s >= 0 or null)"
             )
         return rule
 
@@ -152,11 +161,13 @@ class ForceRateReflex:
         self._run = 0
         self._cone_run = 0
         self.cone_on = False
+        self._cone_spell = False
 
-    def update(self, force: Sequence[float] | NDArray[np.float64]) -> bool:
+    def update(self, force: Sequence[float] | NDArray[np.float64], cone_armed: bool = True) -> bool:
         """True while the force rate stayed above threshold for the last `persist` samples, or
-        (with a friction cone) |F_xy| / F_z for the last `cone_persist`; force (D,) [N], x, y,
-        z first. `cone_on` tells whether the cone is on.
+        (with a friction cone) |F_xy| / F_z for the last `cone_persist` in a spell that began
+        while cone_armed; force (D,) [N], x, y, z first. `cone_on` tells whether the cone is on,
+        armed or not (its persistence counts on while disarmed, as the batch statistic's does).
 
         In Python floats, not numpy: a call per 1 kHz sample, where numpy's per-call overhead
         on 3-vectors cost about 25 us. The squares are summed in channel order, the same IEEE
@@ -171,13 +182,16 @@ class ForceRateReflex:
             ratio = math.hypot(f[0], f[1]) / fz if fz > self.rule.cone_min_force else 0.0
             self._cone_run = self._cone_run + 1 if ratio >= self._cone else 0
             self.cone_on = self._cone_run >= self._cone_persist
+        # Armed or not, a spell the cone started goes on while it stays on.
+        self._cone_spell = self.cone_on and (cone_armed or self._cone_spell)
+        cone = self._cone_spell
         if len(past) <= self.rule.lag:
             self._run = 0
-            return self.cone_on
+            return cone
         sq = 0.0
         for new, old in zip(past[-1], past[0], strict=True):
             d = new - old
             sq += d * d
         rate = math.sqrt(sq) * self._scale
         self._run = self._run + 1 if rate >= self.rule.threshold else 0
-        return self._run >= self.rule.persist or self.cone_on
+        return self._run >= self.rule.persist or cone

@@ -271,10 +271,12 @@ def calibrate(
                 f"{cal.reflex.persist_s * 1000:.0f} ms (OR'ed; figures above are the score's)"
             )
             if cal.reflex.cone_threshold is not None:
+                rearm = cal.reflex.cone_rearm_s
+                armed = "always armed" if rearm is None else f"rearmed {rearm:g} s after a flag"
                 typer.echo(
                     f"reflex friction cone: |F_xy| / F_z >= {cal.reflex.cone_threshold:.2f} for "
                     f"{cal.reflex.cone_persist_s * 1000:.0f} ms (F_z > "
-                    f"{cal.reflex.cone_min_force:g} N)"
+                    f"{cal.reflex.cone_min_force:g} N), {armed}"
                 )
         cl = cal.contact_loss
         if cl is not None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from export.calibration.baselines import force_rate_stream, friction_cone_stream
+from export.calibration.evaluate import with_cone
 from export.errors import BundleError, CalibrationError
 from export.runtime.detector import DetectorRuntime
 from export.runtime.reflex import ForceRateReflex, ReflexRule
@@ -156,3 +157,44 @@ def test_runtime_raises_the_friction_cone_as_the_reflex(tmp_path: Path) -> None:
         BundleError, match=r"friction cone reads \['force.x', 'force.y', 'force.z'\]"
     ):
         DetectorRuntime(other)
+
+
+def _two_pushes(gap_s: float, n: int = 4000) -> EpisodeLog:
+    """1 kHz wiping force (F_z 10 N, F_x 3 N) with two sideways pushes of 0.3 s (F_x + 25 N),
+    the first from 0.8 s, the second gap_s after the first ends."""
+    rng = np.random.default_rng(7)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    f = rng.normal(0.0, 0.05, (n, 3))
+    f[:, 0] += 3.0
+    f[:, 2] += 10.0
+    second = 1100 + round(gap_s * 1000)
+    for start in (800, second):
+        f[start : start + 300, 0] += 25.0
+    return EpisodeLog(t_ns, {"force.x": f[:, 0], "force.y": f[:, 1], "force.z": f[:, 2]})
+
+
+@pytest.mark.parametrize(("gap_s", "second"), [(0.8, False), (2.0, True)])
+def test_friction_cone_rearms_only_after_the_gains_are_back(
+    tmp_path: Path, gap_s: float, second: bool
+) -> None:
+    """Disarmed for cone_rearm_s (1.5 s) after the last flag: a second push 0.8 s after the
+    first one's flag is not flagged, one 2 s after is; the batch form agrees sample for sample."""
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    rule = ReflexRule(1e12, cone_threshold=1.0, cone_rearm_s=1.5)
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, reflex=rule)
+    rt = DetectorRuntime(bundle)
+    log = _two_pushes(gap_s)
+    force = log.stack(["force.x", "force.y", "force.z"])
+    flags = np.array(
+        [rt.update(int(log.t_ns[i]), np.zeros(6), force[i]).abnormal for i in range(len(log))]
+    )
+    on = np.flatnonzero(flags)
+    assert 819 <= on[0] <= 821 and on[on < 1500][-1] == 1099  # the first push, held 20 ms
+    assert flags[1100 + round(gap_s * 1000) :].any() == second
+    cone = friction_cone_stream(log, 0.02, 3.0)
+    batch = with_cone(cone.tick_s, np.zeros(len(log), dtype=bool), cone.s >= 1.0, 1.5)
+    assert np.array_equal(batch, flags)
+    # Always armed (older calibration files): both pushes.
+    assert with_cone(cone.tick_s, np.zeros(len(log), dtype=bool), cone.s >= 1.0, None)[
+        1100 + round(gap_s * 1000) :
+    ].any()
