@@ -495,7 +495,7 @@ def with_cone(
         return flag | cone
     out = flag.copy()
     last, prev, spell = -math.inf, -2, False
-    for k in np.flatnonzero(flag | cone):  # only these samples can be flagged
+    for k in np.flatnonzero(flag | cone).tolist():  # only these samples can be flagged
         t = float(t_s[k])
         spell = bool(cone[k]) and ((spell and prev == k - 1) or t - last > rearm_s)
         out[k] |= spell
