@@ -25,10 +25,23 @@ FORCEWATCH = [sys.executable, "-m", "forcewatch"]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
 
+# A shell starts a job with Ctrl-C at its default. A child inherits an ignored SIGINT, and
+# Python then never installs its KeyboardInterrupt handler: in the full suite the test process
+# sometimes had SIGINT ignored at the C level by the time these tests ran (all four Ctrl-C
+# tests failed with exit 0 in two CI runs, passed alone), so reset it before the exec.
+DEFAULT_SIGINT = [
+    sys.executable,
+    "-c",
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.argv[1], sys.argv[1:])",
+]
+
+
 def _start(args: list[str], cwd: Path) -> subprocess.Popen[str]:
-    """Start forcewatch in its own process group, as a shell starts a foreground job."""
+    """Start forcewatch in its own process group with Ctrl-C at its default, as a shell starts
+    a foreground job."""
     return subprocess.Popen(
-        [*FORCEWATCH, *args],
+        [*DEFAULT_SIGINT, *FORCEWATCH, *args],
         cwd=cwd,
         env=ENV,
         stdout=subprocess.PIPE,
