@@ -171,7 +171,7 @@ class ControllerConfig:
     # RECOVERY runs the movement primitive at sigma times its pace (see the module docstring).
     recovery_pace: bool = True
     # ADAPTIVE entered on the contact-loss rule alone keeps the primitive at full pace, through
-    # the RECOVERY after it, until another rule flags (see the module docstring).
+    # the RECOVERY after it, until the tool touches again or another rule flags (module docstring).
     contact_loss_pace: bool = True
     gain_law: GainLaw = field(default_factory=GainLaw)
 

@@ -140,9 +140,10 @@ class DetectorRuntime:
         self._full_session: ort.InferenceSession | None = None
         self._integrator = AbnormalIntegrator(calibration.rule)
         self.reflex = None if calibration.reflex is None else ForceRateReflex(calibration.reflex)
-        rearm_s = None if calibration.reflex is None else calibration.reflex.cone_rearm_s
+        rule = calibration.reflex
+        cone = rule is not None and rule.cone_threshold is not None
+        rearm_s = rule.cone_rearm_s if rule is not None else None
         self._cone_rearm_ns = None if rearm_s is None else round(rearm_s * 1e9)
-        cone = calibration.reflex is not None and calibration.reflex.cone_threshold is not None
         if cone and tuple(self.bundle.target_names) != CONE_FORCES:
             raise BundleError(
                 f"{self.bundle.root}: the reflex's friction cone reads {list(CONE_FORCES)}, "

@@ -182,9 +182,9 @@ class ForceRateReflex:
             ratio = math.hypot(f[0], f[1]) / fz if fz > self.rule.cone_min_force else 0.0
             self._cone_run = self._cone_run + 1 if ratio >= self._cone else 0
             self.cone_on = self._cone_run >= self._cone_persist
-        # Armed or not, a spell the cone started goes on while it stays on.
-        self._cone_spell = self.cone_on and (cone_armed or self._cone_spell)
-        cone = self._cone_spell
+            # Armed or not, a spell the cone started goes on while it stays on.
+            self._cone_spell = self.cone_on and (cone_armed or self._cone_spell)
+        cone = self._cone_spell  # always False without a cone
         if len(past) <= self.rule.lag:
             self._run = 0
             return cone

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -285,10 +286,7 @@ def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
     calibrated: tuple[Path, Path], tmp_path: Path
 ) -> None:
     src, root = calibrated
-    bundle = tmp_path / "b"
-    bundle.mkdir()
-    for f in src.iterdir():
-        (bundle / f.name).write_bytes(f.read_bytes())
+    bundle = Path(shutil.copytree(src, tmp_path / "b"))  # calibrate rewrites calibration.json
     recipe = str(REPO / "datasets" / "sim.yaml")
     cal = root / "calibration"
     res = _calibrate(bundle, cal, tmp_path / "r", "--reflex", "--jobs", "1")
@@ -322,10 +320,7 @@ def test_cli_calibrate_friction_cone_catches_a_sideways_push(
     calibrated: tuple[Path, Path], tmp_path: Path
 ) -> None:
     src, root = calibrated
-    bundle = tmp_path / "b"
-    bundle.mkdir()
-    for f in src.iterdir():
-        (bundle / f.name).write_bytes(f.read_bytes())
+    bundle = Path(shutil.copytree(src, tmp_path / "b"))  # calibrate rewrites calibration.json
     cal = root / "calibration"
     res = _calibrate(bundle, cal, tmp_path / "r", "--reflex-cone", "--jobs", "1")
     assert res.exit_code == 1 and res.output.strip().count("\n") == 0
