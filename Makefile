@@ -153,8 +153,12 @@ SCORE_STEPS ?= 1
 # --reflex-cone: the reflex's friction cone, a lateral force no friction explains (dragging
 # median 406 -> 357 ms on the unseen suite 4 900 037-, no new false alarms; closed loop on the
 # unseen seeds 9 400 000-199 unchanged, 1.66 ADAPTIVE entries per event; issue-9 note).
+# --reflex-cone-cop: the cone's centre-of-pressure part, |m_xy| / F_z beyond the normals' level
+# (dragging median 344 -> 195 ms on the unseen suite 5 100 037-, no new false alarms; closed loop
+# on the unseen seeds 9 500 000-199: 1.71 -> 1.73 entries per event, dragging 1.07 -> 1.20).
 CALIBRATE_FLAGS ?= --reflex --margin 0.6 --cap-factor 1.25 --contact-loss --contact-loss-margin 0.1 \
-	--contact-loss-drop --contact-loss-gate height_over_path --reset-on-clear --reflex-cone
+	--contact-loss-drop --contact-loss-gate height_over_path --reset-on-clear --reflex-cone \
+	--reflex-cone-cop
 
 $(BUNDLE_SIM): $(STAMP) $(MIXTURE_SIM) $(EXPORT_SOURCES)
 	$(FW) export $(MIXTURE_SIM) --out build/bundles/sim --data build/datasets/sim --score-steps $(SCORE_STEPS)

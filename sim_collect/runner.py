@@ -62,7 +62,7 @@ QUAT_NAMES = ("quat.w", "quat.x", "quat.y", "quat.z")
 # height over the path.
 _ROW = 29
 # Controller signals a detector may ask for as `aux` (besides the command), by name.
-AUX_SIGNALS: tuple[str, ...] = ("height_over_path",)
+AUX_SIGNALS: tuple[str, ...] = ("height_over_path", "torque.x", "torque.y")
 # One row into the preallocated log in one call (numpy's per-element boxing costs more).
 _PACK_ROW = struct.Struct(f"{_ROW}d").pack_into
 _ROW_BYTES = 8 * _ROW
@@ -135,6 +135,7 @@ class EpisodeSim:
                 f"scenario {spec.name}: the detector asks for {unknown}, which the controller "
                 f"does not publish (have: {', '.join(AUX_SIGNALS)})"
             )
+        aux_index = [AUX_SIGNALS.index(a) for a in aux_names]
         if detector is not None:
             detector.reset()
         surf = spec.surface
@@ -223,7 +224,9 @@ class EpisodeSim:
                         ctl.velocity_tool,
                         ctl.force_tool,
                         np.array([target]),
-                        [height] if aux_names else None,
+                        [(height, sample[3], sample[4])[j] for j in aux_index]
+                        if aux_index
+                        else None,
                     )
                     abnormal = bool(det.abnormal)
                     trigger = det.trigger

@@ -105,6 +105,51 @@ def friction_cone_stream(
     return Stream(tick_times(log), held_min(ratio, max(1, round(persist_s / dt))))
 
 
+LATERAL_VELOCITY = ("lin_vel.x", "lin_vel.y")  # the cone's motion part: in the force's frame
+
+
+def cone_motion_stream(
+    log: EpisodeLog, persist_s: float = 0.02, min_force: float = 3.0, min_speed: float = 0.01
+) -> Stream:
+    """The lateral force off the tool's lateral velocity over F_z (all of |F_xy| / F_z at
+    speeds <= min_speed [m/s]; 0 where F_z <= min_force [N]), held over persist_s: the friction
+    cone's motion part in batch form (`export.runtime.reflex.off_motion`, the same
+    operations)."""
+    dt = sample_period_s(log)
+    f = log.stack(list(FORCE))
+    v = log.stack(list(LATERAL_VELOCITY))
+    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+    speed = np.hypot(v[:, 0], v[:, 1])
+    moving = speed > min_speed
+    off = np.hypot(fx, fy)
+    ux = v[moving, 0] / speed[moving]
+    uy = v[moving, 1] / speed[moving]
+    fxm, fym = fx[moving], fy[moving]
+    along = fxm * ux + fym * uy
+    across = fym * ux - fxm * uy
+    off[moving] = np.hypot(across, np.minimum(along, 0.0))
+    loaded = fz > min_force
+    out = np.zeros(fz.shape)
+    out[loaded] = off[loaded] / fz[loaded]
+    return Stream(tick_times(log), held_min(out, max(1, round(persist_s / dt))))
+
+
+TORQUE_XY = ("torque.x", "torque.y")  # the cone's centre-of-pressure part: at the tool point
+
+
+def cone_cop_stream(log: EpisodeLog, persist_s: float = 0.02, min_force: float = 3.0) -> Stream:
+    """|m_xy| / F_z [m] (torque at the tool point; 0 where F_z <= min_force [N]), held over
+    persist_s: where the centre of pressure is, the friction cone's CoP part in batch form
+    (`export.runtime.reflex`, the same ratio)."""
+    dt = sample_period_s(log)
+    fz = np.asarray(log.columns["force.z"], dtype=np.float64)
+    m = log.stack(list(TORQUE_XY))
+    loaded = fz > min_force
+    out = np.zeros(fz.shape)
+    out[loaded] = np.hypot(m[loaded, 0], m[loaded, 1]) / fz[loaded]
+    return Stream(tick_times(log), held_min(out, max(1, round(persist_s / dt))))
+
+
 def residual_stream(
     log: EpisodeLog, smooth_s: float = 0.01, persist_s: float = 0.01
 ) -> Stream | None:

@@ -65,6 +65,10 @@ class CalibrationSettings:
     # The reflex's friction cone too (needs reflex; export.runtime.reflex), with its margin.
     reflex_cone: bool = False
     reflex_cone_margin: float = 0.1
+    # ... and the cone's motion part (lateral force off the direction of motion), same margin.
+    reflex_cone_motion: bool = False
+    # ... and its centre-of-pressure part (|m_xy| / F_z), same margin.
+    reflex_cone_cop: bool = False
     # A contact-loss rule OR'ed with the score (export.runtime.contact_loss): its knobs, threshold
     # unset.
     contact_loss: ContactLossRule | None = None
@@ -135,7 +139,9 @@ def aux_samples(
     """(N, A) samples of the channels the runtime's rules read beyond the graph
     (`DetectorRuntime.aux_names`; None when it names none); CalibrationError as for
     `command_samples`."""
-    return _channel_samples(episode, runtime.aux_names, name, "the contact-loss rule's gate")
+    return _channel_samples(
+        episode, runtime.aux_names, name, "the runtime's rules (contact-loss gate, cone's CoP part)"
+    )
 
 
 def score_episode(runtime: DetectorRuntime, episode: EpisodeLog, name: str) -> ScoredEpisode:
@@ -401,6 +407,8 @@ def calibrate_scored(
     contact_drop_normal: Sequence[NDArray[np.float64]] | None = None,
     contact_xdrop_normal: Sequence[NDArray[np.float64]] | None = None,
     cone_normal: Sequence[NDArray[np.float64]] | None = None,
+    cone_motion_normal: Sequence[NDArray[np.float64]] | None = None,
+    cone_cop_normal: Sequence[NDArray[np.float64]] | None = None,
 ) -> Calibration:
     """Choose the calibration, evaluate it, write calibration.json into the bundle.
 
@@ -421,7 +429,11 @@ def calibrate_scored(
     explained drop threshold (never below MIN_EXPLAINED_DROP). cone_normal: with
     settings.reflex_cone, the held friction-cone ratio (K_i,) of every normal episode
     (`export.calibration.baselines.friction_cone_stream`), for the reflex's cone_threshold,
-    times 1 + reflex_cone_margin. `figures` are the learned score's alone;
+    times 1 + reflex_cone_margin; cone_motion_normal, with settings.reflex_cone_motion, the held
+    motion part (`export.calibration.baselines.cone_motion_stream`) the same way, for
+    cone_motion_threshold; cone_cop_normal, with settings.reflex_cone_cop, the held centre of
+    pressure (`export.calibration.baselines.cone_cop_stream`) the same way, for
+    cone_cop_threshold. `figures` are the learned score's alone;
     `forcewatch evaluate` judges the deployed OR.
     """
     if events and not any(ep.events for ep in events):
@@ -449,6 +461,26 @@ def calibrate_scored(
             # Disarmed from a flag until the gains are back: RECOVERY's 1 / beta plus a margin.
             rearm = 1.0 / beta + CONE_REARM_MARGIN_S if beta > 0 else None
             reflex = replace(reflex, cone_threshold=cone, cone_rearm_s=rearm)
+            if settings.reflex_cone_motion:
+                if not cone_motion_normal:
+                    raise CalibrationError(
+                        "the friction cone's motion part needs the normal episodes' force.x/y/z "
+                        "and lin_vel.x/y"
+                    )
+                q, _ = _maxima_quantile(cone_motion_normal, chosen)
+                motion = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+                reflex = replace(reflex, cone_motion_threshold=motion)
+            if settings.reflex_cone_cop:
+                if not cone_cop_normal:
+                    raise CalibrationError(
+                        "the friction cone's centre-of-pressure part needs the normal episodes' "
+                        "force.z and torque.x/y"
+                    )
+                q, _ = _maxima_quantile(cone_cop_normal, chosen)
+                cop = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+                reflex = replace(reflex, cone_cop_threshold=cop)
+        elif settings.reflex_cone_motion or settings.reflex_cone_cop:
+            raise CalibrationError("the cone's motion and CoP parts are parts of the friction cone")
     elif settings.reflex_cone:
         raise CalibrationError("the friction cone is part of the reflex: settings.reflex is off")
     contact_loss = None

@@ -379,6 +379,24 @@ def calibrate_bundle(
                 "(--reflex-cone)"
             )
         cone_normal = [results[p].streams["friction_cone"].s for p in normal_free]
+    cone_motion_normal = None
+    if settings.reflex_cone_motion:
+        lacking = [p for p in normal_free if "cone_motion" not in results[p].streams]
+        if lacking:
+            raise CalibrationError(
+                f"{lacking[0]}: the friction cone's motion part needs force.x/y/z and "
+                "lin_vel.x/y (--reflex-cone-motion)"
+            )
+        cone_motion_normal = [results[p].streams["cone_motion"].s for p in normal_free]
+    cone_cop_normal = None
+    if settings.reflex_cone_cop:
+        lacking = [p for p in normal_free if "cone_cop" not in results[p].streams]
+        if lacking:
+            raise CalibrationError(
+                f"{lacking[0]}: the friction cone's centre-of-pressure part needs force.z and "
+                "torque.x/y (--reflex-cone-cop)"
+            )
+        cone_cop_normal = [results[p].streams["cone_cop"].s for p in normal_free]
     contact_normal = contact_drop_normal = contact_xdrop_normal = None
     if settings.contact_loss is not None:
         from export.calibration.evaluate import episode_contact_statistics, episode_gate_levels
@@ -411,6 +429,8 @@ def calibrate_bundle(
         contact_drop_normal,
         contact_xdrop_normal,
         cone_normal,
+        cone_motion_normal,
+        cone_cop_normal,
     )
     plots: list[Path] = []
     if reports_dir is not None:

@@ -39,10 +39,14 @@ from numpy.typing import NDArray
 
 from export.calibration.baselines import (
     FORCE,
+    LATERAL_VELOCITY,
+    TORQUE_XY,
     IsolationForestBaseline,
     Stream,
     Threshold,
     calibrate_threshold,
+    cone_cop_stream,
+    cone_motion_stream,
     force_rate_stream,
     friction_cone_stream,
     or_stream,
@@ -314,6 +318,14 @@ def _score_path(path: str) -> EpisodeScores:
         base.streams["friction_cone"] = friction_cone_stream(
             log, reflex.cone_persist_s, reflex.cone_min_force
         )
+        if all(c in log.columns for c in LATERAL_VELOCITY):
+            base.streams["cone_motion"] = cone_motion_stream(
+                log, reflex.cone_persist_s, reflex.cone_min_force, reflex.cone_min_speed
+            )
+        if all(c in log.columns for c in TORQUE_XY):
+            base.streams["cone_cop"] = cone_cop_stream(
+                log, reflex.cone_persist_s, reflex.cone_min_force
+            )
     if FORCE_Z in log.columns:
         command = COMMAND_Z in runtime.bundle.command_names and COMMAND_Z in log.columns
         base.contact = ContactTrace(
@@ -481,6 +493,10 @@ def deployed_flag(
         flag |= contact_loss_flag(ep, contact_loss)
     if reflex is not None and reflex.cone_threshold is not None:
         cone = ep.streams["friction_cone"].s >= reflex.cone_threshold
+        if reflex.cone_motion_threshold is not None:
+            cone |= ep.streams["cone_motion"].s >= reflex.cone_motion_threshold
+        if reflex.cone_cop_threshold is not None:
+            cone |= ep.streams["cone_cop"].s >= reflex.cone_cop_threshold
         flag = with_cone(fr.tick_s, flag, cone, reflex.cone_rearm_s)
     return fr.tick_s, flag
 

@@ -41,6 +41,8 @@ from export.runtime.reflex import ForceRateReflex
 from export.runtime.threshold import AbnormalIntegrator, Calibration
 
 CONE_FORCES = ("force.x", "force.y", "force.z")  # the friction cone's channels, in this order
+CONE_VELOCITY = ("lin_vel.x", "lin_vel.y")  # its motion part's, the velocity's first two
+CONE_TORQUES = ("torque.x", "torque.y")  # its centre-of-pressure part's, fed as aux
 
 WARMUP_RUNS = 3
 
@@ -149,6 +151,13 @@ class DetectorRuntime:
                 f"{self.bundle.root}: the reflex's friction cone reads {list(CONE_FORCES)}, "
                 f"the bundle's force is {list(self.bundle.target_names)}"
             )
+        self._cone_motion = cone and rule is not None and rule.cone_motion_threshold is not None
+        if self._cone_motion and tuple(self.bundle.input_names[:2]) != CONE_VELOCITY:
+            raise BundleError(
+                f"{self.bundle.root}: the friction cone's motion part reads "
+                f"{list(CONE_VELOCITY)} first, the bundle's velocity is "
+                f"{list(self.bundle.input_names)}"
+            )
         self.contact_loss: ContactLoss | None = None
         self._fz_index, self._cz_index = 0, -1
         self.command_names: tuple[str, ...] = self.bundle.command_names
@@ -164,6 +173,11 @@ class DetectorRuntime:
             elif gate is not None:
                 self.aux_names = (gate,)
                 self._gate_index, self._gate_in_aux = 0, True
+        # The friction cone's centre-of-pressure part reads the torque at the tool point.
+        self._cop_index = -1
+        if cone and rule is not None and rule.cone_cop_threshold is not None:
+            self._cop_index = len(self.aux_names)
+            self.aux_names = (*self.aux_names, *CONE_TORQUES)
         self._vel = np.zeros((1, self.L, self.n_inputs), dtype=np.float32)
         self._force = np.zeros((1, self.L, self.n_targets), dtype=np.float32)
         self._cmd = np.zeros((1, self.L, self.n_commands), dtype=np.float32)
@@ -268,12 +282,14 @@ class DetectorRuntime:
             if not all(map(math.isfinite, c)):
                 return self._fault("non-finite command sample")
         gate: float | None = None
-        if self._gate_in_aux:
+        a: list[float] = []
+        if self.aux_names:
             if aux is None:
                 return self._fault(f"no aux sample; the rules need {list(self.aux_names)}")
             a = _floats(aux)
             if len(a) != len(self.aux_names) or not all(map(math.isfinite, a)):
                 return self._fault(f"aux sample {a} is not {len(self.aux_names)} finite values")
+        if self._gate_in_aux:
             gate = a[self._gate_index]
         elif self._gate_index >= 0:
             gate = c[self._gate_index]
@@ -321,7 +337,9 @@ class DetectorRuntime:
             # cone judges stiff wiping only: not until cone_rearm_s after the last flag.
             rearm = self._cone_rearm_ns
             stiff = rearm is None or self._flag_ns is None or t - self._flag_ns > rearm
-            self.reflex_on = self.reflex.update(f, stiff) and self._filled >= self.L
+            m = a[self._cop_index :] if self._cop_index >= 0 else None
+            on = self.reflex.update(f, stiff, v if self._cone_motion else None, m)
+            self.reflex_on = on and self._filled >= self.L
         if self.contact_loss is not None:
             cz = c[self._cz_index] if self._cz_index >= 0 else None
             fired = self.contact_loss.update(f[self._fz_index], cz, gate)

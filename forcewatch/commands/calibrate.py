@@ -79,6 +79,22 @@ def calibrate(
     reflex_cone_margin: Annotated[
         float, typer.Option(help="Relative margin on the friction cone's conformal quantile.")
     ] = 0.1,
+    reflex_cone_motion: Annotated[
+        bool,
+        typer.Option(
+            help="With --reflex-cone: the cone also fires on the lateral force off the tool's "
+            "direction of motion (friction acts along it), over F_z, held 20 ms above the "
+            "normals' level (needs lin_vel.x/y in the force's frame)."
+        ),
+    ] = False,
+    reflex_cone_cop: Annotated[
+        bool,
+        typer.Option(
+            help="With --reflex-cone: the cone also fires when the centre of pressure leaves "
+            "the tool's patch, |m_xy| / F_z [m] held 20 ms above the normals' level (needs "
+            "torque.x/y at the tool point; the runtime takes them as aux)."
+        ),
+    ] = False,
     cap_factor: Annotated[
         float,
         typer.Option(
@@ -173,6 +189,10 @@ def calibrate(
 
         if reflex_cone and not reflex:
             raise CalibrationError("--reflex-cone needs --reflex (the friction cone is part of it)")
+        if reflex_cone_motion and not reflex_cone:
+            raise CalibrationError("--reflex-cone-motion needs --reflex-cone (it is part of it)")
+        if reflex_cone_cop and not reflex_cone:
+            raise CalibrationError("--reflex-cone-cop needs --reflex-cone (it is part of it)")
         if contact_loss_drop and not contact_loss:
             raise CalibrationError("--contact-loss-drop needs --contact-loss")
         if contact_loss_gate is not None and not contact_loss:
@@ -200,6 +220,8 @@ def calibrate(
             reflex_margin=reflex_margin,
             reflex_cone=reflex_cone,
             reflex_cone_margin=reflex_cone_margin,
+            reflex_cone_motion=reflex_cone_motion,
+            reflex_cone_cop=reflex_cone_cop,
             cap_factor=cap_factor,
             reset_on_clear=reset_on_clear,
             contact_loss=ContactLossRule(
@@ -277,6 +299,17 @@ def calibrate(
                     f"reflex friction cone: |F_xy| / F_z >= {cal.reflex.cone_threshold:.2f} for "
                     f"{cal.reflex.cone_persist_s * 1000:.0f} ms (F_z > "
                     f"{cal.reflex.cone_min_force:g} N), {armed}"
+                )
+            if cal.reflex.cone_motion_threshold is not None:
+                typer.echo(
+                    f"  and lateral force off the motion / F_z >= "
+                    f"{cal.reflex.cone_motion_threshold:.2f} (|F_xy| / F_z below "
+                    f"{cal.reflex.cone_min_speed * 1000:g} mm/s)"
+                )
+            if cal.reflex.cone_cop_threshold is not None:
+                typer.echo(
+                    f"  and centre of pressure |m_xy| / F_z >= "
+                    f"{cal.reflex.cone_cop_threshold * 1000:.1f} mm"
                 )
         cl = cal.contact_loss
         if cl is not None:

@@ -14,6 +14,8 @@ from typer.testing import CliRunner, Result
 from export.calibration.baselines import (
     calibrate_threshold,
     causal_mean,
+    cone_cop_stream,
+    cone_motion_stream,
     force_rate_stream,
     held_min,
     residual_stream,
@@ -26,7 +28,7 @@ from export.calibration.evaluate import (
 )
 from forcewatch.cli import build_app
 from pipeline.episode import EpisodeLog
-from pipeline.ingest import write_canonical
+from pipeline.ingest import read_canonical, write_canonical
 from tests.bundle_factory import OracleScorer, make_module_bundle
 from tests.synthetic.generator import Anomaly, make_episode
 
@@ -346,4 +348,46 @@ def test_cli_calibrate_friction_cone_catches_a_sideways_push(
     assert res.exit_code == 0, res.output
     (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
     # The ratio passes the level once F_x has grown by about 2 N (20 ms), then holds 20 ms.
+    assert deployed["detected"] and deployed["latency_ms"] <= 60.0, deployed
+
+
+def test_cli_calibrate_cone_parts_catch_a_pull_on_the_tool_body(
+    calibrated: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """--reflex-cone-motion and --reflex-cone-cop set their levels above every normal
+    episode's held statistic; a moment with no lateral force (the centre of pressure leaves the
+    patch) is caught by the CoP part alone."""
+    src, root = calibrated
+    bundle = Path(shutil.copytree(src, tmp_path / "b"))  # calibrate rewrites calibration.json
+    cal = root / "calibration"
+    res = _calibrate(bundle, cal, tmp_path / "r", "--reflex", "--reflex-cone-cop", "--jobs", "1")
+    assert res.exit_code == 1 and res.output.strip().count("\n") == 0
+    assert "error: --reflex-cone-cop needs --reflex-cone" in res.output
+    parts = ["--reflex", "--reflex-cone", "--reflex-cone-motion", "--reflex-cone-cop"]
+    res = _calibrate(bundle, cal, tmp_path / "r", *parts, "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    cone = json.loads((bundle / "calibration.json").read_text())["reflex"]["cone"]
+    normals = [read_canonical(p) for p in sorted(cal.glob("flat_*.parquet"))]
+    cop_max = max(float(cone_cop_stream(ep).s.max()) for ep in normals)
+    motion_max = max(float(cone_motion_stream(ep).s.max()) for ep in normals)
+    # The synthetic contact sits 5 cm below the sensor with |F_xy| about 0.3 F_z (+ noise):
+    # the centre of pressure stays within about 2 cm.
+    assert cop_max < cone["cop"]["threshold"] <= 1.1 * cop_max + 1e-12 < 0.03
+    assert motion_max < cone["motion"]["threshold"] <= 1.1 * motion_max + 1e-12
+    assert "centre of pressure |m_xy| / F_z >=" in res.output
+    held = tmp_path / "held"
+    held.mkdir()
+    # A pull on the tool body from 3 s: a moment grows 10 N m/s, the force is unchanged.
+    ep = _with_target(make_episode(303, 6.0, anomalies=[Anomaly("drift", 3.0, 0.5, 0.0)]))
+    i0 = int(np.searchsorted(ep.t_ns, ep.events[0].start_ns))
+    ep.columns["torque.y"][i0 : i0 + 500] += np.linspace(0.0, 5.0, 500)
+    write_canonical(held / "pull.parquet", ep)
+    out = tmp_path / "r.json"
+    recipe = str(REPO / "datasets" / "sim.yaml")
+    res = CliRunner().invoke(
+        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
+    )
+    assert res.exit_code == 0, res.output
+    (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
+    # 10 N at the patch: the CoP part needs about 0.1 N m more (10 ms), then holds 20 ms.
     assert deployed["detected"] and deployed["latency_ms"] <= 60.0, deployed

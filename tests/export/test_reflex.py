@@ -9,11 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.calibration.baselines import force_rate_stream, friction_cone_stream
+from export.calibration.baselines import (
+    cone_cop_stream,
+    cone_motion_stream,
+    force_rate_stream,
+    friction_cone_stream,
+)
 from export.calibration.evaluate import with_cone
 from export.errors import BundleError, CalibrationError
 from export.runtime.detector import DetectorRuntime
-from export.runtime.reflex import ForceRateReflex, ReflexRule
+from export.runtime.reflex import ForceRateReflex, ReflexRule, off_motion
 from export.runtime.threshold import Calibration
 from pipeline.episode import EpisodeLog
 from tests.bundle_factory import calibrate_by_hand, make_toy_bundle
@@ -198,3 +203,151 @@ def test_friction_cone_rearms_only_after_the_gains_are_back(
     assert with_cone(cone.tick_s, np.zeros(len(log), dtype=bool), cone.s >= 1.0, None)[
         1100 + round(gap_s * 1000) :
     ].any()
+
+
+# --- the cone's motion and centre-of-pressure parts -----------------------------------------
+
+
+def _motion_log(seed: int, n: int = 2400) -> EpisodeLog:
+    """1 kHz wiping along +x at 0.1 m/s (F_z 10 N, friction F_x +6 N along the motion), with a
+    push across the motion (F_y + 8 N, 0.8-1.1 s), a stop (speed 0, F_x 6 N, 1.3-1.5 s) and a
+    force against the motion (F_x -8 N, 1.8-2.1 s)."""
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    f = rng.normal(0.0, 0.05, (n, 3))
+    f[:, 0] += 6.0
+    f[:, 2] += 10.0
+    v = np.zeros((n, 6))
+    v[:, 0] = 0.1 + rng.normal(0.0, 0.002, n)
+    f[800:1100, 1] += 8.0
+    v[1300:1500, 0] = 0.0
+    f[1800:2100, 0] = -8.0 + rng.normal(0.0, 0.05, 300)
+    cols = {"force.x": f[:, 0], "force.y": f[:, 1], "force.z": f[:, 2]}
+    cols.update({"lin_vel.x": v[:, 0], "lin_vel.y": v[:, 1]})
+    return EpisodeLog(t_ns, cols)
+
+
+def test_off_motion_is_the_lateral_force_friction_does_not_explain() -> None:
+    assert off_motion(6.0, 0.0, 0.1, 0.0, 0.01) == 0.0  # friction along the motion
+    assert off_motion(6.0, 8.0, 0.1, 0.0, 0.01) == pytest.approx(8.0)  # across it
+    assert off_motion(-8.0, 0.0, 0.1, 0.0, 0.01) == pytest.approx(8.0)  # against it
+    assert off_motion(3.0, 4.0, 0.0, 0.005, 0.01) == pytest.approx(5.0)  # too slow: all of it
+    # The frame does not matter: the same forces with the motion along y.
+    assert off_motion(0.0, 6.0, 0.0, 0.1, 0.01) == 0.0
+    assert off_motion(-8.0, 6.0, 0.0, 0.1, 0.01) == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize("level", [0.5, 0.7, 1.2])
+def test_streaming_cone_motion_matches_the_batch_statistic(level: float) -> None:
+    log = _motion_log(8)
+    batch = cone_motion_stream(log, 0.02, 3.0, 0.01).s >= level
+    # The plain cone's level is out of reach: only the motion part can fire.
+    rule = ReflexRule(1e12, cone_threshold=100.0, cone_motion_threshold=level)
+    reflex = ForceRateReflex(rule)
+    force = log.stack(["force.x", "force.y", "force.z"])
+    vel = log.stack(["lin_vel.x", "lin_vel.y"])
+    stream = np.array([reflex.update(force[i], True, vel[i].tolist()) for i in range(len(log))])
+    assert np.array_equal(stream, batch)
+    on = np.flatnonzero(stream)
+    if level == 0.7:
+        # Across (0.8) and against (0.8) the motion fire 20 ms in; friction along the motion
+        # (0.6 of F_z) never does, nor the stop's 0.6 (all of |F_xy| counts there).
+        assert set(on.tolist()) == set(range(819, 1100)) | set(range(1819, 2100))
+    if level == 0.5:
+        assert stream[1319:1500].all()  # stopped: the plain ratio 0.6 counts
+    if level == 1.2:
+        assert not on.size
+    with pytest.raises(ValueError, match="needs the tool velocity"):
+        ForceRateReflex(rule).update(force[0])
+
+
+def _cop_log(seed: int, n: int = 2000) -> EpisodeLog:
+    """1 kHz wiping (F_z 10 N, |m_xy| 0.05 N m: centre of pressure 5 mm off the tool point)
+    with a moment ramp to 1.5 N m over 0.3 s from 0.8 s (a pull on the tool body) held to 1.2 s,
+    and a lift-off (F_z 1 N, m_x 0.3 N m) from 1.5 s."""
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    f = rng.normal(0.0, 0.05, (n, 3))
+    f[:, 2] += 10.0
+    m = rng.normal(0.0, 0.005, (n, 2))
+    m[:, 0] += 0.05
+    m[800:1100, 1] += np.linspace(0.0, 1.5, 300)
+    m[1100:1200, 1] += 1.5
+    f[1500:, 2] = 1.0
+    m[1500:, 0] = 0.3
+    cols = {"force.x": f[:, 0], "force.y": f[:, 1], "force.z": f[:, 2]}
+    cols.update({"torque.x": m[:, 0], "torque.y": m[:, 1]})
+    return EpisodeLog(t_ns, cols)
+
+
+@pytest.mark.parametrize("level", [0.02, 0.06, 0.2])
+def test_streaming_cone_cop_matches_the_batch_statistic(level: float) -> None:
+    log = _cop_log(9)
+    batch = cone_cop_stream(log, 0.02, 3.0).s >= level
+    reflex = ForceRateReflex(ReflexRule(1e12, cone_threshold=100.0, cone_cop_threshold=level))
+    force = log.stack(["force.x", "force.y", "force.z"])
+    torque = log.stack(["torque.x", "torque.y"])
+    stream = np.array(
+        [reflex.update(force[i], True, None, torque[i].tolist()) for i in range(len(log))]
+    )
+    assert np.array_equal(stream, batch)
+    on = np.flatnonzero(stream)
+    if level == 0.2:  # 1.5 N m at 10 N: the centre of pressure stays within 15 cm
+        assert not on.size
+        return
+    # The ramp (5 mN m per ms) moves the centre of pressure past `level`, held 20 ms; the
+    # lift-off's 0.3 N m at F_z 1 N (under min_force) counts 0.
+    crossing = 800 + int(np.ceil(np.sqrt(max(level * 10.0, 0.05) ** 2 - 0.05**2) / 0.005))
+    assert crossing + 15 <= on[0] <= crossing + 25, (on[0], crossing)
+    assert on[-1] < 1220 and not stream[:800].any() and not stream[1250:].any()
+
+
+def test_reflex_cone_parts_json_round_trip_and_errors() -> None:
+    rule = ReflexRule(
+        420.0, cone_threshold=1.8, cone_motion_threshold=1.0, cone_min_speed=0.02,
+        cone_cop_threshold=0.06,
+    )  # fmt: skip
+    data = rule.to_json()
+    assert data["cone"]["motion"]["threshold"] == 1.0 and data["cone"]["cop"]["threshold"] == 0.06
+    assert ReflexRule.from_json(data, "x") == rule
+    plain = ReflexRule(420.0, cone_threshold=1.8).to_json()
+    assert "motion" not in plain["cone"] and "cop" not in plain["cone"]  # older files
+    bad = {**data, "cone": {**data["cone"], "motion": {"threshold": 1.0}}}
+    with pytest.raises(
+        CalibrationError, match=r"c\.json: reflex\.cone\.motion: bad or missing 'min_speed'"
+    ):
+        ReflexRule.from_json(bad, "c.json")
+    bad = {**data, "cone": {**data["cone"], "cop": {"threshold": 0.0}}}
+    with pytest.raises(CalibrationError, match=r"c\.json: reflex\.cone\.cop needs threshold > 0"):
+        ReflexRule.from_json(bad, "c.json")
+
+
+def test_runtime_feeds_the_cone_parts_velocity_and_aux_torque(tmp_path: Path) -> None:
+    bundle = make_toy_bundle(tmp_path / "b", L=4)
+    rule = ReflexRule(1e12, cone_threshold=100.0, cone_cop_threshold=0.06)
+    calibrate_by_hand(bundle, reference=-1e9, threshold=1.0, reflex=rule)
+    rt = DetectorRuntime(bundle)
+    assert rt.aux_names == ("torque.x", "torque.y")
+    log = _cop_log(10)
+    force = log.stack(["force.x", "force.y", "force.z"])
+    torque = log.stack(["torque.x", "torque.y"])
+    dets = [
+        rt.update(int(log.t_ns[i]), np.zeros(6), force[i], aux=torque[i]) for i in range(len(log))
+    ]
+    flags = np.array([d.abnormal for d in dets])
+    batch = cone_cop_stream(log, 0.02, 3.0).s >= 0.06
+    batch[:4] = False  # the runtime arms the reflex once its first window (L samples) is full
+    assert np.array_equal(flags, batch) and flags.any()
+    assert {d.trigger for d in dets if d.abnormal} == {"reflex"}
+    rt.reset()
+    missing = rt.update(0, np.zeros(6), force[0])
+    assert missing.trigger == "fault" and "torque.x" in (rt.last_fault or "")
+    # The motion part reads lin_vel.x, lin_vel.y first: a bundle with another order refuses it.
+    other = make_toy_bundle(tmp_path / "z", L=4)
+    manifest = json.loads((other / "bundle.json").read_text())
+    manifest["inputs"]["velocity"]["channels"].reverse()
+    (other / "bundle.json").write_text(json.dumps(manifest))
+    motion = ReflexRule(1e12, cone_threshold=100.0, cone_motion_threshold=1.0)
+    calibrate_by_hand(other, reference=-1e9, threshold=1.0, reflex=motion)
+    with pytest.raises(BundleError, match=r"motion part reads \['lin_vel.x', 'lin_vel.y'\]"):
+        DetectorRuntime(other)

@@ -323,3 +323,37 @@ def test_past_a_table_edge_the_primitive_runs_on_and_brings_the_tool_back_sooner
     # The learned score flagging 100 ms into the spell holds the step from then on.
     mixed = run(True, LossFlag(learned_after_s=0.1))
     assert a + 99 <= _held_from(mixed, open_target) <= a + 103
+
+
+class AuxRecorder(WindowDetector):
+    """Never abnormal; records the `aux` samples the runner feeds for its aux_names."""
+
+    aux_names = ("torque.x", "height_over_path", "torque.y")
+
+    def __init__(self) -> None:
+        super().__init__(0.0, 0.0)
+        self.aux: list[list[float]] = []
+
+    def update(
+        self,
+        t_ns: int,
+        velocity_tool: NDArray[np.float64],
+        force_tool: NDArray[np.float64],
+        command: NDArray[np.float64] | None = None,
+        aux: Sequence[float] | None = None,
+    ) -> Detection:
+        assert aux is not None
+        self.aux.append(list(aux))
+        return Detection(0.0, 0.0, False)
+
+
+def test_runner_feeds_the_named_aux_signals_as_logged() -> None:
+    """aux carries the named controller signals in the detector's order, each sample the value
+    the episode logs (the friction cone's CoP part reads torque.x/y there)."""
+    rec = AuxRecorder()
+    ep = EpisodeSim(make_scenario("flat", 6, 1.0)).run(rec)
+    aux = np.array(rec.aux)
+    assert aux.shape == (len(ep), 3)
+    for j, name in enumerate(AuxRecorder.aux_names):
+        np.testing.assert_array_equal(aux[:, j], ep.columns[name])
+    assert np.abs(aux[:, 0]).max() > 0.0  # a real moment, not zeros
