@@ -91,7 +91,7 @@ def calibrate(
         bool,
         typer.Option(
             help="With --reflex-cone: the cone also fires when the centre of pressure leaves "
-            "the tool's patch, |m_xy| / F_z [m] held 20 ms above the normals' level (needs "
+            "the tool's patch, |m_xy| / F_z in m held 20 ms above the normals' level (needs "
             "torque.x/y at the tool point; the runtime takes them as aux)."
         ),
     ] = False,
