@@ -60,6 +60,20 @@ soft mode never slams the tool back onto its path:
   while it searches). Yielding across the surface too kept the force loop from pressing down
   until the set-point had come back, 0.6 s later over a dropped table; running on after the
   touch-down dragged the soft tool after the path and lifted it off again.
+- Side touch (`side_touch_ratio`, `side_retract_s`, also a departure): in such a spell a touch
+  that pushes sideways more than side_touch_ratio times F_n is a side face, not the surface;
+  from it the force offset returns to the path (at most max_force_velocity, no deeper search)
+  for up to side_retract_s, or until a touch that is not sideways. Why: past a table's edge the
+  force loop searched 20-35 mm below the top, and when the path came back the sponge met the
+  chamfer from beside; that touch ended the pace, the learned score flagged the climb, ADAPTIVE
+  held the tool below the top and the loop repeated every 1.5 s (table_edge, bundle sim2_p,
+  9 of the 12 events of seeds 9 500 004- step 5 never back on the top in 10 s; 1 of 12 with
+  the rule, on which it was chosen, after trying and dropping a memory of touched ground, which
+  also stopped the search over a dropped table). A dropped table is touched along the tool
+  axis, so it is unchanged. Measured on seeds no choice was made on
+  (`tests/bench/bench_closed_loop.py --seeds 40 --seed 9600000`, bundle sim2_p): table_edge
+  back on the top and in NORMAL in time 8/8 -> 21/21 judgeable events, ADAPTIVE entries per
+  event 3.20 -> 1.70, chatter 88 -> 28; the other four scenarios identical; all 1.79 -> 1.48.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
@@ -173,6 +187,11 @@ class ControllerConfig:
     # ADAPTIVE entered on the contact-loss rule alone keeps the primitive at full pace, through
     # the RECOVERY after it, until the tool touches again or another rule flags (module docstring).
     contact_loss_pace: bool = True
+    # A touch in such a spell that pushes sideways more than this times F_n is a side face (a
+    # table's edge met from beside), not the surface: the force offset returns to the path
+    # until the tool is loaded on a surface again (module docstring). inf: off.
+    side_touch_ratio: float = 1.0
+    side_retract_s: float = 1.0  # s: the longest return to the path after a side touch
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:
@@ -246,6 +265,10 @@ class ReferenceController:
         "_rot_attached",
         "_rot_ki",
         "_rot_kp",
+        "_side_ratio2",
+        "_side_retract",
+        "_side_steps",
+        "_side_until",
         "_state_mv",
         "_steps",
         "_t_int",
@@ -315,6 +338,10 @@ class ReferenceController:
         self._a_n = TIMESTEP / (cfg.normal_filter_tau + TIMESTEP)
         self._deadband = math.sin(math.radians(cfg.rot_deadband_deg))
         self._hold_err2 = cfg.force_hold_distance**2
+        self._side_retract = False  # a side face was met in a contact-loss spell
+        self._side_ratio2 = cfg.side_touch_ratio**2
+        self._side_steps = round(cfg.side_retract_s / TIMESTEP)
+        self._side_until = 0
         self._cos_max_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         self._max_force2 = cfg.max_spring_force * cfg.max_spring_force
         self._max_torque2 = cfg.max_spring_torque * cfg.max_spring_torque
@@ -484,6 +511,17 @@ class ReferenceController:
         z0, z1, z2 = r02, r12, r22  # tool axis (world)
         p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
 
+        # A side face met in a contact-loss spell: back up to the path until a surface is met.
+        if f_n > self._contact_threshold:
+            side = wrench[0] * wrench[0] + wrench[1] * wrench[1] > self._side_ratio2 * f_n * f_n
+            if follow_path and side:
+                self._side_retract = True
+                self._side_until = self._steps + self._side_steps
+            elif not side:
+                self._side_retract = False
+        if self._side_retract and self._steps >= self._side_until:
+            self._side_retract = False  # search again: the path may be back over the top
+
         # V_f and the force offset o: the nominal set-point is x_n = ref_pos + o.
         v_f, o0, o1, o2 = self._force_loop(
             target_force, target_rate, f_n, p0 - x0, p1 - x1, p2 - x2, z0, z1, z2, sigma, adaptive
@@ -634,6 +672,12 @@ class ReferenceController:
         if v_f > lim:
             v_f = lim
         o0, o1, o2 = self._offset
+        if self._side_retract:  # no search: the offset returns to the path at most lim
+            self._f_int = 0.0
+            n_off = sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+            k = max(0.0, 1.0 - lim * _DT / n_off) if n_off > 0.0 else 0.0
+            self._offset = (o0 * k, o1 * k, o2 * k)
+            return 0.0, o0 * k, o1 * k, o2 * k
         o0 += v_f * _DT * z0
         o1 += v_f * _DT * z1
         o2 += v_f * _DT * z2

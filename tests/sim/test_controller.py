@@ -19,7 +19,7 @@ from sim_collect.controller import ReferenceController
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import RETOUCH_STEPS, EpisodeSim, run_episode
-from sim_collect.scenarios import make_scenario
+from sim_collect.scenarios import ScenarioSpec, make_scenario
 from sim_collect.scene import build_model
 from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
 
@@ -357,3 +357,40 @@ def test_runner_feeds_the_named_aux_signals_as_logged() -> None:
     for j, name in enumerate(AuxRecorder.aux_names):
         np.testing.assert_array_equal(aux[:, j], ep.columns[name])
     assert np.abs(aux[:, 0]).max() > 0.0  # a real moment, not zeros
+
+
+def test_a_side_touch_in_a_contact_loss_spell_backs_up_to_the_path() -> None:
+    """Past the table's edge the tool sinks beside the table; when the path brings it back the
+    sponge meets the chamfer from the side (|F_xy| > F_n). From that touch the force offset
+    returns to the path (at most max_force_velocity) instead of searching deeper, for up to
+    side_retract_s or until a surface-like touch. The same run without the rule is identical
+    up to that touch and keeps its offset. Over a dropped table no touch is sideways, so
+    nothing changes and the tool still follows the table down."""
+
+    def run(spec: ScenarioSpec, ratio: float) -> tuple[EpisodeLog, list[float]]:
+        s = replace(spec, controller=replace(spec.controller, side_touch_ratio=ratio))
+        sim = EpisodeSim(s)
+        ctl, step = sim.controller, sim.controller.step
+        offsets: list[float] = []
+
+        def recorded(*args: Any) -> None:
+            step(*args)
+            offsets.append(math.dist(ctl.force_offset, (0.0, 0.0, 0.0)))
+
+        ctl.step = recorded  # type: ignore[method-assign,assignment]
+        return sim.run(LossFlag()), offsets
+
+    edge = make_scenario("table_edge", 2, 9.0, target="sine")
+    (on, off_on), (off, off_off) = run(edge, 1.0), run(edge, math.inf)
+    (event,) = on.events
+    c = on.columns
+    fxy = np.hypot(c["force.x"], c["force.y"])
+    side = (c["force.z"] > 2.0) & (fxy > c["force.z"]) & (on.t_ns > event.start_ns)
+    k = int(np.flatnonzero(side)[0])  # the first side touch of the spell
+    np.testing.assert_array_equal(on.columns["pos.z"][:k], off.columns["pos.z"][:k])
+    assert off_on[k + 100] < off_on[k] - 0.005  # backing up: 5 mm and more in 100 ms
+    assert off_off[k + 100] > off_off[k] - 0.001  # without the rule: no return
+    drop = make_scenario("contact_loss", 2, 9.0)
+    (a, _), (b, _) = run(drop, 1.0), run(drop, math.inf)
+    assert [e.kind for e in a.events] == ["contact_loss"]
+    np.testing.assert_array_equal(a.columns["pos.z"], b.columns["pos.z"])
