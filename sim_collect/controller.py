@@ -74,6 +74,8 @@ soft mode never slams the tool back onto its path:
   (`tests/bench/bench_closed_loop.py --seeds 40 --seed 9600000`, bundle sim2_p): table_edge
   back on the top and in NORMAL in time 8/8 -> 21/21 judgeable events, ADAPTIVE entries per
   event 3.20 -> 1.70, chatter 88 -> 28; the other four scenarios identical; all 1.79 -> 1.48.
+  On 9 700 000-199: table_edge 9/9 -> 24/24, 3.15 -> 1.38; contact_loss 26/26 -> 25/25 judgeable,
+  1.05 -> 1.02; the rest identical; all 1.75 -> 1.39.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
