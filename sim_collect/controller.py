@@ -514,7 +514,8 @@ class ReferenceController:
         p0, p1, p2 = ref_pos[0], ref_pos[1], ref_pos[2]
 
         # A side face met in a contact-loss spell: back up to the path until a surface is met.
-        if f_n > self._contact_threshold:
+        # (Only in such a spell or while backing up: elsewhere a touch latches and clears nothing.)
+        if f_n > self._contact_threshold and (follow_path or self._side_retract):
             side = wrench[0] * wrench[0] + wrench[1] * wrench[1] > self._side_ratio2 * f_n * f_n
             if follow_path and side:
                 self._side_retract = True

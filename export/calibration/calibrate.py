@@ -395,6 +395,20 @@ def _maxima_quantile(
     return q, maxima
 
 
+def _rule_level(
+    statistics: Sequence[NDArray[np.float64]] | None,
+    chosen: Calibration,
+    margin: float,
+    missing: str,
+) -> float:
+    """A model-free rule's level: the normals' conformal quantile times 1 + margin (above 0);
+    CalibrationError(missing) without statistics."""
+    if not statistics:
+        raise CalibrationError(missing)
+    q, _ = _maxima_quantile(statistics, chosen)
+    return max(q * (1.0 + margin), 1e-9)
+
+
 def calibrate_scored(
     bundle_dir: Path,
     rate_hz: float,
@@ -443,41 +457,42 @@ def calibrate_scored(
     figures = evaluate(chosen, normal, events, settings.grace_s)
     reflex = None
     if settings.reflex:
-        if not reflex_normal:
-            raise CalibrationError("the reflex needs the normal episodes' force-rate statistic")
-        q, _ = _maxima_quantile(reflex_normal, chosen)
-        reflex = ReflexRule(
-            threshold=max(q * (1.0 + settings.reflex_margin), 1e-9),
-            feed_rate_hz=settings.feed_rate_hz,
+        threshold = _rule_level(
+            reflex_normal,
+            chosen,
+            settings.reflex_margin,
+            "the reflex needs the normal episodes' force-rate statistic",
         )
+        reflex = ReflexRule(threshold=threshold, feed_rate_hz=settings.feed_rate_hz)
         if settings.reflex_cone:
-            if not cone_normal:
-                raise CalibrationError(
-                    "the friction cone needs the normal episodes' force.x/y/z (a lateral-force "
-                    "ratio statistic)"
-                )
-            q, _ = _maxima_quantile(cone_normal, chosen)
-            cone = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+            margin = settings.reflex_cone_margin
+            cone = _rule_level(
+                cone_normal,
+                chosen,
+                margin,
+                "the friction cone needs the normal episodes' force.x/y/z (a lateral-force "
+                "ratio statistic)",
+            )
             # Disarmed from a flag until the gains are back: RECOVERY's 1 / beta plus a margin.
             rearm = 1.0 / beta + CONE_REARM_MARGIN_S if beta > 0 else None
             reflex = replace(reflex, cone_threshold=cone, cone_rearm_s=rearm)
             if settings.reflex_cone_motion:
-                if not cone_motion_normal:
-                    raise CalibrationError(
-                        "the friction cone's motion part needs the normal episodes' force.x/y/z "
-                        "and lin_vel.x/y"
-                    )
-                q, _ = _maxima_quantile(cone_motion_normal, chosen)
-                motion = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+                motion = _rule_level(
+                    cone_motion_normal,
+                    chosen,
+                    margin,
+                    "the friction cone's motion part needs the normal episodes' force.x/y/z and "
+                    "lin_vel.x/y",
+                )
                 reflex = replace(reflex, cone_motion_threshold=motion)
             if settings.reflex_cone_cop:
-                if not cone_cop_normal:
-                    raise CalibrationError(
-                        "the friction cone's centre-of-pressure part needs the normal episodes' "
-                        "force.z and torque.x/y"
-                    )
-                q, _ = _maxima_quantile(cone_cop_normal, chosen)
-                cop = max(q * (1.0 + settings.reflex_cone_margin), 1e-9)
+                cop = _rule_level(
+                    cone_cop_normal,
+                    chosen,
+                    margin,
+                    "the friction cone's centre-of-pressure part needs the normal episodes' "
+                    "force.z and torque.x/y",
+                )
                 reflex = replace(reflex, cone_cop_threshold=cop)
         elif settings.reflex_cone_motion or settings.reflex_cone_cop:
             raise CalibrationError("the cone's motion and CoP parts are parts of the friction cone")

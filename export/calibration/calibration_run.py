@@ -370,33 +370,31 @@ def calibrate_bundle(
     if overlap:
         provenance["training_overlap"] = sorted({o.path for o in overlap})
     reflex_normal = [results[p].streams["force_rate"].s for p in normal_free]
-    cone_normal = None
+
+    def normal_stream(key: str, needs: str) -> list[NDArray[np.float64]]:
+        """Every normal episode's `key` stream; CalibrationError naming the first one without."""
+        lacking = [p for p in normal_free if key not in results[p].streams]
+        if lacking:
+            raise CalibrationError(f"{lacking[0]}: {needs}")
+        return [results[p].streams[key].s for p in normal_free]
+
+    cone_normal = cone_motion_normal = cone_cop_normal = None
     if settings.reflex_cone:
-        lacking = [p for p in normal_free if "friction_cone" not in results[p].streams]
-        if lacking:
-            raise CalibrationError(
-                f"{lacking[0]}: the friction cone needs force.x, force.y and force.z "
-                "(--reflex-cone)"
-            )
-        cone_normal = [results[p].streams["friction_cone"].s for p in normal_free]
-    cone_motion_normal = None
+        cone_normal = normal_stream(
+            "friction_cone", "the friction cone needs force.x, force.y and force.z (--reflex-cone)"
+        )
     if settings.reflex_cone_motion:
-        lacking = [p for p in normal_free if "cone_motion" not in results[p].streams]
-        if lacking:
-            raise CalibrationError(
-                f"{lacking[0]}: the friction cone's motion part needs force.x/y/z and "
-                "lin_vel.x/y (--reflex-cone-motion)"
-            )
-        cone_motion_normal = [results[p].streams["cone_motion"].s for p in normal_free]
-    cone_cop_normal = None
+        cone_motion_normal = normal_stream(
+            "cone_motion",
+            "the friction cone's motion part needs force.x/y/z and lin_vel.x/y "
+            "(--reflex-cone-motion)",
+        )
     if settings.reflex_cone_cop:
-        lacking = [p for p in normal_free if "cone_cop" not in results[p].streams]
-        if lacking:
-            raise CalibrationError(
-                f"{lacking[0]}: the friction cone's centre-of-pressure part needs force.z and "
-                "torque.x/y (--reflex-cone-cop)"
-            )
-        cone_cop_normal = [results[p].streams["cone_cop"].s for p in normal_free]
+        cone_cop_normal = normal_stream(
+            "cone_cop",
+            "the friction cone's centre-of-pressure part needs force.z and torque.x/y "
+            "(--reflex-cone-cop)",
+        )
     contact_normal = contact_drop_normal = contact_xdrop_normal = None
     if settings.contact_loss is not None:
         from export.calibration.evaluate import episode_contact_statistics, episode_gate_levels

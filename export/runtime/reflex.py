@@ -273,22 +273,21 @@ class ForceRateReflex:
         past.append(f)
         if self._cone is not None:
             fz = f[2]
-            ratio = math.hypot(f[0], f[1]) / fz if fz > self.rule.cone_min_force else 0.0
+            loaded = fz > self.rule.cone_min_force  # every part counts 0 while unloaded
+            ratio = math.hypot(f[0], f[1]) / fz if loaded else 0.0
             self._cone_run = self._cone_run + 1 if ratio >= self._cone else 0
             self.cone_on = self._cone_run >= self._cone_persist
             if self._motion is not None:
                 if velocity is None:
                     raise ValueError("the friction cone's motion part needs the tool velocity")
                 off = off_motion(f[0], f[1], velocity[0], velocity[1], self._min_speed)
-                off = off / fz if fz > self.rule.cone_min_force else 0.0
+                off = off / fz if loaded else 0.0
                 self._motion_run = self._motion_run + 1 if off >= self._motion else 0
                 self.cone_on = self.cone_on or self._motion_run >= self._cone_persist
             if self._cop is not None:
                 if torque is None:
                     raise ValueError("the friction cone's centre-of-pressure part needs torque")
-                cop = (
-                    math.hypot(torque[0], torque[1]) / fz if fz > self.rule.cone_min_force else 0.0
-                )
+                cop = math.hypot(torque[0], torque[1]) / fz if loaded else 0.0
                 self._cop_run = self._cop_run + 1 if cop >= self._cop else 0
                 self.cone_on = self.cone_on or self._cop_run >= self._cone_persist
             # Armed or not, a spell the cone started goes on while it stays on.

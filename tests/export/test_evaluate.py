@@ -6,6 +6,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -318,6 +319,27 @@ def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
     assert dets["bundle"]["normal"]["false_alarms"] == 0
 
 
+def _deployed_on_a_ramp(
+    bundle: Path, tmp_path: Path, seed: int, column: str, rise: float
+) -> dict[str, Any]:
+    """`forcewatch evaluate` of one held-out episode whose `column` ramps up by rise over 0.5 s
+    from its labelled onset at 3 s: the deployed bundle's one event entry."""
+    held = tmp_path / "held"
+    held.mkdir()
+    ep = _with_target(make_episode(seed, 6.0, anomalies=[Anomaly("drift", 3.0, 0.5, 0.0)]))
+    i0 = int(np.searchsorted(ep.t_ns, ep.events[0].start_ns))
+    ep.columns[column][i0 : i0 + 500] += np.linspace(0.0, rise, 500)
+    write_canonical(held / "ramp.parquet", ep)
+    out = tmp_path / "r.json"
+    recipe = str(REPO / "datasets" / "sim.yaml")
+    res = CliRunner().invoke(
+        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
+    )
+    assert res.exit_code == 0, res.output
+    (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
+    return dict(deployed)
+
+
 def test_cli_calibrate_friction_cone_catches_a_sideways_push(
     calibrated: tuple[Path, Path], tmp_path: Path
 ) -> None:
@@ -333,20 +355,8 @@ def test_cli_calibrate_friction_cone_catches_a_sideways_push(
     # Friction on the synthetic table: |F_x| <= 0.3 F_z (+ noise): the level lies above it.
     assert 0.3 < cone["threshold"] < 0.6 and cone["persist_s"] == 0.02
     assert "reflex friction cone: |F_xy| / F_z >=" in res.output
-    held = tmp_path / "held"
-    held.mkdir()
     # A person pushes the tool sideways from 3 s: F_x grows 100 N/s, F_z unchanged.
-    ep = _with_target(make_episode(302, 6.0, anomalies=[Anomaly("drift", 3.0, 0.5, 0.0)]))
-    i0 = int(np.searchsorted(ep.t_ns, ep.events[0].start_ns))
-    ep.columns["force.x"][i0 : i0 + 500] += np.linspace(0.0, 50.0, 500)
-    write_canonical(held / "push.parquet", ep)
-    out = tmp_path / "r.json"
-    recipe = str(REPO / "datasets" / "sim.yaml")
-    res = CliRunner().invoke(
-        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
-    )
-    assert res.exit_code == 0, res.output
-    (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
+    deployed = _deployed_on_a_ramp(bundle, tmp_path, 302, "force.x", 50.0)
     # The ratio passes the level once F_x has grown by about 2 N (20 ms), then holds 20 ms.
     assert deployed["detected"] and deployed["latency_ms"] <= 60.0, deployed
 
@@ -375,19 +385,7 @@ def test_cli_calibrate_cone_parts_catch_a_pull_on_the_tool_body(
     assert cop_max < cone["cop"]["threshold"] <= 1.1 * cop_max + 1e-12 < 0.03
     assert motion_max < cone["motion"]["threshold"] <= 1.1 * motion_max + 1e-12
     assert "centre of pressure |m_xy| / F_z >=" in res.output
-    held = tmp_path / "held"
-    held.mkdir()
     # A pull on the tool body from 3 s: a moment grows 10 N m/s, the force is unchanged.
-    ep = _with_target(make_episode(303, 6.0, anomalies=[Anomaly("drift", 3.0, 0.5, 0.0)]))
-    i0 = int(np.searchsorted(ep.t_ns, ep.events[0].start_ns))
-    ep.columns["torque.y"][i0 : i0 + 500] += np.linspace(0.0, 5.0, 500)
-    write_canonical(held / "pull.parquet", ep)
-    out = tmp_path / "r.json"
-    recipe = str(REPO / "datasets" / "sim.yaml")
-    res = CliRunner().invoke(
-        build_app(), ["evaluate", str(bundle), str(held), "--json", str(out), "--recipe", recipe]
-    )
-    assert res.exit_code == 0, res.output
-    (deployed,) = json.loads(out.read_text())["detectors"]["bundle"]["events"]
+    deployed = _deployed_on_a_ramp(bundle, tmp_path, 303, "torque.y", 5.0)
     # 10 N at the patch: the CoP part needs about 0.1 N m more (10 ms), then holds 20 ms.
     assert deployed["detected"] and deployed["latency_ms"] <= 60.0, deployed
