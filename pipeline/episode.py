@@ -21,9 +21,9 @@ class Event:
 
     [start_ns, end_ns) is what labels samples and what detections are matched on (robot-obstacle
     contact, the pull, loss to regain of contact). released_ns: when the disturbance itself
-    ended (tray taken away, forearm withdrawn, pull released, contact back after a table drop),
-    the point from which a closed-loop controller should return to stiff wiping; None when it
-    did not end within the episode (or the source does not say).
+    ended (tray taken away, forearm withdrawn and off the robot, pull released, contact back
+    after a table drop), the point from which a closed-loop controller should return to stiff
+    wiping; None when it did not end within the episode (or the source does not say).
     """
 
     kind: str

@@ -10,8 +10,11 @@ with the table's current slide offset (moving or dropped table). `after_step(i, 
 what happened: robot-obstacle contacts above CONTACT_ONSET_N, loss and return of the contact
 force. `events()` turns that record into `pipeline.episode.Event`s, in time order:
 - collision, blocking: first to last robot contact with the tray / forearm (contacts count from
-  the action's start until the next action of the plan starts); released_ns: the step the person
-  takes the tray / forearm away (None when it stays to the end);
+  the action's start until the next action of the plan starts); released_ns: the later of the
+  step the person takes the tray / forearm away and the step after the last contact (None when
+  it stays to the end, or still touches at the last step). A yielding arm that rode up onto the
+  forearm is lifted with it as the person takes it away (up to HAND_LIFT and the capsule's
+  size, 0.5-2.7 s on the closed-loop seeds): that push is the disturbance still acting;
 - dragging: while the pull is on; released_ns: the end of the ramp-down;
 - contact_loss: from the drop until the force is back; released_ns: when it is back;
 - table_edge (event kind contact_loss): from the first step with the tool point past the
@@ -98,8 +101,10 @@ class _Action:
         """This action's ground-truth events (none if it left no trace)."""
         ms, n, kind = 1_000_000, self.n, self.kind
         if kind in ("collision", "blocking") and self.touching:
-            released = self.remove_at * ms if self.remove_at < n else None
-            return [Event(kind, self.touching[0] * ms, (self.touching[-1] + 1) * ms, released)]
+            last = self.touching[-1]
+            gone = self.remove_at < n and last < n - 1
+            released = max(self.remove_at, last + 1) * ms if gone else None
+            return [Event(kind, self.touching[0] * ms, (last + 1) * ms, released)]
         if kind == "dragging" and self.start < n:
             released = self.drag_end * ms if self.drag_end < n else None
             return [Event("dragging", self.start * ms, min(self.drag_end, n) * ms, released)]

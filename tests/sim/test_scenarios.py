@@ -90,16 +90,37 @@ def test_events_end_physically_on_every_surface(scenario: str, surface: str, see
     assert event.kind == scenario and start * 1e9 <= event.start_ns < event.end_ns
     assert event.released_ns is not None and event.start_ns <= event.released_ns < duration * 1e9
     if scenario in ("collision", "blocking"):
-        # Taken away at the drawn time after it was put down.
+        # Taken away at the drawn time after it was put down, and off the robot from then on.
         stay = spec.disturbance.stay_s
         assert stay is not None
-        assert event.released_ns == round((start + stay) * 1000) * 1_000_000
+        assert event.released_ns == max(round((start + stay) * 1000) * 1_000_000, event.end_ns)
     else:  # the pull is released / the contact is back: the end of the event
         assert event.released_ns == event.end_ns
     assert ep.metadata["events"] == [event.to_json()]
     # Wiping again after the release: in contact at the end.
     f_n, target = ep.columns["force.z"], ep.columns["target_force.z"]
     assert float(np.mean(f_n[-300:])) > 0.3 * float(np.mean(target[-300:]))
+
+
+def test_a_forearm_lifted_with_the_tool_on_it_is_released_when_it_is_off() -> None:
+    # The force-controlled tool climbs onto the forearm it runs into; when the person lifts the
+    # forearm away (at 2 + 2 s) the tool rides up with it. The disturbance ends when the forearm
+    # is off the robot (seed 5), or not within the episode when the tool still sits on it at the
+    # last step (seed 4).
+    removal_ns = 4_000_000_000
+    for seed, released in ((5, True), (4, False)):
+        ep = run_episode("blocking", seed, 8.0, event_start_s=2.0, event_stay_s=2.0, surface="flat")
+        (event,) = ep.events
+        hop = ep.columns["height_over_path"]
+        t_ns = ep.t_ns - ep.t_ns[0]
+        assert hop[(t_ns >= removal_ns) & (t_ns < event.end_ns)].max() > 0.1  # lifted >10 cm
+        if released:
+            assert event.released_ns == event.end_ns > removal_ns + 2_000_000_000
+            # Off the forearm, the tool comes back down toward its path.
+            off = int(np.searchsorted(t_ns, event.end_ns))
+            assert float(hop[-1]) < float(hop[off]) - 0.02
+        else:
+            assert event.end_ns == 8_000_000_000 and event.released_ns is None
 
 
 def test_event_scenarios_draw_every_surface_and_normal_ones_keep_their_draws() -> None:
