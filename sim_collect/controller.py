@@ -76,6 +76,23 @@ soft mode never slams the tool back onto its path:
   event 3.20 -> 1.70, chatter 88 -> 28; the other four scenarios identical; all 1.79 -> 1.48.
   On 9 700 000-199: table_edge 9/9 -> 24/24, 3.15 -> 1.38; contact_loss 26/26 -> 25/25 judgeable,
   1.05 -> 1.02; the rest identical; all 1.75 -> 1.39.
+- Stiffness feed-forward (`stiffness_feedforward`, also a departure): eq. 8 grows K_c and the
+  force PID's gains together, so a force-loop depth set while the spring was soft presses
+  harder by itself as sigma grows (F = sigma K_c e_n); the PID, scaled by sigma too, takes it
+  back slowly. While RECOVERY grows sigma and the tool presses harder than the target, the
+  depth e_n of the set-point along the tool axis is scaled by sigma_prev / sigma each step (the
+  spring's push stays what the force loop made it), as the target's rate is fed forward. Why:
+  a tool back on the table at sigma 0.1-0.3 reached 20 N against a 10 N target, its score
+  fell to -35 nat and the learned flag re-entered ADAPTIVE (collision seed 9 900 080: NORMAL
+  3.9 s after the release, 2.4 s with it). Only pressing harder than the target: over all
+  contact it also eased the light contact of a tool still pulled up in dragging, which stayed
+  in the air longer and re-flagged (3 more re-entries on 9 900 002- step 5). Chosen on
+  9 900 000-199 (`tests/bench/bench_closed_loop.py --seeds 40 --seed 9900000`, bundle
+  sim2_p: back in time 66/73 -> 68/73, entries per event 1.43 -> 1.41); measured on
+  10 200 000-199, where nothing was chosen: back 65/67 -> 66/67, entries 1.40 -> 1.38, chatter
+  80 -> 76 (collision 1.59 -> 1.56, blocking 1.49 -> 1.44, contact_loss 24/25 -> 25/25 and
+  1.02 -> 1.00, dragging and table_edge identical). NORMAL keeps sigma at 1, so open-loop
+  episodes and the training data are unchanged.
 - Safe compliance (a departure from eq. 7, which takes every gain to 0 in ADAPTIVE): the
   damping never drops below `damping_floor` of its k_max value, D = max(sigma, floor) D_max,
   and in ADAPTIVE it damps toward rest (v_d = 0), so a released pull or a bounced contact
@@ -194,6 +211,10 @@ class ControllerConfig:
     # until the tool is loaded on a surface again (module docstring). inf: off.
     side_touch_ratio: float = 1.0
     side_retract_s: float = 1.0  # s: the longest return to the path after a side touch
+    # RECOVERY, in contact: as sigma grows, the set-point's depth along the tool axis shrinks
+    # so that the spring's push sigma K_c e_n stays what the force loop made it (module
+    # docstring, "stiffness feed-forward"). False: eq. 8 alone.
+    stiffness_feedforward: bool = True
     gain_law: GainLaw = field(default_factory=GainLaw)
 
     def to_json(self) -> dict[str, Any]:
@@ -271,8 +292,10 @@ class ReferenceController:
         "_side_retract",
         "_side_steps",
         "_side_until",
+        "_sigma_prev",
         "_state_mv",
         "_steps",
+        "_stiffness_ff",
         "_t_int",
         "_tau",
         "_tau_arm",
@@ -344,6 +367,8 @@ class ReferenceController:
         self._side_ratio2 = cfg.side_touch_ratio**2
         self._side_steps = round(cfg.side_retract_s / TIMESTEP)
         self._side_until = 0
+        self._stiffness_ff = cfg.stiffness_feedforward
+        self._sigma_prev = 1.0  # sigma of the last step (the stiffness feed-forward)
         self._cos_max_tilt = math.cos(math.radians(cfg.max_tilt_deg))
         self._max_force2 = cfg.max_spring_force * cfg.max_spring_force
         self._max_torque2 = cfg.max_spring_torque * cfg.max_spring_torque
@@ -529,6 +554,7 @@ class ReferenceController:
         v_f, o0, o1, o2 = self._force_loop(
             target_force, target_rate, f_n, p0 - x0, p1 - x1, p2 - x2, z0, z1, z2, sigma, adaptive
         )
+        self._sigma_prev = sigma
 
         # V_r (+ V_t) and the orientation reference R_d: in contact only.
         if f_n > self._contact_threshold and sigma > 0.0:
@@ -681,6 +707,15 @@ class ReferenceController:
             k = max(0.0, 1.0 - lim * _DT / n_off) if n_off > 0.0 else 0.0
             self._offset = (o0 * k, o1 * k, o2 * k)
             return 0.0, o0 * k, o1 * k, o2 * k
+        # The stiffness feed-forward: pressing harder than the target, the spring's depth e_n
+        # along the tool axis scales by sigma_prev / sigma, so that the growing gains do not
+        # press harder still by themselves.
+        s_prev = self._sigma_prev
+        if sigma > s_prev > 0.0 and self._stiffness_ff and err < 0.0:
+            d0, d1, d2 = self._dev
+            e_sp = en + (o0 + d0) * z0 + (o1 + d1) * z1 + (o2 + d2) * z2
+            if e_sp > 0.0:
+                v_f -= e_sp * (sigma - s_prev) / (sigma * _DT)
         o0 += v_f * _DT * z0
         o1 += v_f * _DT * z1
         o2 += v_f * _DT * z2

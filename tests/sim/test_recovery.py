@@ -11,6 +11,7 @@ to slam the tool back with tens to hundreds of newtons) and the mode goes NORMAL
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -23,7 +24,7 @@ from sim_collect.controller import ReferenceController
 from sim_collect.errors import ScenarioError
 from sim_collect.ik import solve_ik, tool_rotation
 from sim_collect.limit_detector import ForceLimitDetector
-from sim_collect.runner import run_episode
+from sim_collect.runner import EpisodeSim, run_episode
 from sim_collect.scenarios import make_scenario
 from sim_collect.scene import HAND_ARRIVAL_S, build_model
 from sim_collect.surfaces import CENTER_X, TOP_Z, Surface
@@ -154,3 +155,28 @@ def test_a_tray_kept_for_good_is_never_released() -> None:
     (event,) = ep.events
     assert event.kind == "collision" and event.released_ns is None
     assert ep.metadata["spec"]["disturbance"]["stay_s"] is None
+
+
+def test_stiffness_feedforward_keeps_the_growing_gains_from_pressing_harder() -> None:
+    # Collision on a concave table (seed 4, tray taken away after 2 s): back in contact while
+    # the gains grow, eq. 8 alone presses up to 5.6 N over the target (the force loop's depth
+    # was set for a softer spring); the feed-forward halves that. Until the first RECOVERY
+    # step (sigma never grows before) both runs are the same.
+    runs = []
+    for ff in (False, True):
+        spec = make_scenario("collision", 4, 10.0, event_start_s=2.0, event_stay_s=2.0)
+        spec = replace(spec, controller=replace(spec.controller, stiffness_feedforward=ff))
+        runs.append(EpisodeSim(spec).run(ForceLimitDetector()))
+    off, on = runs
+    first = int(np.flatnonzero(off.columns["mode"] == Mode.RECOVERY)[0])
+    for name in ("force.z", "pos.z", "mode"):
+        assert np.array_equal(off.columns[name][:first], on.columns[name][:first]), name
+    excess = []
+    for ep in runs:
+        c = ep.columns
+        recovery = c["mode"] == Mode.RECOVERY
+        excess.append(float((c["force.z"] - c["target_force.z"])[recovery].max()))
+    assert excess[0] > 4.0 and excess[1] < 0.6 * excess[0], excess
+    # Both back in NORMAL at full stiffness and wiping.
+    for ep in runs:
+        assert ep.columns["mode"][-1] == Mode.NORMAL and ep.columns["stiffness_scale"][-1] == 1.0
