@@ -104,7 +104,8 @@ def demo(
             f"{c['events']} events: {c['events_detected']} detected, "
             f"{c['events_back_to_normal']}/{c['events_judgeable']} judgeable back in NORMAL "
             f"within the grace, {c['adaptive_entries_per_event']:.2f} ADAPTIVE entries per "
-            f"event, chatter {c['chatter']}, {c['outside_entries']} entries outside events"
+            f"event, chatter {c['chatter']} ({c['chatter_after_release']} after the release), "
+            f"{c['outside_entries']} entries outside events"
         )
         if "recording" in summary:
             typer.echo(f"wrote {summary['recording']}")

@@ -84,7 +84,8 @@ def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> D
     `back_to_normal` (every judgeable event back in NORMAL in time, the others NORMAL for good
     before the end; without events: the final mode is NORMAL), `adaptive_entries` (all of
     them), `false_alarms` (entries before the first event), `outside_entries` (entries away
-    from every event), `chatter` (entries beyond the first per event) and `event_results`
+    from every event), `chatter` (entries beyond the first per event; `chatter_after_release`
+    those from the disturbance's release on) and `event_results`
     (the per-event verdicts).
     """
     t_s = (episode.t_ns - episode.t_ns[0]) / 1e9
@@ -112,6 +113,7 @@ def summarize(episode: EpisodeLog, name: str, grace_s: float | None = None) -> D
         "false_alarms": verdicts["false_alarms"],
         "outside_entries": verdicts["outside_entries"],
         "chatter": verdicts["chatter"],
+        "chatter_after_release": verdicts["chatter_after_release"],
         "detected": bool(results) and all(v["detected"] for v in results),
         "latency_ms": results[0]["latency_ms"] if results else None,
         "final_mode": Mode(int(mode[-1])).name,
@@ -305,6 +307,7 @@ def counts_of(results: Sequence[DemoEpisode]) -> DemoCounts:
         "events_back_to_normal": sum(1 for v in judged if v["back_to_normal"]),
         "adaptive_entries_per_event": entries / len(per_event) if per_event else 0.0,
         "chatter": sum(int(r.get("chatter", 0)) for r in ok),
+        "chatter_after_release": sum(int(r.get("chatter_after_release", 0)) for r in ok),
         "outside_entries": sum(int(r.get("outside_entries", 0)) for r in ok),
     }
 

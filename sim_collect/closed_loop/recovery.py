@@ -10,7 +10,10 @@ the disturbance physically ended; else `end`):
   NORMAL throughout (full stiffness: NORMAL is entered only at k_max);
 - back_s: seconds from the release until the mode is NORMAL for good within that span;
 - adaptive_entries: ADAPTIVE entries from start to release + grace (1 is the right answer;
-  `chatter` counts the entries beyond the first).
+  `chatter` counts the entries beyond the first); entries_after_release: those of them from
+  the release on (the recovery itself chattering; the others re-detect a disturbance that is
+  still on: the controller left ADAPTIVE and met the tray, forearm or pull again). None
+  without a release.
 ADAPTIVE entries outside every event's [start, release + grace) are `outside_entries`; those
 before the first event are the episode's false alarms.
 """
@@ -34,11 +37,19 @@ def adaptive_entries(mode: NDArray[np.int64]) -> NDArray[np.int64]:
     return np.flatnonzero((mode == Mode.ADAPTIVE) & (prev != Mode.ADAPTIVE))
 
 
+def _after_release(mine: NDArray[np.float64], release: float | None) -> int | None:
+    """Of an event's entry times (K,) [s], those from the release on, its first one (the
+    detection) not counted; None without a release."""
+    if release is None:
+        return None
+    return int(np.count_nonzero(mine[1:] >= release))
+
+
 def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> EventVerdicts:
     """Per-event verdicts (see the module docstring) and the episode's entry counts.
 
     Returns {"grace_s", "events": [...], "adaptive_entries", "false_alarms",
-    "outside_entries", "chatter"}; times in s from the episode start.
+    "outside_entries", "chatter", "chatter_after_release"}; times in s from the episode start.
     """
     grace = default_grace_s(episode) if grace_s is None else float(grace_s)
     t0 = int(episode.t_ns[0])
@@ -68,6 +79,7 @@ def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> EventVerd
             "detected": bool(hit.size),
             "latency_ms": 1000.0 * float(hit[0] - start) if hit.size else None,
             "adaptive_entries": int(np.count_nonzero(mine)),
+            "entries_after_release": _after_release(entries[mine], release),
             "judgeable": release is not None and span_end - release >= grace,
             "back_to_normal": None,
             "back_s": None,
@@ -92,4 +104,5 @@ def judge_events(episode: EpisodeLog, grace_s: float | None = None) -> EventVerd
         "false_alarms": int(np.count_nonzero(entries < first)),
         "outside_entries": int(np.count_nonzero(~claimed)),
         "chatter": int(sum(max(v["adaptive_entries"] - 1, 0) for v in out)),
+        "chatter_after_release": int(sum(v["entries_after_release"] or 0 for v in out)),
     }

@@ -16,7 +16,8 @@ class EventVerdict(TypedDict):
     judgeable: the span from the release to the next event (or the end) is at least the grace
     time 1/beta + 1 s; back_to_normal: in NORMAL from release + grace on (None when not
     judgeable); back_s: time from the release to NORMAL for good (None: never before the span
-    ends, or no release).
+    ends, or no release); entries_after_release: the event's ADAPTIVE entries from the release
+    on (None: no release).
     """
 
     kind: str
@@ -26,6 +27,7 @@ class EventVerdict(TypedDict):
     detected: bool
     latency_ms: float | None
     adaptive_entries: int
+    entries_after_release: int | None
     judgeable: bool
     back_to_normal: bool | None
     back_s: float | None
@@ -40,6 +42,7 @@ class EventVerdicts(TypedDict):
     false_alarms: int
     outside_entries: int
     chatter: int
+    chatter_after_release: int
 
 
 class DemoEpisode(TypedDict):
@@ -57,6 +60,7 @@ class DemoEpisode(TypedDict):
     false_alarms: NotRequired[int]
     outside_entries: NotRequired[int]
     chatter: NotRequired[int]
+    chatter_after_release: NotRequired[int]
     detected: NotRequired[bool]
     latency_ms: NotRequired[float | None]
     final_mode: NotRequired[str]
@@ -92,6 +96,7 @@ class DemoCounts(TypedDict):
     events_back_to_normal: int
     adaptive_entries_per_event: float
     chatter: int
+    chatter_after_release: int
     outside_entries: int
 
 

@@ -48,7 +48,8 @@ def _line(label: str, rows: list[dict[str, Any]]) -> str:
         f"detected {sum(v['detected'] for v in verdicts):>4}/{len(verdicts):<4} "
         f"back {sum(bool(v['back_to_normal']) for v in judged):>4}/{len(judged):<4} "
         f"entries/event {entries / max(len(verdicts), 1):4.2f}  "
-        f"chatter {sum(int(r['chatter']) for r in ok):>3}  "
+        f"chatter {sum(int(r['chatter']) for r in ok):>3} "
+        f"(after release {sum(int(r['chatter_after_release']) for r in ok):>3})  "
         f"min margin {margin:.3f} rad  max speed {speed:.2f} m/s  braked in {braked} ep"
     )
 

@@ -47,6 +47,9 @@ def test_two_events_each_detected_and_back_in_time() -> None:
     assert second["latency_ms"] == pytest.approx(400.0, abs=1.0) and second["back_to_normal"]
     assert v["adaptive_entries"] == 2 and v["chatter"] == 0
     assert v["false_alarms"] == 0 and v["outside_entries"] == 0
+    # The dragging's one entry (its detection) is not chatter, though its release is not later.
+    assert first["entries_after_release"] == second["entries_after_release"] == 0
+    assert v["chatter_after_release"] == 0
 
 
 def test_chatter_late_return_and_alarms_are_counted() -> None:
@@ -68,6 +71,8 @@ def test_chatter_late_return_and_alarms_are_counted() -> None:
     v = judge_events(ep)
     (e,) = v["events"]
     assert e["detected"] and e["adaptive_entries"] == 2 and v["chatter"] == 1
+    # The re-entry at 4.5 s met the forearm still there: chatter, but not after the release.
+    assert e["entries_after_release"] == 0 and v["chatter_after_release"] == 0
     assert e["judgeable"] and e["back_to_normal"] is False
     # back_s: NORMAL for good only from 14.9 s on (the outside alarm counts too).
     assert e["back_s"] == pytest.approx(14.9 - 5.0, abs=2e-3)
@@ -77,6 +82,30 @@ def test_chatter_late_return_and_alarms_are_counted() -> None:
     counts = counts_of([{**summary, "stuck": True, "judgeable": True}])
     assert counts["events"] == 1 and counts["events_back_to_normal"] == 0
     assert counts["adaptive_entries_per_event"] == 4.0
+    assert counts["chatter"] == 1 and counts["chatter_after_release"] == 0
+
+
+def test_chatter_after_the_release_is_told_apart() -> None:
+    # Detected, RECOVERY before the tray is taken away, back in at 4.6 s (still there) and at
+    # 6.0 s (after the release at 5 s: the recovery itself chatters).
+    events = [Event("collision", 3 * S, 4 * S, released_ns=5 * S)]
+    modes = [
+        (3.01, Mode.ADAPTIVE),
+        (4.2, Mode.RECOVERY),
+        (4.6, Mode.ADAPTIVE),
+        (5.2, Mode.RECOVERY),
+        (6.0, Mode.ADAPTIVE),
+        (6.4, Mode.RECOVERY),
+        (8.0, Mode.NORMAL),
+    ]
+    v = judge_events(_episode(modes, 14, events))
+    (e,) = v["events"]
+    assert e["adaptive_entries"] == 3 and v["chatter"] == 2
+    assert e["entries_after_release"] == 1 and v["chatter_after_release"] == 1
+    assert summarize(_episode(modes, 14, events), "z")["chatter_after_release"] == 1
+    # Unknown release (the tray stays): no split.
+    (e,) = judge_events(_episode(modes, 14, [Event("collision", 3 * S, 4 * S)]))["events"]
+    assert e["entries_after_release"] is None
 
 
 def test_missed_event_and_one_too_short_to_judge() -> None:
