@@ -24,6 +24,10 @@ Judging rules (`detector_report`), per detector:
   event, so an alarm before the release is not an alarm away from the event. So that the
   difference stays visible, `alarms_before_release` counts the rising edges in
   [end + grace, release + grace), which the end-only rule counted as outside too.
+- Which rule (the bundle's row only, `RULES`): every false alarm, outside alarm and detection
+  lists the rules whose own flag is on at its first flagged sample (`rules`; several when they
+  coincide), and `normal.by_rule` / `by_rule[kind]` count them. The one attribution a user
+  needs to see which margin to move, instead of streaming the runtime by hand.
 """
 
 from __future__ import annotations
@@ -78,6 +82,9 @@ FAST_MS = 70.0
 BUNDLE = "bundle"
 BUNDLE_LEARNED = "bundle_learned_only"
 BASELINES = ("force_rate", "residual", "residual_or_rate", "isolation_forest")
+# The deployed bundle's parts, in the order `rules` lists them: the learned score, the
+# force-rate reflex, the contact-loss rule, the friction cone's plain ratio, motion and CoP parts.
+RULES = ("learned", "force_rate", "contact_loss", "cone", "cone_motion", "cone_cop")
 FloatArray = NDArray[np.float64]
 EventSpan = tuple[str, float, float]
 
@@ -159,6 +166,17 @@ class FlaggedEpisode:
     tick_s: FloatArray
     flag: NDArray[np.bool_]
     released_s: list[float | None] = field(default_factory=list)
+    # The deployed bundle's parts: rule name (RULES) -> its own flag (K,) on tick_s.
+    parts: dict[str, NDArray[np.bool_]] = field(default_factory=dict)
+
+    def rules_at(self, k: int) -> list[str]:
+        """The rules whose flag is on at tick k (empty without parts)."""
+        return [name for name, on in self.parts.items() if on[k]]
+
+
+def _count(counts: dict[str, int], rules: Sequence[str]) -> None:
+    for name in rules:
+        counts[name] = counts.get(name, 0) + 1
 
 
 def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S) -> dict[str, Any]:
@@ -168,20 +186,35 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
     normal_n, normal_alarms, normal_s = 0, 0, 0.0
     per_scenario: dict[str, dict[str, Any]] = {}
     outside_list: list[dict[str, Any]] = []
+    attributed = any(ep.parts for ep in episodes)
+    normal_rules: dict[str, int] = {}
     for ep in episodes:
         if ep.events:
             rows, _ = match_events(ep.tick_s, ep.flag, ep.events, grace_s)
-            events += [{"episode": ep.name, "scenario": ep.scenario, **r} for r in rows]
+            for (_, start, end), r in zip(ep.events, rows, strict=True):
+                row = {"episode": ep.name, "scenario": ep.scenario, **r}
+                if attributed:
+                    hits = np.flatnonzero((ep.tick_s >= start) & (ep.tick_s < end + grace_s))
+                    hits = hits[ep.flag[hits]]
+                    row["rules"] = ep.rules_at(int(hits[0])) if hits.size else []
+                events.append(row)
             inside = event_mask(ep.tick_s, ep.events, grace_s, ep.released_s)
-            times = outside_alarm_times(ep.tick_s, ep.flag, inside)
-            outside += len(times)
+            edges = [int(i) for i in rising_edges(ep.flag) if not inside[i]]
+            outside += len(edges)
             end_only = outside_alarm_times(
                 ep.tick_s, ep.flag, event_mask(ep.tick_s, ep.events, grace_s)
             )
-            before_release += len(end_only) - len(times)
-            outside_list += [{"episode": ep.name, "scenario": ep.scenario, "t_s": t} for t in times]
+            before_release += len(end_only) - len(edges)
+            for i in edges:
+                alarm = {"episode": ep.name, "scenario": ep.scenario, "t_s": float(ep.tick_s[i])}
+                if attributed:
+                    alarm["rules"] = ep.rules_at(i)
+                outside_list.append(alarm)
             continue
-        alarms = int(rising_edges(ep.flag).size)
+        edges_n = rising_edges(ep.flag)
+        alarms = int(edges_n.size)
+        for i in edges_n.tolist():
+            _count(normal_rules, ep.rules_at(i))
         normal_n += 1
         normal_alarms += alarms
         normal_s += ep.duration_s
@@ -193,23 +226,33 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
         row["false_alarms"] += alarms
     hours = normal_s / 3600.0
     per_kind: dict[str, dict[str, Any]] = {}
+    by_kind: dict[str, dict[str, int]] = {}
     for kind in sorted({e["kind"] for e in events}):
         per_kind[kind] = latency_summary([e for e in events if e["kind"] == kind])
+        for e in events:
+            if e["kind"] == kind and attributed:
+                _count(by_kind.setdefault(kind, {}), e["rules"])
+    normal: dict[str, Any] = {
+        "episodes": normal_n,
+        "minutes": normal_s / 60.0,
+        "false_alarms": normal_alarms,
+        "per_hour": normal_alarms / hours if hours > 0 else None,
+        "per_hour_upper95": poisson_upper95(normal_alarms, hours),
+    }
+    extra: dict[str, Any] = {}
+    if attributed:
+        normal["by_rule"] = normal_rules
+        extra["by_rule"] = by_kind
     return {
         "events": events,
-        "normal": {
-            "episodes": normal_n,
-            "minutes": normal_s / 60.0,
-            "false_alarms": normal_alarms,
-            "per_hour": normal_alarms / hours if hours > 0 else None,
-            "per_hour_upper95": poisson_upper95(normal_alarms, hours),
-        },
+        "normal": normal,
         "outside_event_alarms": outside,
         "outside_alarms": outside_list,
         "alarms_before_release": before_release,
         "summary": latency_summary(events),
         "per_kind": per_kind,
         "per_scenario": per_scenario,
+        **extra,
     }
 
 
@@ -399,9 +442,21 @@ def score_files(
 # --- putting it together --------------------------------------------------------------------
 
 
-def _flagged(ep: EpisodeScores, tick_s: FloatArray, flag: NDArray[np.bool_]) -> FlaggedEpisode:
+def _flagged(
+    ep: EpisodeScores,
+    tick_s: FloatArray,
+    flag: NDArray[np.bool_],
+    parts: dict[str, NDArray[np.bool_]] | None = None,
+) -> FlaggedEpisode:
     return FlaggedEpisode(
-        ep.name, ep.scenario, ep.duration_s, ep.events, tick_s, flag, list(ep.released_s)
+        ep.name,
+        ep.scenario,
+        ep.duration_s,
+        ep.events,
+        tick_s,
+        flag,
+        list(ep.released_s),
+        dict(parts or {}),
     )
 
 
@@ -474,31 +529,50 @@ def deployed_flag(
     reflex: ReflexRule | None,
     contact_loss: ContactLossRule | None = None,
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it.
+    """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it (`deployed_parts`)."""
+    t_s, flag, _ = deployed_parts(ep, learned, reflex, contact_loss)
+    return t_s, flag
+
+
+def deployed_parts(
+    ep: EpisodeScores,
+    learned: NDArray[np.bool_],
+    reflex: ReflexRule | None,
+    contact_loss: ContactLossRule | None = None,
+) -> tuple[FloatArray, NDArray[np.bool_], dict[str, NDArray[np.bool_]]]:
+    """(times (K,) [s], flag (K,), parts) of the bundle as the runtime raises it.
 
     learned (T,): the learned flag at the model ticks ep.bundle.tick_s. Without a reflex or a
     contact-loss rule that is the answer; with one, on the feed's sample times, the learned
-    flag (held from each tick to the next) OR the force-rate reflex OR the contact-loss rule.
+    flag (held from each tick to the next) OR the force-rate reflex OR the contact-loss rule OR
+    the friction cone's parts (armed as `with_cone`). parts: each rule's own flag (K,) by its
+    `RULES` name, for attributing an alarm; a cone part counts only where the cone is armed.
     """
     if reflex is None and contact_loss is None:
-        return ep.bundle.tick_s, learned
+        return ep.bundle.tick_s, learned, {"learned": learned}
     fr = ep.streams["force_rate"]
     idx = np.searchsorted(ep.bundle.tick_s, fr.tick_s + 1e-9, side="right") - 1
-    flag = np.zeros(fr.tick_s.shape, dtype=bool)
+    held = np.zeros(fr.tick_s.shape, dtype=bool)
     on = idx >= 0
-    flag[on] = learned[idx[on]]
+    held[on] = learned[idx[on]]
+    parts = {"learned": held}
     if reflex is not None:
-        flag |= fr.s >= reflex.threshold
+        parts["force_rate"] = fr.s >= reflex.threshold
     if contact_loss is not None:
-        flag |= contact_loss_flag(ep, contact_loss)
+        parts["contact_loss"] = contact_loss_flag(ep, contact_loss)
+    flag = np.logical_or.reduce(list(parts.values()))
     if reflex is not None and reflex.cone_threshold is not None:
-        cone = ep.streams["friction_cone"].s >= reflex.cone_threshold
+        cone_parts = {"cone": ep.streams["friction_cone"].s >= reflex.cone_threshold}
         if reflex.cone_motion_threshold is not None:
-            cone |= ep.streams["cone_motion"].s >= reflex.cone_motion_threshold
+            cone_parts["cone_motion"] = ep.streams["cone_motion"].s >= reflex.cone_motion_threshold
         if reflex.cone_cop_threshold is not None:
-            cone |= ep.streams["cone_cop"].s >= reflex.cone_cop_threshold
-        flag = with_cone(fr.tick_s, flag, cone, reflex.cone_rearm_s)
-    return fr.tick_s, flag
+            cone_parts["cone_cop"] = ep.streams["cone_cop"].s >= reflex.cone_cop_threshold
+        cone = np.logical_or.reduce(list(cone_parts.values()))
+        spells = cone_spells(fr.tick_s, flag, cone, reflex.cone_rearm_s)
+        for name, part in cone_parts.items():
+            parts[name] = part & spells
+        flag = flag | spells
+    return fr.tick_s, flag, parts
 
 
 def with_cone(
@@ -507,18 +581,25 @@ def with_cone(
     """flag OR the friction cone's flag (K,) at times t_s (K,) [s], as the runtime raises it: a
     cone spell may begin only rearm_s after the last sample the result flags (None: always
     armed) and goes on while the cone stays on."""
+    return flag | cone_spells(t_s, flag, cone, rearm_s)
+
+
+def cone_spells(
+    t_s: FloatArray, flag: NDArray[np.bool_], cone: NDArray[np.bool_], rearm_s: float | None
+) -> NDArray[np.bool_]:
+    """(K,) the samples where the cone's flag counts (`with_cone`): on and in an armed spell."""
     if rearm_s is None:
-        return flag | cone
-    out = flag.copy()
+        return cone.copy()
+    spells = np.zeros(cone.shape, dtype=bool)
     last, prev, spell = -math.inf, -2, False
     for k in np.flatnonzero(flag | cone).tolist():  # only these samples can be flagged
         t = float(t_s[k])
         spell = bool(cone[k]) and ((spell and prev == k - 1) or t - last > rearm_s)
-        out[k] |= spell
-        if out[k]:
+        spells[k] = spell
+        if spell or flag[k]:
             last = t
         prev = k
-    return out
+    return spells
 
 
 def judge(
@@ -551,7 +632,7 @@ def judge(
     for ep in evaluated:
         _, flag = flags_of(ep.bundle, calibration.rule, calibration.threshold)
         learned.append(_flagged(ep, ep.bundle.tick_s, flag))
-        deployed = deployed_flag(ep, flag, calibration.reflex, calibration.contact_loss)
+        deployed = deployed_parts(ep, flag, calibration.reflex, calibration.contact_loss)
         flagged.append(_flagged(ep, *deployed))
     reports[BUNDLE] = detector_report(flagged, grace_s)
     if calibration.reflex is not None or calibration.contact_loss is not None:
@@ -725,7 +806,23 @@ def format_tables(result: dict[str, Any]) -> list[str]:
                 f"{rep['per_scenario'].get(sc, {}).get('false_alarms', '-'):>16}" for sc in scen
             ]
             lines.append(f"{name:<{w}}" + "".join(cells))
+    for name, rep in dets.items():
+        if "by_rule" in rep:
+            lines += ["", f"which rule, {name} (the rules on at each alarm's first sample)"]
+            lines.append(f"  false alarms (normal): {_rule_counts(rep['normal']['by_rule'])}")
+            outside: dict[str, int] = {}
+            for alarm in rep["outside_alarms"]:
+                _count(outside, alarm.get("rules", []))
+            lines.append(f"  outside events: {_rule_counts(outside)}")
+            for kind, counts in rep["by_rule"].items():
+                lines.append(f"  detections, {kind}: {_rule_counts(counts)}")
     return lines
+
+
+def _rule_counts(counts: dict[str, int]) -> str:
+    """'force_rate 3, cone 1' in RULES order ('-' when empty)."""
+    items = [f"{r} {counts[r]}" for r in RULES if counts.get(r)]
+    return ", ".join(items) if items else "-"
 
 
 __all__ = [

@@ -24,6 +24,7 @@ from export.calibration.baselines import (
 from export.calibration.evaluate import (
     FlaggedEpisode,
     detector_report,
+    format_tables,
     match_events,
     poisson_upper95,
 )
@@ -117,6 +118,39 @@ def test_detector_report_counts_rising_edges_on_normal_episodes() -> None:
         "median_latency_ms": pytest.approx(30.0),
         "within_70ms": 1,
     }
+
+
+def test_detector_report_names_the_rule_of_every_alarm() -> None:
+    # The deployed bundle's parts: the learned flag and the force-rate reflex, each its own.
+    learned, rate = _flag((1.0, 1.5), (6.0, 6.2)), _flag((1.2, 1.3), (3.0, 3.05), (6.0, 6.1))
+    normal = FlaggedEpisode(
+        "n", "step", 10.0, [], T, learned | rate, parts={"learned": learned, "force_rate": rate}
+    )
+    cone = _flag((4.02, 4.2))
+    late = _flag((8.0, 8.1))
+    ev = FlaggedEpisode(
+        "e",
+        "blocking",
+        10.0,
+        [("blocking", 4.0, 5.0)],
+        T,
+        cone | late,
+        parts={"learned": late, "cone": cone},
+    )
+    rep = detector_report([normal, ev])
+    # Three rising edges: 1.0 s (learned), 3.0 s (reflex), 6.0 s (both at once).
+    assert rep["normal"]["false_alarms"] == 3
+    assert rep["normal"]["by_rule"] == {"learned": 2, "force_rate": 2}
+    ((row,),) = [rep["events"]]
+    assert row["rules"] == ["cone"] and rep["by_rule"] == {"blocking": {"cone": 1}}
+    ((alarm,),) = [rep["outside_alarms"]]
+    assert alarm["rules"] == ["learned"]
+    text = "\n".join(format_tables({"detectors": {"bundle": rep}}))
+    assert "false alarms (normal): learned 2, force_rate 2" in text
+    assert "outside events: learned 1" in text and "detections, blocking: cone 1" in text
+    # A detector without parts (a baseline) gets no attribution keys.
+    plain = detector_report([FlaggedEpisode("n", "step", 10.0, [], T, rate)])
+    assert "by_rule" not in plain and "by_rule" not in plain["normal"]
 
 
 def test_poisson_upper_bound_known_values() -> None:
@@ -317,6 +351,11 @@ def test_cli_calibrate_reflex_and_evaluate_the_deployed_or(
     assert deployed["detected"] and deployed["latency_ms"] <= 21.0
     assert learned["latency_ms"] is None or deployed["latency_ms"] <= learned["latency_ms"]
     assert dets["bundle"]["normal"]["false_alarms"] == 0
+    # Which rule: the learned flag when it was as fast, else the reflex; the normal episode
+    # has no alarm to attribute.
+    first = "learned" if learned["latency_ms"] == deployed["latency_ms"] else "force_rate"
+    assert first in deployed["rules"] and dets["bundle"]["normal"]["by_rule"] == {}
+    assert "rules" not in learned and "which rule, bundle" in res.output
 
 
 def _deployed_on_a_ramp(
