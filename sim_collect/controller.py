@@ -211,9 +211,9 @@ class ControllerConfig:
     # until the tool is loaded on a surface again (module docstring). inf: off.
     side_touch_ratio: float = 1.0
     side_retract_s: float = 1.0  # s: the longest return to the path after a side touch
-    # RECOVERY, in contact: as sigma grows, the set-point's depth along the tool axis shrinks
-    # so that the spring's push sigma K_c e_n stays what the force loop made it (module
-    # docstring, "stiffness feed-forward"). False: eq. 8 alone.
+    # RECOVERY, pressing harder than the target: as sigma grows, the set-point's depth along
+    # the tool axis shrinks so that the spring's push sigma K_c e_n stays what the force loop
+    # made it (module docstring, "stiffness feed-forward"). False: eq. 8 alone.
     stiffness_feedforward: bool = True
     gain_law: GainLaw = field(default_factory=GainLaw)
 

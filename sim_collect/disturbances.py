@@ -12,9 +12,10 @@ force. `events()` turns that record into `pipeline.episode.Event`s, in time orde
 - collision, blocking: first to last robot contact with the tray / forearm (contacts count from
   the action's start until the next action of the plan starts); released_ns: the later of the
   step the person takes the tray / forearm away and the step after the last contact (None when
-  it stays to the end, or still touches at the last step). A yielding arm that rode up onto the
-  forearm is lifted with it as the person takes it away (up to HAND_LIFT and the capsule's
-  size, 0.5-2.7 s on the closed-loop seeds): that push is the disturbance still acting;
+  it stays to the end, or still touches at the last step). The force-controlled tool that
+  rode up onto the forearm is lifted with it as the person takes it away (up to HAND_LIFT and
+  the capsule's size, 0.5-2.7 s on the closed-loop seeds): that push is the disturbance still
+  acting;
 - dragging: while the pull is on; released_ns: the end of the ramp-down;
 - contact_loss: from the drop until the force is back; released_ns: when it is back;
 - table_edge (event kind contact_loss): from the first step with the tool point past the

@@ -113,9 +113,8 @@ def match_events(
     """
     rows: list[dict[str, Any]] = []
     for kind, start, end in events:
-        span = (tick_s >= start) & (tick_s < end + grace_s)
-        hits = np.flatnonzero(span & flag)
-        latency = 1000.0 * float(tick_s[hits[0]] - start) if hits.size else None
+        hit = first_hit(tick_s, flag, start, end + grace_s)
+        latency = None if hit is None else 1000.0 * float(tick_s[hit] - start)
         rows.append(
             {
                 "kind": kind,
@@ -129,13 +128,23 @@ def match_events(
     return rows, len(outside_alarm_times(tick_s, flag, inside))
 
 
+def first_hit(tick_s: FloatArray, flag: NDArray[np.bool_], start: float, stop: float) -> int | None:
+    """Index of the first tick in [start, stop) [s] where flag (K,) is on (None: none)."""
+    hits = np.flatnonzero((tick_s >= start) & (tick_s < stop) & flag)
+    return int(hits[0]) if hits.size else None
+
+
+def outside_alarm_edges(flag: NDArray[np.bool_], inside: NDArray[np.bool_]) -> list[int]:
+    """Indices of the rising edges of flag (K,) where inside (K,) is False: the alarms away
+    from every event (see `event_mask`)."""
+    return [int(i) for i in rising_edges(flag) if not inside[i]]
+
+
 def outside_alarm_times(
     tick_s: FloatArray, flag: NDArray[np.bool_], inside: NDArray[np.bool_]
 ) -> list[float]:
-    """Times [s] (ticks tick_s (K,)) of the rising edges of flag (K,) where inside (K,) is
-    False: the alarms away from every event (see `event_mask`)."""
-    edges = rising_edges(flag)
-    return [float(tick_s[i]) for i in edges if not inside[i]]
+    """Times [s] (ticks tick_s (K,)) of `outside_alarm_edges`."""
+    return [float(tick_s[i]) for i in outside_alarm_edges(flag, inside)]
 
 
 def event_mask(
@@ -194,16 +203,13 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
             for (_, start, end), r in zip(ep.events, rows, strict=True):
                 row = {"episode": ep.name, "scenario": ep.scenario, **r}
                 if attributed:
-                    hits = np.flatnonzero((ep.tick_s >= start) & (ep.tick_s < end + grace_s))
-                    hits = hits[ep.flag[hits]]
-                    row["rules"] = ep.rules_at(int(hits[0])) if hits.size else []
+                    hit = first_hit(ep.tick_s, ep.flag, start, end + grace_s)
+                    row["rules"] = [] if hit is None else ep.rules_at(hit)
                 events.append(row)
             inside = event_mask(ep.tick_s, ep.events, grace_s, ep.released_s)
-            edges = [int(i) for i in rising_edges(ep.flag) if not inside[i]]
+            edges = outside_alarm_edges(ep.flag, inside)
             outside += len(edges)
-            end_only = outside_alarm_times(
-                ep.tick_s, ep.flag, event_mask(ep.tick_s, ep.events, grace_s)
-            )
+            end_only = outside_alarm_edges(ep.flag, event_mask(ep.tick_s, ep.events, grace_s))
             before_release += len(end_only) - len(edges)
             for i in edges:
                 alarm = {"episode": ep.name, "scenario": ep.scenario, "t_s": float(ep.tick_s[i])}
@@ -226,12 +232,11 @@ def detector_report(episodes: Sequence[FlaggedEpisode], grace_s: float = GRACE_S
         row["false_alarms"] += alarms
     hours = normal_s / 3600.0
     per_kind: dict[str, dict[str, Any]] = {}
-    by_kind: dict[str, dict[str, int]] = {}
     for kind in sorted({e["kind"] for e in events}):
         per_kind[kind] = latency_summary([e for e in events if e["kind"] == kind])
-        for e in events:
-            if e["kind"] == kind and attributed:
-                _count(by_kind.setdefault(kind, {}), e["rules"])
+    by_kind: dict[str, dict[str, int]] = {kind: {} for kind in per_kind}
+    for e in events if attributed else []:
+        _count(by_kind[e["kind"]], e["rules"])
     normal: dict[str, Any] = {
         "episodes": normal_n,
         "minutes": normal_s / 60.0,
