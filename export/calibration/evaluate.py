@@ -528,17 +528,6 @@ def contact_loss_flag(ep: EpisodeScores, rule: ContactLossRule) -> NDArray[np.bo
     return flag & (tr.tick_s >= first)
 
 
-def deployed_flag(
-    ep: EpisodeScores,
-    learned: NDArray[np.bool_],
-    reflex: ReflexRule | None,
-    contact_loss: ContactLossRule | None = None,
-) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """(times (K,) [s], flag (K,)) of the bundle as the runtime raises it (`deployed_parts`)."""
-    t_s, flag, _ = deployed_parts(ep, learned, reflex, contact_loss)
-    return t_s, flag
-
-
 def deployed_parts(
     ep: EpisodeScores,
     learned: NDArray[np.bool_],
