@@ -189,7 +189,7 @@ class EpisodeSim:
                 ref_pos = pos_list[k]
                 ref_vel = vel_list[k]
                 if keep_pace:
-                    touching = touching + 1 if ctl.sample[2] > f_touch else 0
+                    touching = touching + 1 if state[2] > f_touch else 0
                     keep_pace = touching < RETOUCH_STEPS
                 pace = paced and mode_code == RECOVERY and not keep_pace
                 if pace:  # the primitive runs at sigma times its pace (not the surface's drive)
