@@ -220,8 +220,8 @@ class ReferenceController:
     `step()` must be called between `mujoco.mj_step1` and `mujoco.mj_step2`, so that the
     kinematics match the state the torques act on. After a step, `force_tool` (3,),
     `torque_tool` (3,) [N, N*m] hold the filtered wrench, `velocity_tool` (6,) the tool twist
-    [m/s, rad/s] in the tool frame, `sample` the step's log row (wrench, twist, tool position
-    and rotation matrix as 24 floats) and `mu` the fitted friction coefficient.
+    [m/s, rad/s] in the tool frame, `row` (24,) the step's log row (wrench, twist, tool
+    position and rotation matrix; `sample` as a list) and `mu` the fitted friction coefficient.
 
     The law runs compiled (`sim_collect.control_step`); this class holds its arrays, views of
     MjData and the Jacobian, and names the state it keeps.
@@ -315,20 +315,20 @@ class ReferenceController:
         self._s[cs.S_MU] = cfg.friction_init
         self._s[cs.S_P_RLS] = 10.0
         self._s[cs.S_SIGMA_PREV] = 1.0
-        # out = force_tool (3), torque_tool (3), velocity_tool (6), tool position (3), rotation
-        # (9): one row of the log; state is its first 12.
-        self._out = np.zeros(24)
-        self.state = self._out[:12]
-        self.force_tool = self._out[0:3]
-        self.torque_tool = self._out[3:6]
-        self.velocity_tool = self._out[6:12]
+        # row = force_tool (3), torque_tool (3), velocity_tool (6), tool position (3), rotation
+        # (9): the step's log row, written in place; state is its first 12.
+        self.row = np.zeros(24)
+        self.state = self.row[:12]
+        self.force_tool = self.row[0:3]
+        self.torque_tool = self.row[3:6]
+        self.velocity_tool = self.row[6:12]
         self._call = (
             self._s,
             self._p,
             self._limits,
             self._posture,
             self._q_posture,
-            self._out,
+            self.row,
             self._jac,
             data.qvel,
             data.qpos[:N_JOINTS],
@@ -378,7 +378,7 @@ class ReferenceController:
     def sample(self) -> list[float]:
         """The last step's log row (24 floats, a fresh list): wrench (6), twist (6) in the tool
         frame, position (3), rotation (9) row-major."""
-        return self._out.tolist()
+        return self.row.tolist()
 
     @property
     def mu(self) -> float:

@@ -125,7 +125,7 @@ class EpisodeSim:
         noise = (
             self.rng.normal(size=(n, 6)) * np.repeat(np.asarray(spec.sensor_noise), 3)
         ).tolist()
-        state = ctl.state
+        state, row = ctl.state, ctl.row
         sigma = sched.sigma
         qpos, qvel = d.qpos[:N_JOINTS], d.qvel[:N_JOINTS]
         aux_names = tuple(getattr(detector, "aux_names", ()))
@@ -216,7 +216,7 @@ class EpisodeSim:
                 elif not adaptive or keep_pace:
                     k += 1
                     phase = float(k)
-                sample = ctl.sample
+                sample = row.tolist()
                 height = sample[14] - ref_pos[2]
                 if detector is not None:
                     det = detector.update(
