@@ -8,8 +8,8 @@ calls `mj_jacSite` (and `mju_mat2Quat` in ADAPTIVE) and then this, and reads the
 
 Why compiled: in Python the step's scalar arithmetic was 24 of its 31 us (about 400 float
 operations at ~60 ns each, plus ~10 small numpy calls at ~0.5 us), which held a controlled
-episode to 20x real time against the 73x of its physics. One numba call costs ~1-2 us of
-dispatch for its 14 array and 13 float arguments and ~2 us of work. The scalar arithmetic is
+episode to 20x real time against the 73x of its physics. One numba call, dispatch of its 16
+array, 15 float and 2 bool arguments included, takes ~2.7 us (timeit). The scalar arithmetic is
 the Python version's, operation for operation (numba keeps IEEE order, no fused multiply-add
 without fastmath), so it gives the same floats; the small matrix products (J qd, J^T F, the
 projector's 6x6 solve, now a Cholesky solve) are loops whose summation order differs from
