@@ -214,6 +214,65 @@ class ControllerConfig:
         return asdict(self)
 
 
+def control_parameters(
+    cfg: ControllerConfig, weight_z: float, tool_com_z: float, ft_to_tool: float
+) -> FloatArray:
+    """The parameter array p (`sim_collect.control_step`'s P_*) of cfg and of the tool's load:
+    weight_z = g_z times its mass [N], tool_com_z its centre of mass along the tool axis from
+    the sensor [m], ft_to_tool the sensor to the tool point along the tool axis [m]."""
+    k_series = 1.0 / (1.0 / cfg.kc_trans + 1.0 / SPONGE_STIFFNESS)
+    p = np.full(cs.P_SIZE, np.nan)  # NaN until set: a forgotten entry shows (tests)
+    p[cs.P_KC_TRANS], p[cs.P_KC_ROT] = cfg.kc_trans, cfg.kc_rot
+    p[cs.P_DC_TRANS], p[cs.P_DC_ROT] = cfg.dc_trans, cfg.dc_rot
+    p[cs.P_FORCE_KP], p[cs.P_FORCE_KI], p[cs.P_FORCE_KD] = (
+        cfg.force_kp,
+        cfg.force_ki,
+        cfg.force_kd,
+    )
+    p[cs.P_FF_GAIN] = 1.0 / k_series if cfg.force_feedforward else 0.0
+    p[cs.P_MAX_FORCE_VELOCITY] = cfg.max_force_velocity
+    p[cs.P_MAX_OFFSET] = cfg.max_force_offset
+    p[cs.P_ROT_KP], p[cs.P_ROT_KI] = cfg.rot_kp, cfg.rot_ki
+    p[cs.P_MAX_ROT_VELOCITY] = cfg.max_rot_velocity
+    p[cs.P_DEADBAND] = math.sin(math.radians(cfg.rot_deadband_deg))
+    p[cs.P_COS_MAX_TILT] = math.cos(math.radians(cfg.max_tilt_deg))
+    p[cs.P_TORQUE_KP], p[cs.P_TORQUE_KI] = cfg.torque_kp, cfg.torque_ki
+    p[cs.P_TORQUE_LOOP] = float(bool(cfg.torque_kp or cfg.torque_ki))
+    p[cs.P_CONTACT_THRESHOLD] = cfg.contact_threshold
+    p[cs.P_MIN_SLIDE_SPEED] = cfg.min_slide_speed
+    p[cs.P_A_N] = TIMESTEP / (cfg.normal_filter_tau + TIMESTEP)
+    p[cs.P_FORCE_INT_LIMIT] = cfg.force_int_limit
+    p[cs.P_HOLD_ERR2] = cfg.force_hold_distance**2
+    p[cs.P_A_FT] = TIMESTEP / (cfg.ft_filter_tau + TIMESTEP)
+    p[cs.P_FORGETTING] = cfg.friction_forgetting
+    p[cs.P_A_YIELD] = TIMESTEP / (cfg.yield_tau + TIMESTEP)
+    p[cs.P_INT_DECAY] = math.exp(-TIMESTEP / cfg.integrator_decay_tau)
+    p[cs.P_RETURN_SPEED] = cfg.return_speed
+    p[cs.P_RETURN_SPEED_CONTACT] = cfg.return_speed_contact
+    p[cs.P_APPROACH_DISTANCE] = cfg.approach_distance
+    p[cs.P_RET_ROT_STEP] = cfg.return_rot_speed * TIMESTEP
+    p[cs.P_MAX_SPRING_FORCE] = cfg.max_spring_force
+    p[cs.P_MAX_SPRING_TORQUE] = cfg.max_spring_torque
+    p[cs.P_MAX_FORCE2] = cfg.max_spring_force * cfg.max_spring_force
+    p[cs.P_MAX_TORQUE2] = cfg.max_spring_torque * cfg.max_spring_torque
+    p[cs.P_DAMPING_FLOOR] = cfg.damping_floor
+    p[cs.P_LIMIT_KP], p[cs.P_LIMIT_KD] = cfg.limit_kp, cfg.limit_kd
+    p[cs.P_HARD_LIMIT_ZONE], p[cs.P_HARD_LIMIT_KP] = cfg.hard_limit_zone, cfg.hard_limit_kp
+    p[cs.P_MAX_ADAPTIVE_SPEED] = cfg.max_adaptive_speed
+    p[cs.P_SPEED_BRAKE] = cfg.speed_brake
+    p[cs.P_SIDE_RATIO2] = cfg.side_touch_ratio**2
+    p[cs.P_SIDE_STEPS] = round(cfg.side_retract_s / TIMESTEP)
+    p[cs.P_STIFFNESS_FF] = float(cfg.stiffness_feedforward)
+    p[cs.P_WEIGHT_Z] = weight_z
+    p[cs.P_TOOL_COM_Z] = tool_com_z
+    p[cs.P_FT_TO_TOOL] = ft_to_tool
+    p[cs.P_ZONE_NORMAL], p[cs.P_ZONE_SOFT] = cfg.normal_limit_zone, cfg.limit_zone
+    p[cs.P_DAMPING_LAMBDA] = cfg.damping_lambda
+    p[cs.P_NULL_KP], p[cs.P_NULL_KD] = cfg.null_kp, cfg.null_kd
+    p[cs.P_DT] = TIMESTEP
+    return p
+
+
 class ReferenceController:
     """Computes and applies the joint torques of one control step on (model, data).
 
@@ -245,57 +304,12 @@ class ReferenceController:
         mujoco.mj_forward(model, data)
         tool_mass = float(model.body_subtreemass[ft_body])
         com = data.subtree_com[ft_body] - data.site_xpos[ft_site]
-        k_series = 1.0 / (1.0 / cfg.kc_trans + 1.0 / SPONGE_STIFFNESS)
-        p = np.zeros(cs.P_SIZE)
-        p[cs.P_KC_TRANS], p[cs.P_KC_ROT] = cfg.kc_trans, cfg.kc_rot
-        p[cs.P_DC_TRANS], p[cs.P_DC_ROT] = cfg.dc_trans, cfg.dc_rot
-        p[cs.P_FORCE_KP], p[cs.P_FORCE_KI], p[cs.P_FORCE_KD] = (
-            cfg.force_kp,
-            cfg.force_ki,
-            cfg.force_kd,
+        self._p = control_parameters(
+            cfg,
+            weight_z=float(model.opt.gravity[2]) * tool_mass,
+            tool_com_z=float(data.site_xmat[ft_site].reshape(3, 3)[:, 2] @ com),
+            ft_to_tool=float(model.site_pos[self.site_id][2] - model.site_pos[ft_site][2]),
         )
-        p[cs.P_FF_GAIN] = 1.0 / k_series if cfg.force_feedforward else 0.0
-        p[cs.P_MAX_FORCE_VELOCITY] = cfg.max_force_velocity
-        p[cs.P_MAX_OFFSET] = cfg.max_force_offset
-        p[cs.P_ROT_KP], p[cs.P_ROT_KI] = cfg.rot_kp, cfg.rot_ki
-        p[cs.P_MAX_ROT_VELOCITY] = cfg.max_rot_velocity
-        p[cs.P_DEADBAND] = math.sin(math.radians(cfg.rot_deadband_deg))
-        p[cs.P_COS_MAX_TILT] = math.cos(math.radians(cfg.max_tilt_deg))
-        p[cs.P_TORQUE_KP], p[cs.P_TORQUE_KI] = cfg.torque_kp, cfg.torque_ki
-        p[cs.P_TORQUE_LOOP] = float(bool(cfg.torque_kp or cfg.torque_ki))
-        p[cs.P_CONTACT_THRESHOLD] = cfg.contact_threshold
-        p[cs.P_MIN_SLIDE_SPEED] = cfg.min_slide_speed
-        p[cs.P_A_N] = TIMESTEP / (cfg.normal_filter_tau + TIMESTEP)
-        p[cs.P_FORCE_INT_LIMIT] = cfg.force_int_limit
-        p[cs.P_HOLD_ERR2] = cfg.force_hold_distance**2
-        p[cs.P_A_FT] = TIMESTEP / (cfg.ft_filter_tau + TIMESTEP)
-        p[cs.P_FORGETTING] = cfg.friction_forgetting
-        p[cs.P_A_YIELD] = TIMESTEP / (cfg.yield_tau + TIMESTEP)
-        p[cs.P_INT_DECAY] = math.exp(-TIMESTEP / cfg.integrator_decay_tau)
-        p[cs.P_RETURN_SPEED] = cfg.return_speed
-        p[cs.P_RETURN_SPEED_CONTACT] = cfg.return_speed_contact
-        p[cs.P_APPROACH_DISTANCE] = cfg.approach_distance
-        p[cs.P_RET_ROT_STEP] = cfg.return_rot_speed * TIMESTEP
-        p[cs.P_MAX_SPRING_FORCE] = cfg.max_spring_force
-        p[cs.P_MAX_SPRING_TORQUE] = cfg.max_spring_torque
-        p[cs.P_MAX_FORCE2] = cfg.max_spring_force * cfg.max_spring_force
-        p[cs.P_MAX_TORQUE2] = cfg.max_spring_torque * cfg.max_spring_torque
-        p[cs.P_DAMPING_FLOOR] = cfg.damping_floor
-        p[cs.P_LIMIT_KP], p[cs.P_LIMIT_KD] = cfg.limit_kp, cfg.limit_kd
-        p[cs.P_HARD_LIMIT_ZONE], p[cs.P_HARD_LIMIT_KP] = cfg.hard_limit_zone, cfg.hard_limit_kp
-        p[cs.P_MAX_ADAPTIVE_SPEED] = cfg.max_adaptive_speed
-        p[cs.P_SPEED_BRAKE] = cfg.speed_brake
-        p[cs.P_SIDE_RATIO2] = cfg.side_touch_ratio**2
-        p[cs.P_SIDE_STEPS] = round(cfg.side_retract_s / TIMESTEP)
-        p[cs.P_STIFFNESS_FF] = float(cfg.stiffness_feedforward)
-        p[cs.P_WEIGHT_Z] = float(model.opt.gravity[2]) * tool_mass
-        p[cs.P_TOOL_COM_Z] = float(data.site_xmat[ft_site].reshape(3, 3)[:, 2] @ com)
-        p[cs.P_FT_TO_TOOL] = float(model.site_pos[self.site_id][2] - model.site_pos[ft_site][2])
-        p[cs.P_ZONE_NORMAL], p[cs.P_ZONE_SOFT] = cfg.normal_limit_zone, cfg.limit_zone
-        p[cs.P_DAMPING_LAMBDA] = cfg.damping_lambda
-        p[cs.P_NULL_KP], p[cs.P_NULL_KD] = cfg.null_kp, cfg.null_kd
-        p[cs.P_DT] = TIMESTEP
-        self._p = p
         # Joint limits and the limit guard's quick-test bounds, a hair (_GUARD_SLACK) inside
         # each zone, so surely at least `zone` from both limits: joints nearer (or NaN) go on to
         # the exact test.

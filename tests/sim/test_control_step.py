@@ -11,6 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.schema import Mode
+from sim_collect import control_step
+from sim_collect.controller import ControllerConfig, control_parameters
 from sim_collect.limit_detector import ForceLimitDetector
 from sim_collect.runner import EpisodeSim
 from sim_collect.scenarios import make_scenario
@@ -59,3 +61,24 @@ def test_compiled_step_equals_the_same_code_run_as_python(tmp_path: Path) -> Non
     modes = set(np.unique(compiled[:, 0]).tolist())
     assert modes == {float(m) for m in Mode}, modes  # NORMAL, ADAPTIVE and RECOVERY all ran
     assert np.array_equal(interpreted, compiled, equal_nan=True)
+
+
+def _indices(prefix: str) -> list[tuple[str, int]]:
+    return [
+        (name, value)
+        for name, value in vars(control_step).items()
+        if name.startswith(prefix) and name != f"{prefix}SIZE" and isinstance(value, int)
+    ]
+
+
+def test_every_parameter_is_set_and_indices_do_not_overlap() -> None:
+    """Each P_* index is one parameter, all P_SIZE are set from the config (a forgotten one
+    would silently be read as NaN, here caught); S_* fields tile the state without overlap."""
+    p_names = _indices("P_")
+    assert sorted(v for _, v in p_names) == list(range(control_step.P_SIZE))
+    p = control_parameters(ControllerConfig(), weight_z=-1.0, tool_com_z=0.02, ft_to_tool=0.05)
+    assert p.shape == (control_step.P_SIZE,) and np.isfinite(p).all()
+    widths = {"S_WRENCH": 6, "S_OFFSET": 3, "S_R_INT": 3, "S_T_INT": 2, "S_N_HAT": 3}
+    widths |= {"S_QUAT_D": 4, "S_DEV": 3, "S_Q_SP": 4, "S_Z_START": 3}
+    cells = [v + k for name, v in _indices("S_") for k in range(widths.get(name, 1))]
+    assert sorted(cells) == list(range(control_step.S_SIZE))
