@@ -19,8 +19,7 @@ State and parameters are flat float64 arrays with the named indices below (flags
 counters as exact integers in float64), so that one call carries them without boxing:
 - s (S_SIZE,): the controller's state between steps;
 - p (P_SIZE,): gains, bounds and filter constants (`ControllerConfig` and the tool's load);
-- limits (6, n): joint lower, upper [rad], and the limit guard's quick-test bounds (lower, upper)
-  of the NORMAL zone and of the soft zone;
+- limits (2, n): joint lower and upper limits [rad];
 - posture (2 n + 1, n): rows 0..n-1 N kp, n..2n-1 N kd, row 2n c = N kp q0 (the posture torque
   tau = c - (N kp) q - (N kd) qd, refreshed every POSTURE_EVERY steps);
 - out (24,): the step's log row: filtered wrench (6) [N, N*m] and twist (6) [m/s, rad/s] in the
@@ -131,6 +130,14 @@ P_NULL_KP = 51
 P_NULL_KD = 52
 P_DT = 53  # control period [s]
 P_SIZE = 54
+
+
+@_compiled
+def _rotation(
+    xmat: FloatArray,
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The 9 entries of R (xmat (9,), row-major) as floats: xmat[3 i + j] = R[i][j]."""
+    return xmat[0], xmat[1], xmat[2], xmat[3], xmat[4], xmat[5], xmat[6], xmat[7], xmat[8]
 
 
 @_compiled
@@ -515,17 +522,7 @@ def _impedance_wrench(
     instead (v_d = 0: the held reference velocity would drive the soft arm) and brakes the tool
     above max_adaptive_speed: the safe-compliance departure from eq. 7.
     """
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
-        xmat[0],
-        xmat[1],
-        xmat[2],
-        xmat[3],
-        xmat[4],
-        xmat[5],
-        xmat[6],
-        xmat[7],
-        xmat[8],
-    )
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(xmat)
     # R_sp, row-major.
     c00 = 1.0 - 2.0 * (qy * qy + qz * qz)
     c01 = 2.0 * (qx * qy - qz * qw)
@@ -647,17 +644,9 @@ def _limit_guard(
     """Add the joint-limit guard torque to ctrl (n,) [N*m] where a joint of qpos (n,) [rad] is
     within the zone (P_ZONE_SOFT when soft: out of NORMAL, else P_ZONE_NORMAL) of a limit: the
     spring limit_kp (zone - margin), stiffer by hard_limit_kp within hard_limit_zone, and the
-    damper -limit_kd qd toward the limit only. A NaN joint takes the exact test (and makes ctrl
-    NaN, which the runner reports)."""
+    damper -limit_kd qd toward the limit only. A NaN joint counts as inside no zone (and makes
+    ctrl NaN, which the runner reports)."""
     n = qpos.shape[0]
-    row = 4 if soft else 2
-    quick = True
-    for j in range(n):
-        # The quick test: strictly inside bounds a hair inside the zone (the common case).
-        if not (limits[row, j] < qpos[j] < limits[row + 1, j]):
-            quick = False
-    if quick:
-        return
     zone = p[P_ZONE_SOFT] if soft else p[P_ZONE_NORMAL]
     hard = p[P_HARD_LIMIT_ZONE]
     inside = True
@@ -755,17 +744,7 @@ def step(
         w1 += jac[4, k] * qd
         w2 += jac[5, k] * qd
     # xmat[3 i + j] = R[i][j]: column j is tool axis j in the world.
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
-        xmat[0],
-        xmat[1],
-        xmat[2],
-        xmat[3],
-        xmat[4],
-        xmat[5],
-        xmat[6],
-        xmat[7],
-        xmat[8],
-    )
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rotation(xmat)
     # The tool twist R^T (v, w) in the tool frame.
     out[6] = r00 * v0 + r10 * v1 + r20 * v2
     out[7] = r01 * v0 + r11 * v1 + r21 * v2

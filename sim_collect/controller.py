@@ -132,9 +132,6 @@ from sim_collect.scene import JOINT_LOWER, JOINT_UPPER, N_JOINTS, SPONGE_STIFFNE
 FloatArray = NDArray[np.float64]
 _STEP = cs.step
 _NO_NOISE = (0.0,) * 6
-# rad: the joint-limit guard's quick test keeps this far inside its zone, far above the
-# rounding of q - limit (~1e-16 rad), so that it never skips a joint the exact test would catch.
-_GUARD_SLACK = 1e-9
 
 
 @dataclass(frozen=True)
@@ -310,19 +307,7 @@ class ReferenceController:
             tool_com_z=float(data.site_xmat[ft_site].reshape(3, 3)[:, 2] @ com),
             ft_to_tool=float(model.site_pos[self.site_id][2] - model.site_pos[ft_site][2]),
         )
-        # Joint limits and the limit guard's quick-test bounds, a hair (_GUARD_SLACK) inside
-        # each zone, so surely at least `zone` from both limits: joints nearer (or NaN) go on to
-        # the exact test.
-        self._limits = np.stack(
-            [
-                JOINT_LOWER,
-                JOINT_UPPER,
-                JOINT_LOWER + cfg.normal_limit_zone + _GUARD_SLACK,
-                JOINT_UPPER - cfg.normal_limit_zone - _GUARD_SLACK,
-                JOINT_LOWER + cfg.limit_zone + _GUARD_SLACK,
-                JOINT_UPPER - cfg.limit_zone - _GUARD_SLACK,
-            ]
-        ).astype(np.float64)
+        self._limits = np.stack([JOINT_LOWER, JOINT_UPPER]).astype(np.float64)  # (2, n) [rad]
         self._posture = np.zeros((2 * N_JOINTS + 1, N_JOINTS))
         self._q_posture: FloatArray = data.qpos[:N_JOINTS].copy()
         self._s = np.zeros(cs.S_SIZE)
